@@ -1,0 +1,47 @@
+# deep_speed_ins: the two commands of the README are `make demo` and `make test`.
+# Each creates .venv when missing and installs the pinned dependencies once; a second run
+# installs nothing (the stamp file is newer than every requirements file and setup.py).
+
+PYTHON3 ?= python3
+VENV    ?= .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.deep_speed_ins-installed
+REQS    := requirements/ros.txt requirements/base.txt requirements/dev.txt
+NS      := scripts/loopback_ns.sh
+PIP_FLAGS ?= -q --disable-pip-version-check
+
+.PHONY: help venv test lint typecheck pytest demo bench clean
+
+help:
+	@echo "make demo   - simulate a walk, run the package on it, write demo-out/"
+	@echo "make test   - lint, type-check and run the whole test suite (DDS tests in a loopback-only netns)"
+	@echo "make bench  - run every benchmark and write bench-out/bench.json"
+
+$(STAMP): $(REQS) setup.py
+	@test -x $(PY) || $(PYTHON3) -m venv $(VENV)
+	$(PY) -m pip install $(PIP_FLAGS) -r requirements/ros.txt -r requirements/base.txt -r requirements/dev.txt
+	$(PY) -m pip install $(PIP_FLAGS) --no-deps --no-build-isolation -e .
+	@touch $@
+
+venv: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check deep_speed_ins test scripts launch setup.py
+	$(VENV)/bin/ruff format --check deep_speed_ins test scripts launch setup.py
+
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy
+
+pytest: $(STAMP)
+	$(NS) $(PY) -m pytest -q test
+
+test: lint typecheck pytest
+
+demo: $(STAMP)
+	$(NS) $(PY) -m deep_speed_ins.cli demo --out demo-out
+
+bench: $(STAMP)
+	$(NS) $(PY) -m deep_speed_ins.cli bench --out bench-out/bench.json
+
+clean:
+	rm -rf build install log demo-out bench-out .mypy_cache .ruff_cache .pytest_cache

@@ -1,0 +1,65 @@
+"""Test-suite wiring: the loopback-only DDS guard and the shared-data guard.
+
+* Tests marked ``dds`` start rclpy. They run only when ``scripts/loopback_ns.sh`` put the test
+  process in a private network namespace holding nothing but ``lo`` (``DEEP_SPEED_INS_NETNS=1``,
+  checked again here against ``/sys/class/net``). Without one they are skipped loudly, and under
+  ``CI=true`` that is a failure instead.
+* Tests marked ``shared_data`` read the real recordings in ``../shared/data`` (or
+  ``$DEEP_SPEED_INS_DATA``) and are skipped with a reason when the folder is absent.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def shared_data_dir() -> Path:
+    """Where the real recordings live (``$DEEP_SPEED_INS_DATA`` or ``../shared/data``)."""
+    env = os.environ.get("DEEP_SPEED_INS_DATA")
+    return Path(env) if env else REPO_ROOT.parent / "shared" / "data"
+
+
+def _only_loopback() -> bool:
+    net = Path("/sys/class/net")
+    return net.is_dir() and sorted(p.name for p in net.iterdir()) == ["lo"]
+
+
+def dds_unavailable_reason() -> str | None:
+    """None when DDS may run here, else why not."""
+    if os.environ.get("DEEP_SPEED_INS_NETNS") != "1":
+        return (
+            "NOT IN A LOOPBACK-ONLY NETWORK NAMESPACE: run the suite through scripts/loopback_ns.sh "
+            "(make test does); DDS tests never run on a shared network"
+        )
+    if not _only_loopback():
+        return "network namespace has interfaces other than lo; refusing to start DDS"
+    if os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") != "LOCALHOST":
+        return "ROS_AUTOMATIC_DISCOVERY_RANGE is not LOCALHOST"
+    return None
+
+
+@pytest.fixture(autouse=True)
+def _dds_guard(request: pytest.FixtureRequest) -> None:
+    """Skip (or, under CI=true, fail) a ``dds`` test that cannot be isolated on loopback."""
+    if request.node.get_closest_marker("dds") is None:
+        return
+    reason = dds_unavailable_reason()
+    if reason is None:
+        return
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"CI=true and DDS cannot be isolated: {reason}")
+    pytest.skip(f"DDS test skipped: {reason}")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if shared_data_dir().is_dir():
+        return
+    skip = pytest.mark.skip(reason=f"shared recordings not found at {shared_data_dir()} (CC BY-NC, not shipped)")
+    for item in items:
+        if "shared_data" in item.keywords:
+            item.add_marker(skip)
