@@ -38,7 +38,6 @@ setup(
     description="CNN speed-constrained strapdown inertial odometry for handheld IMUs (ROS 2 Jazzy).",
     license="Apache-2.0",
     python_requires=">=3.10",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "speed_node = deep_speed_ins.nodes.speed_node:main",

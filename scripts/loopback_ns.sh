@@ -15,26 +15,17 @@ if [ "${DEEP_SPEED_INS_NETNS:-}" = 1 ]; then
   exec "$@"
 fi
 
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 # Domain ids 1..100 keep every port in Fast DDS's valid range on Linux.
 export ROS_DOMAIN_ID=$(( (RANDOM % 100) + 1 ))
 # Nothing of the caller's ROS set-up may widen discovery inside the namespace.
 unset ROS_STATIC_PEERS ROS_LOCALHOST_ONLY FASTRTPS_DEFAULT_PROFILES_FILE FASTDDS_DEFAULT_PROFILES_FILE || true
 
-inner='
-set -e
-if command -v ip >/dev/null 2>&1; then ip link set lo up; else ifconfig lo up; fi
-for dev in /sys/class/net/*; do
-  [ "$(basename "$dev")" = lo ] || { echo "loopback_ns: unexpected interface $(basename "$dev") in namespace" >&2; exit 97; }
-done
-export DEEP_SPEED_INS_NETNS=1
-exec "$@"
-'
-
 if [ "$(id -u)" = 0 ] && unshare -n true 2>/dev/null; then
-  exec unshare -n bash -c "$inner" loopback_ns "$@"
+  exec unshare -n bash "$here/_in_loopback_ns.sh" "$@"
 elif unshare -rn true 2>/dev/null; then
-  exec unshare -rn bash -c "$inner" loopback_ns "$@"
+  exec unshare -rn bash "$here/_in_loopback_ns.sh" "$@"
 fi
 
 echo "############################################################################" >&2

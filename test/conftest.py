@@ -24,9 +24,14 @@ def shared_data_dir() -> Path:
     return Path(env) if env else REPO_ROOT.parent / "shared" / "data"
 
 
+def network_interfaces() -> list[str]:
+    """Interfaces of this process's network namespace (``/proc/net/dev``; ``/sys`` may show the host's)."""
+    lines = Path("/proc/net/dev").read_text().splitlines()[2:]
+    return sorted(line.split(":", 1)[0].strip() for line in lines if ":" in line)
+
+
 def _only_loopback() -> bool:
-    net = Path("/sys/class/net")
-    return net.is_dir() and sorted(p.name for p in net.iterdir()) == ["lo"]
+    return network_interfaces() == ["lo"]
 
 
 def dds_unavailable_reason() -> str | None:
