@@ -80,7 +80,8 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
         raise ValueError("cannot normalise a zero or non-finite quaternion")
     out = q_arr / norm
     sign = np.where(out[..., :1] < 0.0, -1.0, 1.0)
-    return out * sign
+    result: FloatArray = out * sign
+    return result
 
 
 def quat_exp(phi: ArrayLike) -> FloatArray:
@@ -154,7 +155,8 @@ def quat_from_rotmat(r: ArrayLike) -> FloatArray:
 def quat_rotate(q: ArrayLike, v: ArrayLike) -> FloatArray:
     """``R(q) @ v`` for ``q`` ``(4,)``/``(n, 4)`` and ``v`` ``(3,)``/``(n, 3)``."""
     r = quat_to_rotmat(q)
-    return np.einsum("...ij,...j->...i", r, np.asarray(v, dtype=np.float64))
+    out: FloatArray = np.einsum("...ij,...j->...i", r, np.asarray(v, dtype=np.float64))
+    return out
 
 
 def skew(v: ArrayLike) -> FloatArray:

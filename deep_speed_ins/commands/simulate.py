@@ -1,0 +1,105 @@
+"""``deep-speed-ins simulate``: simulate a handheld recording and write it to a bag."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from deep_speed_ins.bag_io import STORAGES, TOPIC_GROUND_TRUTH, TOPIC_IMU, BagSummary, write_recording
+from deep_speed_ins.commands import non_negative_int, positive_float
+from deep_speed_ins.errors import BagError
+from deep_speed_ins.simulator import (
+    HOLDING_STYLES,
+    SCENARIOS,
+    ImuNoiseConfig,
+    SimConfig,
+    SimRecording,
+    simulate,
+)
+
+if TYPE_CHECKING:
+    from deep_speed_ins.commands import Subparsers
+
+__all__ = ["describe_recording", "register", "run"]
+
+
+def register(subparsers: Subparsers) -> None:
+    """Add the ``simulate`` parser."""
+    parser = subparsers.add_parser(
+        "simulate",
+        help="simulate a handheld IMU recording with ground truth and write it to a bag",
+        description=(
+            f"Simulate a phone carried by a walker and write {TOPIC_IMU} (sensor_msgs/Imu) and "
+            f"{TOPIC_GROUND_TRUTH} (nav_msgs/Odometry) to a new rosbag2 bag."
+        ),
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="BAG", help="bag directory to create")
+    parser.add_argument("--duration-s", type=positive_float, default=60.0, help="length (default 60)")
+    parser.add_argument("--scenario", choices=SCENARIOS, default="walk", help="what happens (default walk)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    parser.add_argument("--storage", choices=STORAGES, default="mcap", help="bag storage (default mcap)")
+    parser.add_argument("--rate-hz", type=positive_float, default=100.0, help="IMU rate (default 100)")
+    parser.add_argument("--noiseless", action="store_true", help="an ideal IMU (no noise, bias, jitter)")
+    parser.add_argument("--holding", choices=HOLDING_STYLES, default="auto", help="how the phone is held")
+    parser.add_argument(
+        "--speed-mps", type=positive_float, default=SimConfig.walking_speed_mps, help="walking speed"
+    )
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    return run(
+        out=Path(args.out),
+        duration_s=float(args.duration_s),
+        scenario=str(args.scenario),
+        seed=int(args.seed),
+        storage=str(args.storage),
+        rate_hz=float(args.rate_hz),
+        noiseless=bool(args.noiseless),
+        holding=str(args.holding),
+        speed_mps=float(args.speed_mps),
+    )
+
+
+def run(
+    out: Path,
+    duration_s: float,
+    scenario: str,
+    *,
+    seed: int = 0,
+    storage: str = "mcap",
+    rate_hz: float = 100.0,
+    noiseless: bool = False,
+    holding: str = "auto",
+    speed_mps: float = SimConfig.walking_speed_mps,
+) -> int:
+    """Simulate, write the bag to ``out`` (which must not exist), print a summary; returns 0."""
+    if out.exists():
+        raise BagError(f"{out} already exists; not overwriting")
+    config = SimConfig(
+        imu_rate_hz=rate_hz,
+        noise=ImuNoiseConfig.noiseless() if noiseless else ImuNoiseConfig(),
+        walking_speed_mps=speed_mps,
+        holding=holding,
+    )
+    recording = simulate(scenario, duration_s, seed=seed, config=config)
+    summary = write_recording(out, recording, storage=storage)
+    print(describe_recording(summary, recording))
+    return 0
+
+
+def describe_recording(summary: BagSummary, recording: SimRecording) -> str:
+    """One paragraph: what the bag holds and what the simulated walker did."""
+    topics = ", ".join(f"{t.name} {t.count} x {t.msgtype}" for t in summary.topics)
+    noise = "noiseless IMU" if recording.config.noise == ImuNoiseConfig.noiseless() else "phone-grade noise"
+    modes = ", ".join(f"{name} {s:.1f} s" for name, s in recording.mode_durations_s().items() if s > 0.0)
+    climb = float(recording.walker_position_m[-1, 2] - recording.walker_position_m[0, 2])
+    holding = recording.config.holding_for(recording.scenario)
+    return (
+        f"Wrote {summary.path} ({summary.storage}, {summary.message_count} messages, "
+        f"{summary.duration_s:.2f} s): scenario '{recording.scenario}' (seed {recording.seed}, "
+        f"{recording.imu_rate_hz:g} Hz, {noise}, phone held {holding}). Topics: {topics}. "
+        f"Walked {recording.walked_distance_m():.1f} m, net height change {climb:+.1f} m; "
+        f"modes: {modes}."
+    )
