@@ -1,0 +1,248 @@
+"""Timing of the error-state EKF (numba kernels) against a plain-numpy reference of the same maths.
+
+:func:`run` returns microseconds (``*_us``) per IMU sample or per update on one core:
+
+* ``propagation_us_per_sample``: ``on_imu_batch`` on a walk (no still samples, so no ZUPT) with the
+  clones of normal operation (``max_clones`` of them, 11 by default); ``propagation_on_imu_us_per_sample``
+  the same through the per-sample ``on_imu`` call;
+* ``speed_update_us``: one ``on_speed`` arriving 0.1 s late (rollback, update, 10 samples replayed);
+  ``speed_update_on_time_us``: one arriving on time;
+* ``zupt_us``: one ZUPT kernel call on a state with every clone;
+* ``ekf_us_per_sample``: the whole filter at 100 Hz through the per-sample API, with a speed every
+  0.5 s arriving 0.1 s late (what the ROS node does); ``ekf_batch_us_per_sample``: the same with the
+  IMU given in 10-sample batches; ``realtime_factor`` = 1e4 / ``ekf_us_per_sample``;
+* ``numpy_*``: the same propagation / speed update / ZUPT written with dense numpy on the augmented
+  state (the "before" of the kernels), and ``speedup_*`` the ratios;
+* ``first_use_s``: time of the first filter call in this process (numba cache load, or compilation
+  when the cache is cold).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from deep_speed_ins import ekf_kernels as kn
+from deep_speed_ins.ekf import (
+    EkfConfig,
+    InsEkf,
+    SpeedMeasurement,
+    boxplus,
+    process_noise,
+    propagate_nominal,
+    propagation_jacobian,
+    speed_measurement,
+)
+from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, simulate
+
+__all__ = ["run"]
+
+FloatArray = NDArray[np.float64]
+_LATENCY_NS = 100_000_000
+
+
+def _walk(
+    duration_s: float,
+) -> tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    noise = dataclasses.replace(ImuNoiseConfig(), stamp_jitter_s=0.0, dropout_probability=0.0)
+    rec = simulate("walk", duration_s, seed=7, config=SimConfig(noise=noise))
+    k0 = 300  # walking already
+    return (
+        np.asarray(rec.imu_t_ns[k0:], dtype=np.int64),
+        np.asarray(rec.gyro_rad_s[k0:]),
+        np.asarray(rec.accel_mps2[k0:]),
+        np.asarray(rec.position_m[k0]),
+        np.asarray(rec.velocity_mps[k0]),
+        np.asarray(rec.orientation_wxyz[k0]),
+    )
+
+
+def _speeds(t: NDArray[np.int64], cfg: EkfConfig) -> list[tuple[int, SpeedMeasurement]]:
+    """(arrival time, measurement) for every window inside ``t``, 0.1 s late."""
+    hop, win = cfg.clone_interval_ns, cfg.window_ns
+    first = (int(t[0]) // hop + 1) * hop + win
+    out = []
+    for te in range(first, int(t[-1]) - _LATENCY_NS, hop):
+        out.append((te + _LATENCY_NS, SpeedMeasurement(te - win, te, 1.3, 0.01)))
+    return out
+
+
+def _start(
+    cfg: EkfConfig, data: tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+) -> InsEkf:
+    t, _, _, p0, v0, q0 = data
+    f = InsEkf(cfg)
+    f.initialize(int(t[0]) - cfg.period_ns, p0, v0, q0)
+    return f
+
+
+def _whole_filter(
+    cfg: EkfConfig,
+    data: tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+    batch: int,
+) -> float:
+    t, g, a = data[0], data[1], data[2]
+    speeds = _speeds(t, cfg)
+    f = _start(cfg, data)
+    n = t.shape[0]
+    k = 0
+    t0 = time.perf_counter()
+    if batch == 1:
+        for i in range(n):
+            f.on_imu(int(t[i]), g[i], a[i])
+            while k < len(speeds) and speeds[k][0] <= t[i]:
+                f.on_speed(speeds[k][1])
+                k += 1
+    else:
+        for i in range(0, n, batch):
+            j = min(i + batch, n)
+            f.on_imu_batch(t[i:j], g[i:j], a[i:j])
+            while k < len(speeds) and speeds[k][0] <= t[j - 1]:
+                f.on_speed(speeds[k][1])
+                k += 1
+    return float((time.perf_counter() - t0) / n * 1e6)
+
+
+def _numpy_reference(
+    cfg: EkfConfig,
+    data: tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
+    steps: int,
+) -> dict[str, float]:
+    """Dense-numpy propagation, speed update (Joseph) and ZUPT on the augmented state."""
+    _t, g, a, p0, v0, q0 = data
+    k = cfg.max_clones
+    n = 15 + 3 * k
+    x = np.concatenate([p0, v0, q0, np.zeros(6), np.tile(p0, k)])
+    P = np.eye(n) * 0.01
+    dt = cfg.period_ns * 1e-9
+    t0 = time.perf_counter()
+    for i in range(1, steps + 1):
+        F = np.eye(n)
+        F[:15, :15] = propagation_jacobian(x[:16], g[i - 1], a[i - 1], g[i], a[i], dt)
+        x[:16] = propagate_nominal(x[:16], g[i - 1], a[i - 1], g[i], a[i], dt, cfg.gravity_mps2)
+        Q = np.zeros((n, n))
+        Q[:15, :15] = process_noise(dt, cfg)
+        P = F @ P @ F.T + Q
+        P = 0.5 * (P + P.T)
+    prop_us = (time.perf_counter() - t0) / steps * 1e6
+    x[16 + 3 * (k - 1) : 16 + 3 * k] += np.array([2.6, 0.0, 0.0])
+
+    def update(H: FloatArray, r: FloatArray, R: FloatArray) -> None:
+        nonlocal x, P
+        S = H @ P @ H.T + R
+        K = np.linalg.solve(S, H @ P).T
+        _ = float(r @ np.linalg.solve(S, r))
+        ikh = np.eye(n) - K @ H
+        P = ikh @ P @ ikh.T + K @ R @ K.T
+        P = 0.5 * (P + P.T)
+        x = boxplus(x, K @ r)
+
+    reps = 200
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        h, Hrow = speed_measurement(
+            x, k - 1 - round(cfg.window_s / cfg.clone_interval_s), k - 1, cfg.window_s
+        )
+        update(Hrow[None, :], np.array([1.3 - h]), np.array([[0.01]]))
+    speed_us = (time.perf_counter() - t0) / reps * 1e6
+    Hz = np.zeros((3, n))
+    Hz[:, 3:6] = np.eye(3)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        update(Hz, -x[3:6], np.eye(3) * cfg.zupt_sigma_mps**2)
+    zupt_us = (time.perf_counter() - t0) / reps * 1e6
+    return {
+        "numpy_propagation_us_per_sample": prop_us,
+        "numpy_speed_update_us": speed_us,
+        "numpy_zupt_us": zupt_us,
+    }
+
+
+def run() -> dict[str, float]:
+    """Run every timing (about 10 s); see the module docstring for the keys."""
+    cfg = EkfConfig()
+    walk_cfg = dataclasses.replace(cfg, zupt_enabled=False)
+    data = _walk(65.0)
+    t, g, a = data[0], data[1], data[2]
+    out: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    f = _start(walk_cfg, data)
+    f.on_imu_batch(t[:60], g[:60], a[:60])
+    f.on_imu(int(t[60]), g[60], a[60])
+    f.on_speed(
+        SpeedMeasurement(
+            int(t[50]) // cfg.clone_interval_ns * cfg.clone_interval_ns - cfg.window_ns,
+            int(t[50]) // cfg.clone_interval_ns * cfg.clone_interval_ns,
+            1.0,
+            0.01,
+        )
+    )
+    out["first_use_s"] = time.perf_counter() - t0
+
+    # propagation with the clones of normal operation
+    f = _start(walk_cfg, data)
+    t0 = time.perf_counter()
+    f.on_imu_batch(t, g, a)
+    out["propagation_us_per_sample"] = (time.perf_counter() - t0) / t.shape[0] * 1e6
+    out["clones_in_state"] = float(f.clone_times_ns().shape[0])
+    f = _start(walk_cfg, data)
+    t0 = time.perf_counter()
+    for i in range(t.shape[0]):
+        f.on_imu(int(t[i]), g[i], a[i])
+    out["propagation_on_imu_us_per_sample"] = (time.perf_counter() - t0) / t.shape[0] * 1e6
+
+    # speed updates: 0.1 s late (rollback + replay of 10 samples) and on time
+    speeds = _speeds(t, walk_cfg)
+    f = _start(walk_cfg, data)
+    late_s = 0.0
+    on_time_s = 0.0
+    n_late = 0
+    i = 0
+    for arrival, m in speeds:
+        j = int(np.searchsorted(t, m.t_end_ns, side="right"))
+        f.on_imu_batch(t[i:j], g[i:j], a[i:j])
+        i = j
+        snap_fs, snap_ist = f._fs.copy(), f._ist.copy()
+        t0 = time.perf_counter()
+        f.on_speed(m)
+        on_time_s += time.perf_counter() - t0
+        f._fs[:], f._ist[:] = snap_fs, snap_ist
+        f._events.pop()
+        j = int(np.searchsorted(t, arrival, side="right"))
+        f.on_imu_batch(t[i:j], g[i:j], a[i:j])
+        i = j
+        t0 = time.perf_counter()
+        f.on_speed(m)
+        late_s += time.perf_counter() - t0
+        n_late += 1
+    out["speed_update_us"] = late_s / n_late * 1e6
+    out["speed_update_on_time_us"] = on_time_s / n_late * 1e6
+
+    # one ZUPT on a state with every clone
+    reps = 2000
+    fs0, ist0 = f._fs.copy(), f._ist.copy()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        kn.zupt_update(f._fs, f._ist, f._pf, f._pi, cfg.zupt_sigma_mps**2, kn.KIND_ZUPT, False)
+    out["zupt_us"] = (time.perf_counter() - t0) / reps * 1e6
+    f._fs[:], f._ist[:] = fs0, ist0
+
+    # the whole filter at 100 Hz, speed every 0.5 s, 0.1 s late
+    out["ekf_us_per_sample"] = _whole_filter(cfg, data, batch=1)
+    out["ekf_batch_us_per_sample"] = _whole_filter(cfg, data, batch=10)
+    out["realtime_factor"] = 1e4 / out["ekf_us_per_sample"]
+
+    out.update(_numpy_reference(cfg, data, steps=2000))
+    out["speedup_propagation"] = out["numpy_propagation_us_per_sample"] / out["propagation_us_per_sample"]
+    out["speedup_speed_update"] = out["numpy_speed_update_us"] / out["speed_update_on_time_us"]
+    out["speedup_zupt"] = out["numpy_zupt_us"] / out["zupt_us"]
+    return out
+
+
+if __name__ == "__main__":
+    for key, value in run().items():
+        print(f"{key:40s} {value:12.3f}")
