@@ -1,0 +1,793 @@
+"""Real-data loaders: ADVIO, the Aalto merged recordings, and rosbag2/ROS 1 bags -> windows + labels.
+
+Every loader resamples and windows the IMU through :class:`deep_speed_ins.imu_stream.ImuStream`
+(the same code the speed node runs), so training sees exactly what the node sees, and returns a
+:class:`WindowSet`: windows ``(B, N, 6)`` float32 ``[gx gy gz ax ay az]`` (rad/s, m/s^2, REP-145),
+speed labels, window end times, sequence name and motion mode per window.
+
+Labels: for a window ``(t_start, t_end]`` the ground-truth position is linearly interpolated at exactly
+``t_start`` and ``t_end``; ``speed = |dp| / window_s``, ``horizontal = |dp_h| / window_s`` (the two
+non-vertical axes), ``vertical = |dp_up| / window_s``. A window is dropped (and counted) when the
+ground truth does not cover it, has a gap longer than ``max_truth_gap_s`` at either end, jumps
+(any ground-truth step faster than ``max_step_speed_mps``, i.e. a tracking loss or reset) inside it,
+or gives a label above ``max_speed_mps``.
+
+Accelerometer sign convention (REP-145: a still device reads +g on its up axis). Each loader checks
+the mean specific force on a still interval (labelled ``standing``, else the lowest-gyro-energy 2 s)
+and records ``|f|`` and the component on the device axes. Findings on ../shared/data (documented in
+models/README.md): ADVIO ``iphone/accelerometer.csv`` and the Aalto ``imu-gyro.csv`` rows are already
+in m/s^2 with REP-145 sign (held upright, still: ``f ~ [0, +9.6, +1.5]``: +g on the device's up
+pointing +y axis, |f| = 9.8), i.e. the raw iOS sign (-g on the up axis) was already flipped by the
+dataset authors; no conversion is applied. The ground-truth orientations of pose.csv/arkit.csv are
+not in the IMU frame (a constant-mounting fit leaves metres-per-second^2 residuals), so they are not
+used for the check. ``accel_sign`` in :class:`WindowingConfig` forces a sign when a source needs it.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from deep_speed_ins.errors import BagError, ConfigError, DataError
+from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
+
+__all__ = [
+    "DATA_ENV_VAR",
+    "UNKNOWN_MODE",
+    "AccelCheck",
+    "SequenceReport",
+    "WindowSet",
+    "WindowingConfig",
+    "check_accel_convention",
+    "concat_window_sets",
+    "discover_sequences",
+    "load_aalto_sequence",
+    "load_advio_sequence",
+    "load_bag",
+    "load_many",
+    "load_sequence",
+    "load_simulation",
+    "mode_intervals",
+    "read_labels",
+    "resolve_data_dir",
+    "windows_from_arrays",
+]
+
+DATA_ENV_VAR = "DEEP_SPEED_INS_DATA"
+UNKNOWN_MODE = "unknown"
+GRAVITY_MPS2 = 9.81
+_NS_PER_S = 1_000_000_000
+_CHUNK_NS = _NS_PER_S
+_AALTO_IMU_KIND = 34
+_AALTO_POSE_KIND = 7
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class WindowingConfig:
+    """How recordings become windows and labels.
+
+    ``hop_s`` may be shorter than the node's (0.1 or 0.2 s gives more training windows).
+    ``accel_sign``: ``0`` = keep the source's sign after checking it (refuse nothing; the check is
+    reported), ``+1``/``-1`` = multiply the accelerometer by this sign.
+    """
+
+    rate_hz: float = 100.0
+    window_s: float = 2.0
+    hop_s: float = 0.2
+    max_gap_s: float = 0.1
+    max_speed_mps: float = 3.0
+    max_step_speed_mps: float = 4.0
+    max_truth_gap_s: float = 0.2
+    accel_sign: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "window_s", "hop_s", "max_gap_s", "max_speed_mps", "max_step_speed_mps"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ConfigError(f"WindowingConfig.{name} must be a finite number > 0, got {value!r}")
+        if not self.max_truth_gap_s > 0:
+            raise ConfigError(f"WindowingConfig.max_truth_gap_s must be > 0, got {self.max_truth_gap_s}")
+        samples = self.window_s * self.rate_hz
+        if abs(samples - round(samples)) > 1e-9:
+            raise ConfigError(f"window_s * rate_hz must be an integer, got {self.window_s} * {self.rate_hz}")
+        if self.accel_sign not in (-1, 0, 1):
+            raise ConfigError(f"accel_sign must be -1, 0 or +1, got {self.accel_sign}")
+
+    @property
+    def window_samples(self) -> int:
+        return round(self.window_s * self.rate_hz)
+
+    @property
+    def window_ns(self) -> int:
+        return round(self.window_s * _NS_PER_S)
+
+    def stream_config(self) -> ImuStreamConfig:
+        return ImuStreamConfig(
+            rate_hz=self.rate_hz,
+            window_s=self.window_s,
+            hop_s=self.hop_s,
+            max_gap_s=self.max_gap_s,
+            accel_units="mps2",
+        )
+
+
+@dataclass(frozen=True)
+class AccelCheck:
+    """Accelerometer sign/unit check on a still interval (REP-145 expects ``+g`` on the up axis).
+
+    ``mean_mps2``: mean specific force ``(3,)`` on the interval; ``norm_mps2``: its norm;
+    ``dominant_axis``: 0/1/2 (x/y/z) of the largest component and ``dominant_sign`` its sign;
+    ``rep145``: True when the sign fits a device held screen-up or top-up (the dominant axis is +y
+    or +z) and ``|f|`` is within 15 % of g; ``applied_sign``: the sign multiplied in.
+    """
+
+    mean_mps2: tuple[float, float, float]
+    norm_mps2: float
+    dominant_axis: int
+    dominant_sign: int
+    rep145: bool
+    still_interval_s: tuple[float, float]
+    applied_sign: int
+
+
+@dataclass(frozen=True)
+class SequenceReport:
+    """What one loader call did: counts, label source and the accelerometer check."""
+
+    name: str
+    source: str
+    ground_truth: str
+    n_windows: int
+    n_screened: int
+    n_uncovered: int
+    accel_check: AccelCheck | None
+    duration_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "name": self.name,
+            "source": self.source,
+            "ground_truth": self.ground_truth,
+            "n_windows": self.n_windows,
+            "n_screened": self.n_screened,
+            "n_uncovered": self.n_uncovered,
+            "duration_s": round(self.duration_s, 3),
+        }
+        if self.accel_check is not None:
+            c = self.accel_check
+            out["accel_check"] = {
+                "mean_mps2": [round(v, 3) for v in c.mean_mps2],
+                "norm_mps2": round(c.norm_mps2, 3),
+                "dominant_axis": "xyz"[c.dominant_axis],
+                "dominant_sign": c.dominant_sign,
+                "rep145": c.rep145,
+                "still_interval_s": [round(v, 2) for v in c.still_interval_s],
+                "applied_sign": c.applied_sign,
+            }
+        return out
+
+
+@dataclass(frozen=True)
+class WindowSet:
+    """Windows and labels of one or more sequences.
+
+    ``windows`` ``(B, N, 6)`` float32; ``speed_mps``, ``horizontal_mps``, ``vertical_mps`` ``(B,)``
+    float32; ``t_end_ns`` ``(B,)`` int64; ``sequence`` and ``mode`` ``(B,)`` str arrays.
+    """
+
+    windows: F32
+    speed_mps: F32
+    horizontal_mps: F32
+    vertical_mps: F32
+    t_end_ns: I64
+    sequence: NDArray[np.str_]
+    mode: NDArray[np.str_]
+    window_s: float
+    rate_hz: float
+    reports: tuple[SequenceReport, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        n = round(self.window_s * self.rate_hz)
+        if self.windows.ndim != 3 or self.windows.shape[1:] != (n, 6) or self.windows.dtype != np.float32:
+            raise ConfigError(
+                f"windows must be float32 (B, {n}, 6), got {self.windows.dtype} {self.windows.shape}"
+            )
+        b = self.windows.shape[0]
+        for name in ("speed_mps", "horizontal_mps", "vertical_mps", "t_end_ns", "sequence", "mode"):
+            arr = getattr(self, name)
+            if arr.shape != (b,):
+                raise ConfigError(f"WindowSet.{name} must have shape ({b},), got {arr.shape}")
+
+    def __len__(self) -> int:
+        return int(self.windows.shape[0])
+
+    def subset(self, index: NDArray[Any]) -> WindowSet:
+        """The windows selected by an integer or boolean ``index`` (reports kept)."""
+        return WindowSet(
+            windows=self.windows[index],
+            speed_mps=self.speed_mps[index],
+            horizontal_mps=self.horizontal_mps[index],
+            vertical_mps=self.vertical_mps[index],
+            t_end_ns=self.t_end_ns[index],
+            sequence=self.sequence[index],
+            mode=self.mode[index],
+            window_s=self.window_s,
+            rate_hz=self.rate_hz,
+            reports=self.reports,
+        )
+
+    def sequence_names(self) -> list[str]:
+        """Distinct sequence names in order of first appearance."""
+        _, first = np.unique(self.sequence, return_index=True)
+        return [str(self.sequence[i]) for i in sorted(first)]
+
+
+def concat_window_sets(sets: Sequence[WindowSet]) -> WindowSet:
+    """One WindowSet holding all of ``sets`` (same window length and rate)."""
+    if not sets:
+        raise DataError("no window sets to concatenate")
+    first = sets[0]
+    for s in sets[1:]:
+        if s.window_s != first.window_s or s.rate_hz != first.rate_hz:
+            raise DataError("cannot concatenate window sets with different window_s or rate_hz")
+    return WindowSet(
+        windows=np.concatenate([s.windows for s in sets]),
+        speed_mps=np.concatenate([s.speed_mps for s in sets]),
+        horizontal_mps=np.concatenate([s.horizontal_mps for s in sets]),
+        vertical_mps=np.concatenate([s.vertical_mps for s in sets]),
+        t_end_ns=np.concatenate([s.t_end_ns for s in sets]),
+        sequence=np.concatenate([s.sequence for s in sets]),
+        mode=np.concatenate([s.mode for s in sets]),
+        window_s=first.window_s,
+        rate_hz=first.rate_hz,
+        reports=tuple(r for s in sets for r in s.reports),
+    )
+
+
+def resolve_data_dir(path: str | os.PathLike[str] | None = None) -> Path:
+    """The shared-data folder: ``path`` if given, else ``$DEEP_SPEED_INS_DATA``; must exist."""
+    chosen = path if path is not None else os.environ.get(DATA_ENV_VAR)
+    if chosen is None:
+        raise DataError(f"no data folder given and ${DATA_ENV_VAR} is not set")
+    p = Path(chosen)
+    if not p.is_dir():
+        raise DataError(f"data folder {p} does not exist")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------- I/O
+
+
+def _seconds_to_ns(t_s: F64) -> I64:
+    return np.round(t_s * _NS_PER_S).astype(np.int64)
+
+
+def _load_csv(path: Path, min_columns: int) -> F64:
+    if not path.is_file():
+        raise DataError(f"missing file {path}")
+    try:
+        data = np.loadtxt(path, delimiter=",", dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise DataError(f"{path}: not a numeric CSV ({str(err).splitlines()[0]})") from err
+    if data.shape[0] == 0 or data.shape[1] < min_columns:
+        raise DataError(f"{path}: expected >= {min_columns} columns and >= 1 row, got {data.shape}")
+    if not np.all(np.isfinite(data[:, :min_columns])):
+        raise DataError(f"{path}: non-finite values")
+    order = np.argsort(data[:, 0], kind="stable")
+    return data[order]
+
+
+def read_labels(path: Path, t0_s: float, t_last_s: float) -> list[tuple[float, float, str]]:
+    """Motion-mode intervals ``(start_s, end_s, mode)`` in the recording's clock (``end`` = ``t_last_s``).
+
+    ``labels.csv`` times are seconds from the start ``t0_s`` of the sequence.
+    """
+    out: list[tuple[float, float, str]] = []
+    try:
+        with path.open(newline="") as fh:
+            for row in csv.DictReader(fh):
+                start = t0_s + float(row["start_s"])
+                end_text = row["end_s"].strip()
+                end = t_last_s if end_text == "end" else t0_s + float(end_text)
+                out.append((start, end, row["mode"].strip()))
+    except (KeyError, ValueError, OSError) as err:
+        raise DataError(f"{path}: malformed labels file ({err})") from err
+    return out
+
+
+def _modes_at(t_s: F64, labels: Sequence[tuple[float, float, str]]) -> NDArray[np.str_]:
+    out = np.full(t_s.shape, UNKNOWN_MODE, dtype=object)
+    for start, end, mode in labels:
+        out[(t_s >= start) & (t_s < end)] = mode
+    return out.astype(np.str_)
+
+
+# ------------------------------------------------------------------------------------ windowing core
+
+
+def _stream_windows(
+    cfg: WindowingConfig,
+    gyro_t_ns: I64,
+    gyro: F64,
+    accel_t_ns: I64,
+    accel: F64,
+    *,
+    merged: bool,
+) -> tuple[F32, I64]:
+    """Windows ``(B, N, 6)`` and their end times ``(B,)`` from the IMU stream, fed in 1 s chunks."""
+    stream = ImuStream(cfg.stream_config(), emit_samples=False, emit_windows=True)
+    t_first = int(min(gyro_t_ns[0], accel_t_ns[0]))
+    t_last = int(max(gyro_t_ns[-1], accel_t_ns[-1]))
+    chunks: list[F32] = []
+    ends: list[I64] = []
+    g0 = a0 = 0
+    for bound in range(t_first + _CHUNK_NS, t_last + _CHUNK_NS + 1, _CHUNK_NS):
+        g1 = int(np.searchsorted(gyro_t_ns, bound, side="left"))
+        if merged:
+            if g1 > g0:
+                stream.push_imu_batch(gyro_t_ns[g0:g1], gyro[g0:g1], accel[g0:g1])
+            g0 = g1
+        else:
+            a1 = int(np.searchsorted(accel_t_ns, bound, side="left"))
+            if g1 > g0:
+                stream.push_gyro_batch(gyro_t_ns[g0:g1], gyro[g0:g1])
+            if a1 > a0:
+                stream.push_accel_batch(accel_t_ns[a0:a1], accel[a0:a1])
+            g0, a0 = g1, a1
+        popped = stream.pop_windows()
+        if popped:
+            chunks.append(np.stack([w.data for w in popped]).astype(np.float32, copy=False))
+            ends.append(np.array([w.t_end_ns for w in popped], dtype=np.int64))
+    n = cfg.window_samples
+    if not chunks:
+        return np.zeros((0, n, 6), dtype=np.float32), np.zeros(0, dtype=np.int64)
+    return np.concatenate(chunks), np.concatenate(ends)
+
+
+def _labels(
+    cfg: WindowingConfig,
+    t_end_ns: I64,
+    truth_t_ns: I64,
+    position_m: F64,
+    up_axis: int,
+) -> tuple[F64, F64, F64, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Speed, horizontal, vertical ``(B,)`` and masks ``covered``, ``clean`` ``(B,)``."""
+    t_start_ns = t_end_ns - cfg.window_ns
+    tt = (truth_t_ns - truth_t_ns[0]).astype(np.float64)
+    ts = (t_start_ns - truth_t_ns[0]).astype(np.float64)
+    te = (t_end_ns - truth_t_ns[0]).astype(np.float64)
+    covered = (t_start_ns >= truth_t_ns[0]) & (t_end_ns <= truth_t_ns[-1])
+    gap_ns = cfg.max_truth_gap_s * _NS_PER_S
+    if truth_t_ns.size >= 2:
+        steps = np.diff(truth_t_ns)
+        for t in (t_start_ns, t_end_ns):
+            i = np.clip(np.searchsorted(truth_t_ns, t, side="left"), 1, truth_t_ns.size - 1)
+            covered &= steps[i - 1] <= gap_ns
+    else:
+        covered &= False
+    dp = np.empty((t_end_ns.size, 3))
+    for k in range(3):
+        dp[:, k] = np.interp(te, tt, position_m[:, k]) - np.interp(ts, tt, position_m[:, k])
+    horiz_axes = [k for k in range(3) if k != up_axis]
+    speed = np.linalg.norm(dp, axis=1) / cfg.window_s
+    horizontal = np.linalg.norm(dp[:, horiz_axes], axis=1) / cfg.window_s
+    vertical = np.abs(dp[:, up_axis]) / cfg.window_s
+    clean = speed <= cfg.max_speed_mps
+    if truth_t_ns.size >= 2:
+        step_speed = np.linalg.norm(np.diff(position_m, axis=0), axis=1) / np.maximum(
+            np.diff(truth_t_ns).astype(np.float64) / _NS_PER_S, 1e-9
+        )
+        bad = step_speed > cfg.max_step_speed_mps
+        seg_a = truth_t_ns[:-1][bad]
+        seg_b = truth_t_ns[1:][bad]
+        n_bad = np.searchsorted(seg_a, t_end_ns, side="right") - np.searchsorted(
+            seg_b, t_start_ns, side="left"
+        )
+        clean &= n_bad <= 0
+    return speed, horizontal, vertical, covered, clean
+
+
+def check_accel_convention(
+    accel_t_ns: I64,
+    accel_mps2: F64,
+    gyro_t_ns: I64,
+    gyro_rad_s: F64,
+    *,
+    still_intervals_ns: Sequence[tuple[int, int]] = (),
+    applied_sign: int = 1,
+) -> AccelCheck:
+    """Check the accelerometer sign and units on a still interval (see :class:`AccelCheck`).
+
+    Uses the longest of ``still_intervals_ns`` (e.g. the ``standing`` labels); without any, the 2 s
+    stretch with the lowest gyro energy. Inputs ``(n, 3)`` with their ``(n,)`` times.
+    """
+    start: int
+    end: int
+    if still_intervals_ns:
+        start, end = max(still_intervals_ns, key=lambda iv: iv[1] - iv[0])
+    else:
+        energy = np.sum(gyro_rad_s**2, axis=1)
+        csum = np.concatenate([[0.0], np.cumsum(energy)])
+        j = np.searchsorted(gyro_t_ns, gyro_t_ns + 2 * _NS_PER_S, side="right")
+        valid = j < gyro_t_ns.size
+        if not np.any(valid):
+            start, end = int(gyro_t_ns[0]), int(gyro_t_ns[-1])
+        else:
+            i_idx = np.flatnonzero(valid)
+            mean_e = (csum[j[i_idx]] - csum[i_idx]) / np.maximum(j[i_idx] - i_idx, 1)
+            best = int(i_idx[np.argmin(mean_e)])
+            start, end = int(gyro_t_ns[best]), int(gyro_t_ns[best]) + 2 * _NS_PER_S
+    sel = (accel_t_ns >= start) & (accel_t_ns <= end)
+    if not np.any(sel):
+        sel = np.ones(accel_t_ns.shape, dtype=bool)
+    mean = accel_mps2[sel].mean(axis=0)
+    norm = float(np.linalg.norm(mean))
+    axis = int(np.argmax(np.abs(mean)))
+    sign = 1 if mean[axis] >= 0 else -1
+    rep145 = axis in (1, 2) and sign > 0 and abs(norm - GRAVITY_MPS2) < 0.15 * GRAVITY_MPS2
+    return AccelCheck(
+        mean_mps2=(float(mean[0]), float(mean[1]), float(mean[2])),
+        norm_mps2=norm,
+        dominant_axis=axis,
+        dominant_sign=sign,
+        rep145=bool(rep145),
+        still_interval_s=(start / _NS_PER_S, end / _NS_PER_S),
+        applied_sign=applied_sign,
+    )
+
+
+def windows_from_arrays(
+    name: str,
+    gyro_t_ns: I64,
+    gyro_rad_s: F64,
+    accel_t_ns: I64,
+    accel_mps2: F64,
+    *,
+    truth_t_ns: I64,
+    position_m: F64,
+    config: WindowingConfig | None = None,
+    up_axis: int = 2,
+    labels: Sequence[tuple[float, float, str]] = (),
+    merged: bool = False,
+    source: str = "arrays",
+    ground_truth: str = "arrays",
+) -> WindowSet:
+    """Window one recording given as arrays and label every window from ``position_m``.
+
+    ``gyro_t_ns`` ``(n,)``, ``gyro_rad_s`` ``(n, 3)``; ``accel_t_ns`` ``(m,)``, ``accel_mps2`` ``(m, 3)``
+    (``merged=True``: the same instants as the gyro, pushed together); ``truth_t_ns`` ``(k,)``,
+    ``position_m`` ``(k, 3)`` with axis ``up_axis`` vertical. ``labels``: motion-mode intervals in
+    seconds on the recording clock. The accelerometer sign is checked (and, with
+    ``config.accel_sign``, changed) before windowing.
+    """
+    cfg = config or WindowingConfig()
+    if not 0 <= up_axis <= 2:
+        raise ConfigError(f"up_axis must be 0, 1 or 2, got {up_axis}")
+    arrays = {
+        "gyro": (gyro_t_ns, gyro_rad_s),
+        "accel": (accel_t_ns, accel_mps2),
+        "position": (truth_t_ns, position_m),
+    }
+    for what, (t, v) in arrays.items():
+        if t.ndim != 1 or v.shape != (t.size, 3) or t.size == 0:
+            raise DataError(f"{name}: {what} needs times (n,) and values (n, 3), got {t.shape} and {v.shape}")
+    if merged and accel_t_ns.shape != gyro_t_ns.shape:
+        raise DataError(f"{name}: merged IMU needs one time column for gyro and accel")
+    still = [
+        (round(a * _NS_PER_S), round(b * _NS_PER_S))
+        for a, b, mode in labels
+        if mode == "standing" and b - a >= 1.0
+    ]
+    sign = cfg.accel_sign if cfg.accel_sign != 0 else 1
+    accel = accel_mps2 * float(sign)
+    check = check_accel_convention(
+        accel_t_ns, accel, gyro_t_ns, gyro_rad_s, still_intervals_ns=still, applied_sign=sign
+    )
+    windows, t_end_ns = _stream_windows(cfg, gyro_t_ns, gyro_rad_s, accel_t_ns, accel, merged=merged)
+    speed, horizontal, vertical, covered, clean = _labels(cfg, t_end_ns, truth_t_ns, position_m, up_axis)
+    keep = covered & clean
+    mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / _NS_PER_S
+    modes = _modes_at(mid_s, labels)
+    b = int(keep.sum())
+    report = SequenceReport(
+        name=name,
+        source=source,
+        ground_truth=ground_truth,
+        n_windows=b,
+        n_screened=int((covered & ~clean).sum()),
+        n_uncovered=int((~covered).sum()),
+        accel_check=check,
+        duration_s=float(max(gyro_t_ns[-1], accel_t_ns[-1]) - min(gyro_t_ns[0], accel_t_ns[0])) / _NS_PER_S,
+    )
+    return WindowSet(
+        windows=np.ascontiguousarray(windows[keep]),
+        speed_mps=speed[keep].astype(np.float32),
+        horizontal_mps=horizontal[keep].astype(np.float32),
+        vertical_mps=vertical[keep].astype(np.float32),
+        t_end_ns=t_end_ns[keep],
+        sequence=np.full(b, name, dtype=f"<U{max(len(name), 1)}"),
+        mode=modes[keep],
+        window_s=cfg.window_s,
+        rate_hz=cfg.rate_hz,
+        reports=(report,),
+    )
+
+
+# ------------------------------------------------------------------------------------------ loaders
+
+
+def load_advio_sequence(
+    folder: str | os.PathLike[str],
+    *,
+    ground_truth: str = "pose",
+    config: WindowingConfig | None = None,
+) -> WindowSet:
+    """Load an ADVIO sequence folder (``iphone/accelerometer.csv``, ``iphone/gyro.csv``, ...).
+
+    ``ground_truth``: ``"pose"`` (``ground-truth/pose.csv``, the default) or ``"arkit"``
+    (``iphone/arkit.csv``; tracking losses screened out). Both have y up.
+    """
+    root = Path(folder)
+    if ground_truth not in ("pose", "arkit"):
+        raise ConfigError(f"ground_truth must be 'pose' or 'arkit', got {ground_truth!r}")
+    accel = _load_csv(root / "iphone" / "accelerometer.csv", 4)
+    gyro = _load_csv(root / "iphone" / "gyro.csv", 4)
+    truth_path = (
+        root / "ground-truth" / "pose.csv" if ground_truth == "pose" else root / "iphone" / "arkit.csv"
+    )
+    truth = _load_csv(truth_path, 4)
+    t0_s = float(min(accel[0, 0], gyro[0, 0]))
+    t_last_s = float(max(accel[-1, 0], gyro[-1, 0]))
+    labels_path = root / "labels.csv"
+    labels = read_labels(labels_path, t0_s, t_last_s) if labels_path.is_file() else []
+    return windows_from_arrays(
+        root.name,
+        _seconds_to_ns(gyro[:, 0]),
+        gyro[:, 1:4],
+        _seconds_to_ns(accel[:, 0]),
+        accel[:, 1:4],
+        truth_t_ns=_seconds_to_ns(truth[:, 0]),
+        position_m=truth[:, 1:4],
+        config=config,
+        up_axis=1,
+        labels=labels,
+        merged=False,
+        source="advio",
+        ground_truth=ground_truth,
+    )
+
+
+def load_aalto_sequence(
+    folder: str | os.PathLike[str], *, config: WindowingConfig | None = None
+) -> WindowSet:
+    """Load an Aalto recording (``iphone/imu-gyro.csv``: kind 34 = IMU rows, kind 7 = ARKit pose rows).
+
+    IMU rows are ``t, 34, gx, gy, gz, ax, ay, az, ...`` (aligned gyro/accel); pose rows are
+    ``t, 7, frame, x, y, z, ...`` (ARKit, y up, tracking losses screened out).
+    """
+    root = Path(folder)
+    data = _load_csv(root / "iphone" / "imu-gyro.csv", 8)
+    imu = data[data[:, 1] == _AALTO_IMU_KIND]
+    pose = data[data[:, 1] == _AALTO_POSE_KIND]
+    if imu.shape[0] < 2 or pose.shape[0] < 2:
+        raise DataError(
+            f"{root}: imu-gyro.csv needs IMU (34) and pose (7) rows, got {imu.shape[0]} and {pose.shape[0]}"
+        )
+    t0_s = float(imu[0, 0])
+    labels_path = root / "labels.csv"
+    labels = read_labels(labels_path, t0_s, float(imu[-1, 0])) if labels_path.is_file() else []
+    t_ns = _seconds_to_ns(imu[:, 0])
+    return windows_from_arrays(
+        root.name,
+        t_ns,
+        imu[:, 2:5],
+        t_ns,
+        imu[:, 5:8],
+        truth_t_ns=_seconds_to_ns(pose[:, 0]),
+        position_m=pose[:, 3:6],
+        config=config,
+        up_axis=1,
+        labels=labels,
+        merged=True,
+        source="aalto",
+        ground_truth="arkit",
+    )
+
+
+_POSE_TYPES = (
+    "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "nav_msgs/Odometry",
+    "geometry_msgs/PoseStamped",
+    "geometry_msgs/PoseWithCovarianceStamped",
+)
+
+
+def _stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * _NS_PER_S + int(msg.header.stamp.nanosec)
+
+
+def _position_of(msg: Any) -> Any:
+    pose = msg.pose
+    return pose.pose.position if hasattr(pose, "pose") else pose.position
+
+
+def load_bag(
+    path: str | os.PathLike[str],
+    *,
+    imu_topic: str,
+    pose_topic: str,
+    config: WindowingConfig | None = None,
+    name: str | None = None,
+    labels: Sequence[tuple[float, float, str]] = (),
+) -> WindowSet:
+    """Load a rosbag2 folder or ROS 1 ``.bag`` with a ``sensor_msgs/Imu`` and a pose topic.
+
+    The pose topic is ``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
+    ``PoseWithCovarianceStamped`` in an ENU (z up) frame; header stamps are used for both. The IMU is
+    taken as REP-145 (as ``sensor_msgs/Imu`` defines it) and checked like every other source.
+    """
+    from rosbags.highlevel import AnyReader  # noqa: PLC0415  (heavy import, only for bags)
+
+    bag = Path(path)
+    if not bag.exists():
+        raise BagError(f"bag {bag} does not exist")
+    try:
+        with AnyReader([bag]) as reader:
+            imu_conns = [c for c in reader.connections if c.topic == imu_topic]
+            pose_conns = [c for c in reader.connections if c.topic == pose_topic]
+            if not imu_conns:
+                raise BagError(f"{bag}: no topic {imu_topic!r}")
+            if not pose_conns:
+                raise BagError(f"{bag}: no topic {pose_topic!r}")
+            if pose_conns[0].msgtype not in _POSE_TYPES:
+                raise BagError(f"{bag}: {pose_topic!r} is {pose_conns[0].msgtype}, not a pose/odometry type")
+            n_imu = sum(c.msgcount for c in imu_conns)
+            n_pose = sum(c.msgcount for c in pose_conns)
+            imu_t = np.empty(n_imu, dtype=np.int64)
+            imu_v = np.empty((n_imu, 6))
+            pose_t = np.empty(n_pose, dtype=np.int64)
+            pose_p = np.empty((n_pose, 3))
+            i = j = 0
+            for conn, _, raw in reader.messages(connections=imu_conns + pose_conns):
+                msg: Any = reader.deserialize(raw, conn.msgtype)
+                if conn.topic == imu_topic:
+                    w, f = msg.angular_velocity, msg.linear_acceleration
+                    imu_t[i] = _stamp_ns(msg)
+                    imu_v[i] = (w.x, w.y, w.z, f.x, f.y, f.z)
+                    i += 1
+                else:
+                    p = _position_of(msg)
+                    pose_t[j] = _stamp_ns(msg)
+                    pose_p[j] = (p.x, p.y, p.z)
+                    j += 1
+    except BagError:
+        raise
+    except Exception as err:  # rosbags raises many reader/deserialisation error types
+        raise BagError(
+            f"{bag}: unreadable bag ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
+        ) from err
+    imu_t, imu_v, pose_t, pose_p = imu_t[:i], imu_v[:i], pose_t[:j], pose_p[:j]
+    if i < 2 or j < 2:
+        raise BagError(f"{bag}: needs >= 2 IMU and pose messages, got {i} and {j}")
+    o_imu = np.argsort(imu_t, kind="stable")
+    o_pose = np.argsort(pose_t, kind="stable")
+    t_ns = imu_t[o_imu]
+    return windows_from_arrays(
+        name or bag.stem,
+        t_ns,
+        imu_v[o_imu, 0:3],
+        t_ns,
+        imu_v[o_imu, 3:6],
+        truth_t_ns=pose_t[o_pose],
+        position_m=pose_p[o_pose],
+        config=config,
+        up_axis=2,
+        labels=labels,
+        merged=True,
+        source="bag",
+        ground_truth=f"bag:{pose_topic}",
+    )
+
+
+def mode_intervals(
+    t_ns: I64, mode_index: NDArray[np.int64], names: Sequence[str]
+) -> list[tuple[float, float, str]]:
+    """Runs of equal ``mode_index`` ``(m,)`` at instants ``t_ns`` ``(m,)`` as ``(start_s, end_s, name)``."""
+    if t_ns.size == 0:
+        return []
+    change = np.flatnonzero(np.diff(mode_index) != 0) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [t_ns.size - 1]])
+    return [
+        (float(t_ns[a]) / _NS_PER_S, float(t_ns[b]) / _NS_PER_S + 1e-9, str(names[int(mode_index[a])]))
+        for a, b in zip(starts, ends, strict=True)
+    ]
+
+
+def load_simulation(
+    recording: Any, *, config: WindowingConfig | None = None, name: str | None = None
+) -> WindowSet:
+    """Windows and labels of a :class:`deep_speed_ins.simulator.SimRecording` (ENU, z up)."""
+    from deep_speed_ins.simulator import MODE_NAMES  # noqa: PLC0415
+
+    return windows_from_arrays(
+        name or f"sim-{recording.scenario}-{recording.seed}",
+        recording.imu_t_ns,
+        recording.gyro_rad_s,
+        recording.imu_t_ns,
+        recording.accel_mps2,
+        truth_t_ns=recording.truth_t_ns,
+        position_m=recording.position_m,
+        config=config,
+        up_axis=2,
+        labels=mode_intervals(recording.truth_t_ns, recording.mode, MODE_NAMES),
+        merged=True,
+        source="simulator",
+        ground_truth="simulator",
+    )
+
+
+def discover_sequences(root: str | os.PathLike[str]) -> list[Path]:
+    """ADVIO and Aalto sequence folders under ``root`` (itself a sequence, or a tree holding them)."""
+    base = Path(root)
+    if _kind_of(base) is not None:
+        return [base]
+    found = sorted(
+        p.parent.parent for p in base.rglob("iphone/*.csv") if _kind_of(p.parent.parent) is not None
+    )
+    return sorted(set(found))
+
+
+def _kind_of(folder: Path) -> str | None:
+    if (folder / "iphone" / "accelerometer.csv").is_file() and (folder / "iphone" / "gyro.csv").is_file():
+        return "advio"
+    if (folder / "iphone" / "imu-gyro.csv").is_file():
+        return "aalto"
+    return None
+
+
+def load_sequence(
+    folder: str | os.PathLike[str],
+    *,
+    config: WindowingConfig | None = None,
+    ground_truth: str = "pose",
+) -> WindowSet:
+    """Load an ADVIO or Aalto sequence folder, telling them apart by their files."""
+    p = Path(folder)
+    kind = _kind_of(p)
+    if kind == "advio":
+        return load_advio_sequence(p, ground_truth=ground_truth, config=config)
+    if kind == "aalto":
+        return load_aalto_sequence(p, config=config)
+    raise DataError(f"{p} is neither an ADVIO nor an Aalto sequence folder")
+
+
+def load_many(
+    folders: Iterable[str | os.PathLike[str]],
+    *,
+    config: WindowingConfig | None = None,
+    ground_truth: str = "pose",
+) -> WindowSet:
+    """All sequences found under ``folders`` (see :func:`discover_sequences`), concatenated."""
+    sets = [
+        load_sequence(seq, config=config, ground_truth=ground_truth)
+        for folder in folders
+        for seq in discover_sequences(folder)
+    ]
+    if not sets:
+        raise DataError("no ADVIO or Aalto sequences found")
+    return concat_window_sets(sets)

@@ -1,0 +1,157 @@
+"""``SpeedEstimator``: batched IMU windows in, speed and variance out (torch, CPU, no rclpy).
+
+The estimator loads a verified model file (:mod:`deep_speed_ins.model_file`) and runs it under
+``torch.inference_mode()`` on the CPU with a fixed number of intra-op threads.
+
+Variances: the default network predicts a log-variance per output; it is multiplied by the
+``variance_scale`` stored in the metadata (calibrated on held-out data at training time, 1.0 when
+absent). The ``paper`` network has no variance head: its variance is the cross-validation RMSE^2
+stored in the metadata (``metrics.variance_rmse_mps``), the same for every window, and
+:attr:`SpeedEstimator.variance_source` says so; its (linear, unclamped) output is clipped at 0 m/s.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.model_file import load_model
+from deep_speed_ins.speed_model import NUM_CHANNELS
+
+__all__ = ["SpeedEstimator", "SpeedPrediction"]
+
+F32 = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class SpeedPrediction:
+    """Predictions for ``B`` windows; every array is ``(B,)`` float32 (components None if absent)."""
+
+    speed_mps: F32
+    variance_mps2: F32
+    horizontal_mps: F32 | None = None
+    horizontal_variance_mps2: F32 | None = None
+    vertical_mps: F32 | None = None
+    vertical_variance_mps2: F32 | None = None
+
+
+def _to_np(t: torch.Tensor) -> F32:
+    return t.detach().cpu().numpy().astype(np.float32, copy=False)
+
+
+class SpeedEstimator:
+    """A loaded speed model; construct with :meth:`load`."""
+
+    def __init__(self, model: torch.nn.Module, metadata: dict[str, Any], num_threads: int = 1) -> None:
+        if not isinstance(num_threads, int) or num_threads < 1:
+            raise ValueError(f"num_threads must be an int >= 1, got {num_threads!r}")
+        self._model = model.eval()
+        self._metadata = metadata
+        self._num_threads = num_threads
+        self._architecture = str(metadata["architecture"]["name"])
+        self._window_samples = int(metadata["window_samples"])
+        self._window_s = float(metadata["window_s"])
+        self._rate_hz = float(metadata["rate_hz"])
+        scale = float(metadata.get("variance_scale", 1.0))
+        if not (math.isfinite(scale) and scale > 0.0):
+            raise ModelFileError(f"model variance_scale must be finite and > 0, got {scale}")
+        self._variance_scale = scale
+        self._constant_variance: float | None = None
+        if self._architecture == "paper":
+            rmse = (metadata.get("metrics") or {}).get("variance_rmse_mps")
+            if not isinstance(rmse, (int, float)) or not (math.isfinite(rmse) and rmse > 0.0):
+                raise ModelFileError(
+                    "paper model file lacks metrics.variance_rmse_mps (needed as its variance)"
+                )
+            self._constant_variance = float(rmse) ** 2
+        torch.set_num_threads(num_threads)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        num_threads: int = 1,
+        expected_window_s: float | None = None,
+        expected_rate_hz: float | None = None,
+    ) -> SpeedEstimator:
+        """Load and verify the model file at ``path`` (see :func:`deep_speed_ins.model_file.load_model`)."""
+        loaded = load_model(path, expected_window_s=expected_window_s, expected_rate_hz=expected_rate_hz)
+        return cls(loaded.model, loaded.metadata, num_threads=num_threads)
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The model file's metadata (architecture, window, rate, metrics, ...)."""
+        return self._metadata
+
+    @property
+    def architecture(self) -> str:
+        return self._architecture
+
+    @property
+    def window_samples(self) -> int:
+        return self._window_samples
+
+    @property
+    def window_s(self) -> float:
+        return self._window_s
+
+    @property
+    def rate_hz(self) -> float:
+        return self._rate_hz
+
+    @property
+    def provides_components(self) -> bool:
+        """Whether horizontal and vertical speeds (with variances) are predicted."""
+        return self._architecture != "paper"
+
+    @property
+    def variance_source(self) -> str:
+        """``"predicted"`` (network head x variance_scale) or ``"cv_rmse"`` (constant, paper model)."""
+        return "cv_rmse" if self._constant_variance is not None else "predicted"
+
+    def predict(self, windows: NDArray[Any]) -> SpeedPrediction:
+        """Speeds for ``windows`` ``(B, N, 6)`` float32 ``[gx gy gz ax ay az]`` (rad/s, m/s^2)."""
+        arr = np.asarray(windows)
+        if arr.ndim != 3 or arr.shape[1] != self._window_samples or arr.shape[2] != NUM_CHANNELS:
+            raise ValueError(
+                f"windows must have shape (B, {self._window_samples}, {NUM_CHANNELS}), got {arr.shape}"
+            )
+        if arr.shape[0] == 0:
+            raise ValueError("windows must hold at least one window")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("windows must be finite")
+        if torch.get_num_threads() != self._num_threads:
+            torch.set_num_threads(self._num_threads)
+        x = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
+        with torch.inference_mode():
+            out = self._model(x)
+        speed = _to_np(out.speed_mps)
+        if self._constant_variance is not None:
+            # The paper network's linear output can dip below zero on still windows; a speed cannot.
+            speed = np.maximum(speed, np.float32(0.0))
+            return SpeedPrediction(speed, np.full(speed.shape, self._constant_variance, dtype=np.float32))
+        if out.speed_logvar is None:
+            raise ModelFileError(f"{self._architecture} network returned no variance")
+        s = self._variance_scale
+
+        def var(logvar: torch.Tensor | None) -> F32 | None:
+            return None if logvar is None else _to_np(torch.exp(logvar) * s)
+
+        variance = var(out.speed_logvar)
+        assert variance is not None
+        return SpeedPrediction(
+            speed_mps=speed,
+            variance_mps2=variance,
+            horizontal_mps=None if out.horizontal_mps is None else _to_np(out.horizontal_mps),
+            horizontal_variance_mps2=var(out.horizontal_logvar),
+            vertical_mps=None if out.vertical_mps is None else _to_np(out.vertical_mps),
+            vertical_variance_mps2=var(out.vertical_logvar),
+        )
