@@ -7,3 +7,9 @@
     window_s: 2.0
     hop_s: 0.5
     max_gap_s: 0.1
+    # The IMU input, the same for both nodes.
+    input_mode: imu                 # imu: sensor_msgs/Imu on 'imu'; split: 'accel' + 'gyro' topics
+    accel_msg_type: accel_stamped   # split 'accel': accel_stamped | vector3_stamped
+    gyro_msg_type: twist_stamped    # split 'gyro': twist_stamped | vector3_stamped
+    accel_units: mps2               # mps2 | g
+    device_to_body_rpy_rad: [0.0, 0.0, 0.0]  # fixed device-to-body rotation (roll, pitch, yaw)

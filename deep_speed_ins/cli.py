@@ -28,6 +28,11 @@ COMMAND_MODULES: tuple[str, ...] = (
     "simulate",
     "demo",
     "train",
+    "bench",
+    "run",
+    "replay",
+    "play",
+    "import_cmd",
 )
 """Modules of :mod:`deep_speed_ins.commands`, in the order ``--help`` lists them."""
 

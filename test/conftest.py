@@ -48,23 +48,24 @@ def dds_unavailable_reason() -> str | None:
     return None
 
 
-@pytest.fixture(autouse=True)
-def _dds_guard(request: pytest.FixtureRequest) -> None:
-    """Skip (or, under CI=true, fail) a ``dds`` test that cannot be isolated on loopback."""
-    if request.node.get_closest_marker("dds") is None:
-        return
-    reason = dds_unavailable_reason()
-    if reason is None:
-        return
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(f"CI=true and DDS cannot be isolated: {reason}")
-    pytest.skip(f"DDS test skipped: {reason}")
-
-
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if shared_data_dir().is_dir():
-        return
-    skip = pytest.mark.skip(reason=f"shared recordings not found at {shared_data_dir()} (CC BY-NC, not shipped)")
-    for item in items:
-        if "shared_data" in item.keywords:
-            item.add_marker(skip)
+    """Decide at collection time, before any fixture (of any scope) can start rclpy.
+
+    Without isolation a ``dds`` test gets a skip marker, so none of its fixtures run; under ``CI=true``
+    the whole session stops with a failure instead, since CI must run the DDS tests.
+    """
+    reason = dds_unavailable_reason()
+    if reason is not None and any("dds" in item.keywords for item in items):
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.exit(f"CI=true and DDS cannot be isolated: {reason}", returncode=1)
+        skip_dds = pytest.mark.skip(reason=f"DDS test skipped: {reason}")
+        for item in items:
+            if "dds" in item.keywords:
+                item.add_marker(skip_dds)
+    if not shared_data_dir().is_dir():
+        skip_data = pytest.mark.skip(
+            reason=f"shared recordings not found at {shared_data_dir()} (CC BY-NC, not shipped)"
+        )
+        for item in items:
+            if "shared_data" in item.keywords:
+                item.add_marker(skip_data)

@@ -1,0 +1,6 @@
+# speed_node: the CNN speed estimator (window, rate and input are in deep_speed_ins.yaml).
+speed_node:
+  ros__parameters:
+    model_path: ""            # empty: the shipped models/speed_cnn_default.safetensors
+    num_threads: 1            # torch intra-op threads
+    max_pending_windows: 8    # inference backlog kept; older windows are dropped and counted

@@ -1,0 +1,246 @@
+"""Node latencies, intake limit and memory, measured through DDS (not a test; never fails on timing).
+
+``run()`` starts ``speed_node`` and ``ekf_node`` as processes and an in-process publisher node, all in
+the loopback-only network namespace (``make bench`` arranges it; refused elsewhere):
+
+1. **Latency** (``LATENCY_S`` of a simulated walk in real time at 100 Hz): each IMU sample is published
+   at the wall time of its header stamp (a 10 ms grid instant), so ``odom`` latency is receive time -
+   odom stamp (intake, resampling, EKF, publish, DDS) and ``speed`` latency is receive time - window end
+   (plus inference).
+2. **Intake limit**: the same walk resampled to each rate of ``RATES_HZ`` for ``RATE_S`` each, in real
+   time; a rate passes when both nodes' diagnostics count every message sent. The highest passing
+   rate is ``max_imu_rate_hz_no_drop`` (0 if none).
+3. **Memory**: resident set size of each node process at the end (``/proc/<pid>/status``).
+
+Uses the shipped model when present, else a freshly initialised default network of the same
+architecture (timing depends on the architecture, not on the weight values).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.model_file import default_model_path, save_model
+from deep_speed_ins.simulator import simulate
+from deep_speed_ins.speed_model import DefaultSpeedNet
+
+__all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "run"]
+
+LATENCY_S = 8.0
+RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0)
+RATE_S = 2.0
+_DIAG_PERIOD_S = 0.25
+_NS = 1_000_000_000
+
+
+def _model(tmp: Path) -> Path:
+    try:
+        return default_model_path()
+    except ModelFileError:
+        net = DefaultSpeedNet()
+        path = tmp / "untrained.safetensors"
+        save_model(
+            path,
+            net,
+            architecture="default",
+            hyperparameters=net.config.hyperparameters(),
+            window_s=2.0,
+            rate_hz=100.0,
+            normalization=net.config.normalization,
+        )
+        return path
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return math.nan
+
+
+def _start(module: str, params: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", module, "--ros-args"]
+    for key, value in params.items():
+        cmd += ["-p", f"{key}:={value}"]
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+    with log.open("w") as out:
+        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+
+
+class _Probe:
+    """The publisher / receiver node, spun in a thread, recording receive times."""
+
+    def __init__(self) -> None:
+        import rclpy  # noqa: PLC0415  (the benchmark command imports this module without DDS)
+        from diagnostic_msgs.msg import DiagnosticArray  # noqa: PLC0415
+        from geometry_msgs.msg import TwistWithCovarianceStamped  # noqa: PLC0415
+        from nav_msgs.msg import Odometry  # noqa: PLC0415
+        from rclpy.context import Context  # noqa: PLC0415
+        from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+        from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415
+        from sensor_msgs.msg import Imu  # noqa: PLC0415
+
+        self._rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("node_bench_probe", context=self.context)
+        self.lock = threading.Lock()
+        self.odom_latency_ms: list[float] = []
+        self.speed_latency_ms: list[float] = []
+        self.messages_in: dict[str, int] = {}
+        self.node.create_subscription(Odometry, "odom", self._on_odom, 1000)
+        self.node.create_subscription(TwistWithCovarianceStamped, "speed", self._on_speed, 100)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 100)
+        self.imu_pub = self.node.create_publisher(Imu, "imu", 1000)
+        self.imu_type = Imu
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _age_ms(stamp: Any) -> float:
+        return (time.time_ns() - (int(stamp.sec) * _NS + int(stamp.nanosec))) / 1e6
+
+    def _on_odom(self, msg: Any) -> None:
+        with self.lock:
+            self.odom_latency_ms.append(self._age_ms(msg.header.stamp))
+
+    def _on_speed(self, msg: Any) -> None:
+        with self.lock:
+            self.speed_latency_ms.append(self._age_ms(msg.header.stamp))
+
+    def _on_diag(self, msg: Any) -> None:
+        for status in msg.status:
+            if status.name.endswith(": IMU input"):
+                values = {kv.key: kv.value for kv in status.values}
+                with self.lock:
+                    self.messages_in[status.name] = int(values["messages_in"])
+
+    def imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> Any:
+        msg = self.imu_type()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, _NS)
+        msg.header.frame_id = "imu"
+        msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro)
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (
+            float(v) for v in accel
+        )
+        return msg
+
+    def counts(self) -> dict[str, int]:
+        with self.lock:
+            return dict(self.messages_in)
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2.0)
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()  # type: ignore[no-untyped-call]
+        from rclpy.utilities import try_shutdown  # noqa: PLC0415
+
+        try_shutdown(context=self.context)
+
+
+def _wait(pred: Any, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def _publish_real_time(probe: _Probe, rate_hz: float, duration_s: float, walk: Any) -> int:
+    """Publish the walk resampled to ``rate_hz`` for ``duration_s``, each sample at its stamp's wall time."""
+    period_ns = round(_NS / rate_hz)
+    start_ns = (time.time_ns() // period_ns + 2) * period_ns
+    n = round(duration_s * rate_hz)
+    rel_s = np.arange(n) / rate_hz
+    walk_t = (walk.imu_t_ns - walk.imu_t_ns[0]) / 1e9
+    gyro = np.stack([np.interp(rel_s % walk_t[-1], walk_t, walk.gyro_rad_s[:, k]) for k in range(3)], axis=1)
+    accel = np.stack([np.interp(rel_s % walk_t[-1], walk_t, walk.accel_mps2[:, k]) for k in range(3)], axis=1)
+    for k in range(n):
+        t_ns = start_ns + k * period_ns
+        delay = (t_ns - time.time_ns()) / 1e9
+        if delay > 0:
+            time.sleep(delay)
+        probe.imu_pub.publish(probe.imu(t_ns, gyro[k], accel[k]))
+    return n
+
+
+def run() -> dict[str, float]:
+    """Measure through DDS; see the module docstring for every key."""
+    if os.environ.get("DEEP_SPEED_INS_NETNS") != "1":
+        raise RuntimeError("node_bench starts DDS: run it inside scripts/loopback_ns.sh (make bench)")
+    walk = simulate("walk", 30.0, seed=0)
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        model = _model(tmp)
+        diag = {"diagnostics_period_s": str(_DIAG_PERIOD_S)}
+        speed = _start(
+            "deep_speed_ins.nodes.speed_node", {"model_path": str(model), **diag}, tmp / "speed.log"
+        )
+        ekf = _start("deep_speed_ins.nodes.ekf_node", diag, tmp / "ekf.log")
+        probe = _Probe()
+        try:
+            names = ("/speed_node: IMU input", "/ekf_node: IMU input")
+            if not _wait(lambda: probe.imu_pub.get_subscription_count() >= 2, 60.0):
+                raise RuntimeError("nodes did not subscribe to imu within 60 s")
+            nan3 = np.full(3, math.nan)
+            # Prime: NaN samples (rejected, counted) until both nodes report input.
+            deadline = time.monotonic() + 30.0
+            while not all(n in probe.counts() for n in names):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("nodes received no IMU within 30 s")
+                probe.imu_pub.publish(probe.imu(time.time_ns(), nan3, nan3))
+                time.sleep(0.05)
+            _publish_real_time(probe, 100.0, LATENCY_S, walk)
+            time.sleep(1.0)
+            with probe.lock:
+                odom = np.array(probe.odom_latency_ms[200:])  # after initialisation settles
+                speed_lat = np.array(probe.speed_latency_ms)
+            best_rate = 0.0
+            for rate in RATES_HZ:
+                time.sleep(3 * _DIAG_PERIOD_S)
+                before = probe.counts()
+                sent = _publish_real_time(probe, rate, RATE_S, walk)
+                time.sleep(4 * _DIAG_PERIOD_S)
+                after = probe.counts()
+                if all(after.get(n, 0) - before.get(n, 0) == sent for n in names):
+                    best_rate = rate
+                else:
+                    break
+            rss = {"speed": _rss_mb(speed.pid), "ekf": _rss_mb(ekf.pid)}
+        finally:
+            probe.close()
+            for proc in (speed, ekf):
+                proc.terminate()
+            for proc in (speed, ekf):
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    return {
+        "odom_latency_ms_p50": float(np.percentile(odom, 50)) if odom.size else math.nan,
+        "odom_latency_ms_p99": float(np.percentile(odom, 99)) if odom.size else math.nan,
+        "speed_latency_ms_p99": float(np.percentile(speed_lat, 99)) if speed_lat.size else math.nan,
+        "max_imu_rate_hz_no_drop": best_rate,
+        "ekf_node_rss_mb": rss["ekf"],
+        "speed_node_rss_mb": rss["speed"],
+    }
+
+
+if __name__ == "__main__":
+    print(run())

@@ -1,0 +1,345 @@
+"""``ekf_node``: IMU and speed in, ``nav_msgs/Odometry`` out (strapdown error-state EKF with ZUPTs).
+
+Topics (all remappable):
+
+* in ``imu`` (``sensor_msgs/Imu``, SensorDataQoS), or with ``input_mode:=split`` ``accel`` and ``gyro``;
+* in ``speed`` (``geometry_msgs/TwistWithCovarianceStamped`` from ``speed_node``; only with
+  ``speed_mode:=cnn``);
+* out ``odom`` (``nav_msgs/Odometry``, depth 50): one message per IMU grid sample (or the grid decimated
+  to ``publish_rate_hz``), ``frame_id`` ``odom_frame_id``, ``child_frame_id`` ``base_frame_id``, REP-103
+  covariances; optionally ``/tf`` ``odom -> base_link`` (``publish_tf``, needs ``tf2_ros``);
+* out ``/diagnostics`` about once a second.
+
+``speed_mode``: ``cnn`` applies the received window speeds (late ones by rollback inside the filter);
+``constant`` applies the pedestrian pseudo-speed ``constant_speed_mps`` inside the filter; ``none`` is
+pure INS with ZUPTs. In ``cnn`` mode, when no speed arrives for ``speed_timeout_s`` of IMU time, the node
+falls back to the constant pseudo-speed (the same window-speed measurement, at every hop while not
+still), reports WARN in diagnostics, and returns to the CNN speeds as soon as one arrives.
+
+A backward jump of the IMU stamps beyond ``backward_jump_reset_s`` (a looped bag) resets the stream and
+the filter and is logged and counted; a forward jump is a gap (the stream restarts its windows, the
+filter inflates its covariance). This module never imports torch.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TwistWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import try_shutdown
+
+from deep_speed_ins.ekf import InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.errors import ConfigError, DeepSpeedInsError
+from deep_speed_ins.imu_stream import ImuStream
+from deep_speed_ins.nodes.conversions import (
+    estimate_to_odometry,
+    estimate_to_transform,
+    speed_msg_to_measurement,
+)
+from deep_speed_ins.nodes.diagnostics import (
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
+    LatencyStats,
+    make_array,
+    make_status,
+)
+from deep_speed_ins.nodes.imu_input import ImuInput
+from deep_speed_ins.nodes.parameters import EKF_NODE_SPECS, declare_and_read, ekf_node_parameters
+
+__all__ = ["EXIT_CONFIG_ERROR", "EkfNode", "main"]
+
+EXIT_CONFIG_ERROR = 2
+"""Exit status of a node that refused to start (bad parameter, tf2_ros missing for publish_tf)."""
+
+_REPORTED_FILTER_COUNTERS = (
+    "zupts",
+    "gaps",
+    "speed_in",
+    "speed_applied",
+    "speed_rejected_gate",
+    "speed_rejected_non_finite",
+    "speed_rejected_invalid",
+    "speed_misaligned",
+    "speed_no_clone",
+    "speed_too_late",
+    "speed_held",
+    "speed_not_initialized",
+    "speed_near_zero",
+    "constant_speed_applied",
+    "rejected_non_finite",
+    "rejected_dt_nonpositive",
+    "rollbacks",
+    "initializations",
+)
+
+
+def _make_tf_broadcaster(node: Node) -> Any:
+    try:
+        from tf2_ros import TransformBroadcaster  # noqa: PLC0415  (optional: absent on the pip path)
+    except ImportError as err:
+        raise ConfigError(
+            "publish_tf is true but tf2_ros is not importable (the pip path has no tf2_ros); "
+            "install ROS 2 tf2_ros or set publish_tf:=false"
+        ) from err
+    return TransformBroadcaster(node)
+
+
+class EkfNode(Node):
+    """The EKF node (module docstring). ``node_kwargs`` go to ``rclpy.node.Node``.
+
+    Raises ConfigError for bad parameters or ``publish_tf`` without tf2_ros.
+    """
+
+    def __init__(self, node_name: str = "ekf_node", **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._log = self.get_logger()  # type: ignore[no-untyped-call]  # rclpy is not annotated
+        params = ekf_node_parameters(declare_and_read(self, EKF_NODE_SPECS))
+        self._params = params
+        self._tf = _make_tf_broadcaster(self) if params.node.publish_tf else None
+        self._ekf = InsEkf(params.ekf)
+        self._mode = params.ekf.speed_mode
+        self._window_ns = params.stream.window_ns
+        self._hop_ns = params.stream.hop_ns
+        self._timeout_ns = round(params.node.speed_timeout_s * 1e9)
+        rate = params.node.publish_rate_hz
+        self._publish_period_ns = round(1e9 / rate) if rate > 0.0 else 0
+        self._last_publish_bucket: int | None = None
+        self._counter_base: dict[str, int] = {}
+        self._time_resets = 0
+        self._odom_published = 0
+        self._speed_msgs_in = 0
+        self._speed_errors = 0
+        self._non_finite_resets = 0
+        self._fallback_speeds = 0
+        self._fallback_entries = 0
+        self._fallback_active = False
+        self._speed_ref_ns: int | None = None
+        self._latency = LatencyStats()
+
+        filter_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        diagnostics_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        self._odom_pub = self.create_publisher(Odometry, "odom", 50)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._input = ImuInput(
+            self,
+            params.inputs,
+            ImuStream(params.stream, emit_samples=True, emit_windows=False),
+            callback_group=filter_group,
+            on_output=self._on_stream_output,
+            on_time_reset=self._on_time_reset,
+        )
+        if self._mode is SpeedMode.CNN:
+            self.create_subscription(
+                TwistWithCovarianceStamped, "speed", self._on_speed, 50, callback_group=filter_group
+            )
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(
+            params.inputs.diagnostics_period_s,
+            self._publish_diagnostics,
+            callback_group=diagnostics_group,
+            clock=self._steady,
+        )
+        self._log.info(
+            f"speed_mode {self._mode.value}, odom {params.node.odom_frame_id} -> {params.node.base_frame_id} "
+            f"on {self.resolve_topic_name('odom')}, tf {'on' if self._tf is not None else 'off'}"
+        )
+
+    # ------------------------------------------------------------------------------------------ filter
+
+    def _send(self, publish: Callable[[Any], None], msg: Any) -> None:
+        """``publish(msg)``, unless the context is going down (SIGTERM races a callback): then drop it."""
+        try:
+            publish(msg)
+        except Exception:
+            if self.context.ok():
+                raise
+
+    def _filter_counters(self) -> dict[str, int]:
+        """Filter counters summed over resets (``InsEkf.reset`` zeroes its own)."""
+        current = self._ekf.counters
+        return {k: v + self._counter_base.get(k, 0) for k, v in current.items()}
+
+    def _reset_filter(self) -> None:
+        self._counter_base = self._filter_counters()
+        self._ekf.reset()
+        self._fallback_active = False
+        self._speed_ref_ns = None
+        self._last_publish_bucket = None
+
+    def _on_time_reset(self) -> None:
+        """The IMU clock jumped back (looped bag): start the filter over."""
+        self._time_resets += 1
+        self._reset_filter()
+        self._log.warning("IMU stamps jumped backward (clock reset, e.g. a looped bag): filter reset")
+
+    def _on_stream_output(self, arrival_ns: int) -> None:
+        """Run the filter over the grid samples the last IMU message produced (under the input lock)."""
+        samples = self._input.stream.pop_samples()
+        for k in range(samples.t_ns.shape[0]):
+            t_ns = int(samples.t_ns[k])
+            self._ekf.on_imu(t_ns, samples.gyro_rad_s[k], samples.accel_mps2[k])
+            if not self._ekf.initialized:
+                continue
+            if self._mode is SpeedMode.CNN:
+                self._speed_watchdog(t_ns)
+            self._publish_odom(t_ns, arrival_ns)
+
+    def _speed_watchdog(self, t_ns: int) -> None:
+        """Enter the constant pseudo-speed fallback when speeds stop; apply it while active."""
+        if self._speed_ref_ns is None or t_ns < self._speed_ref_ns:
+            self._speed_ref_ns = t_ns
+        if not self._fallback_active and t_ns - self._speed_ref_ns > self._timeout_ns:
+            self._fallback_active = True
+            self._fallback_entries += 1
+            self._log.warning(
+                f"no speed for {(t_ns - self._speed_ref_ns) / 1e9:.1f} s: constant pseudo-speed "
+                f"{self._params.ekf.constant_speed_mps:g} m/s until speeds resume"
+            )
+        if self._fallback_active and t_ns % self._hop_ns == 0 and not self._ekf.is_still:
+            cfg = self._params.ekf
+            pseudo = SpeedMeasurement(
+                t_ns - self._window_ns, t_ns, cfg.constant_speed_mps, cfg.constant_speed_sigma_mps**2
+            )
+            if self._ekf.on_speed(pseudo).accepted:
+                self._fallback_speeds += 1
+
+    def _publish_odom(self, t_ns: int, arrival_ns: int) -> None:
+        if self._publish_period_ns:
+            bucket = t_ns // self._publish_period_ns
+            if bucket == self._last_publish_bucket:
+                return
+            self._last_publish_bucket = bucket
+        estimate = self._ekf.estimate()
+        if not (np.all(np.isfinite(estimate.position_m)) and np.all(np.isfinite(estimate.pose_covariance))):
+            self._non_finite_resets += 1
+            self._log.error("filter state became non-finite: filter reset")
+            self._reset_filter()
+            return
+        frame, child = self._params.node.odom_frame_id, self._params.node.base_frame_id
+        self._send(self._odom_pub.publish, estimate_to_odometry(estimate, frame, child))
+        if self._tf is not None:
+            self._send(self._tf.sendTransform, estimate_to_transform(estimate, frame, child))
+        self._odom_published += 1
+        self._latency.add((time.monotonic_ns() - arrival_ns) / 1e6)
+
+    def _on_speed(self, msg: TwistWithCovarianceStamped) -> None:
+        with self._input.lock:
+            self._speed_msgs_in += 1
+            try:
+                measurement = speed_msg_to_measurement(msg, self._window_ns)
+                self._ekf.on_speed(measurement)
+            except Exception as err:  # never die on data: count, log, go on
+                self._speed_errors += 1
+                self._log.error(f"speed message could not be used: {err}")
+                return
+            if not (math.isfinite(measurement.speed_mps) and math.isfinite(measurement.variance_mps2)):
+                return
+            t_end = measurement.t_end_ns
+            if self._speed_ref_ns is None or t_end > self._speed_ref_ns:
+                self._speed_ref_ns = t_end
+            if self._fallback_active:
+                self._fallback_active = False
+                self._log.info("speeds resumed: constant pseudo-speed fallback ended")
+
+    # ------------------------------------------------------------------------------------- diagnostics
+
+    def _filter_status(self) -> tuple[int, dict[str, object], str]:
+        with self._input.lock:
+            counters = self._filter_counters()
+            nis = self._ekf.nis_summary()
+            initialized = self._ekf.initialized
+            t_ns = self._ekf.t_ns
+            fallback = self._fallback_active
+            speed_age_s = (
+                (t_ns - self._speed_ref_ns) / 1e9
+                if self._speed_ref_ns is not None and initialized
+                else math.nan
+            )
+        values: dict[str, object] = {
+            "speed_mode": self._mode.value,
+            "initialized": initialized,
+            "fallback_active": fallback,
+            "fallback_entries": self._fallback_entries,
+            "fallback_speeds_applied": self._fallback_speeds,
+            "speed_age_s": speed_age_s,
+            "speed_messages_in": self._speed_msgs_in,
+            "speed_message_errors": self._speed_errors,
+            "odom_published": self._odom_published,
+            "time_resets": self._time_resets,
+            "non_finite_resets": self._non_finite_resets,
+            **self._latency.summary("odom_latency"),
+        }
+        for key in _REPORTED_FILTER_COUNTERS:
+            values[f"filter_{key}"] = counters.get(key, 0)
+        for kind, summary in nis.items():
+            values[f"nis_{kind}_mean"] = summary["mean_nis"]
+            values[f"nis_{kind}_count"] = int(summary["count"])
+        if initialized:
+            values["filter_time_ns"] = t_ns
+        if not initialized:
+            return LEVEL_WARN, values, "not initialised: hold the device still for initialisation"
+        if fallback:
+            return (
+                LEVEL_WARN,
+                values,
+                f"degraded: no speed for {speed_age_s:.1f} s, constant pseudo-speed in use",
+            )
+        if self._non_finite_resets:
+            return (
+                LEVEL_ERROR,
+                values,
+                f"filter was reset {self._non_finite_resets} time(s) (non-finite)",
+            )
+        return LEVEL_OK, values, f"tracking ({self._mode.value} speed)"
+
+    def _publish_diagnostics(self) -> None:
+        base = self.get_fully_qualified_name()
+        hardware_id = self._input.frame_id or "imu"
+        level, values, message = self._filter_status()
+        statuses = [
+            self._input.diagnostic(f"{base}: IMU input", hardware_id),
+            make_status(f"{base}: filter", hardware_id, level, message, values),
+        ]
+        self._send(self._diag_pub.publish, make_array(self.get_clock().now().to_msg(), statuses))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point (``ros2 run deep_speed_ins ekf_node``, ``python -m deep_speed_ins.nodes.ekf_node``)."""
+    rclpy.init(args=args)
+    try:
+        node = EkfNode()
+    except (DeepSpeedInsError, OSError) as err:
+        print(f"ekf_node: error: {' '.join(str(err).split())}", file=sys.stderr)
+        try_shutdown()
+        raise SystemExit(EXIT_CONFIG_ERROR) from None
+    except KeyboardInterrupt:
+        try_shutdown()
+        return
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()  # type: ignore[no-untyped-call]
+        try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,271 @@
+"""``speed_node``: IMU windows in, CNN speed out (``geometry_msgs/TwistWithCovarianceStamped`` on ``speed``).
+
+Topics (all remappable):
+
+* in ``imu`` (``sensor_msgs/Imu``, SensorDataQoS), or with ``input_mode:=split`` ``accel`` and ``gyro``;
+* out ``speed`` (reliable, depth 10): one message per window end, every ``hop_s`` of IMU time (mapping in
+  :mod:`deep_speed_ins.nodes.conversions`), ``header.stamp`` = window end, ``frame_id`` = IMU frame;
+* out ``/diagnostics`` about once a second.
+
+Threads: the IMU callbacks (one mutually exclusive group) only feed the stream core and queue complete
+windows; a guard condition wakes the inference callback (its own group), which runs the model on all
+queued windows as one batch and publishes. Under the ``MultiThreadedExecutor`` of :func:`main`, IMU intake
+never waits for inference. When inference falls behind, at most ``max_pending_windows`` wait; older ones
+are dropped and counted.
+
+Start-up refuses (one line on stderr, exit status 2) bad parameters and a model whose window length or
+rate differs from the shared ``window_s`` / ``rate_hz``.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TwistWithCovarianceStamped
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import try_shutdown
+
+from deep_speed_ins.errors import DeepSpeedInsError
+from deep_speed_ins.imu_stream import ImuStream, ImuWindow
+from deep_speed_ins.inference import SpeedEstimator, SpeedPrediction
+from deep_speed_ins.model_file import default_model_path
+from deep_speed_ins.nodes.conversions import speed_to_msg
+from deep_speed_ins.nodes.diagnostics import (
+    LEVEL_ERROR,
+    LEVEL_OK,
+    LEVEL_WARN,
+    LatencyStats,
+    make_array,
+    make_status,
+)
+from deep_speed_ins.nodes.imu_input import ImuInput
+from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
+
+__all__ = ["EXIT_CONFIG_ERROR", "SpeedNode", "main"]
+
+EXIT_CONFIG_ERROR = 2
+"""Exit status of a node that refused to start (bad parameter, bad or mismatching model)."""
+
+
+class _Queued:
+    """A window waiting for inference, with the IMU frame and the arrival time of its last sample."""
+
+    __slots__ = ("arrival_ns", "frame_id", "window")
+
+    def __init__(self, window: ImuWindow, frame_id: str, arrival_ns: int) -> None:
+        self.window = window
+        self.frame_id = frame_id
+        self.arrival_ns = arrival_ns
+
+
+def _component(pred: SpeedPrediction, name: str, i: int) -> tuple[float, float] | None:
+    value = getattr(pred, f"{name}_mps")
+    variance = getattr(pred, f"{name}_variance_mps2")
+    if value is None or variance is None:
+        return None
+    return float(value[i]), float(variance[i])
+
+
+class SpeedNode(Node):
+    """The speed node (module docstring). ``node_kwargs`` go to ``rclpy.node.Node``.
+
+    Raises ConfigError (bad parameters) or ModelFileError (missing, corrupt or mismatching model).
+    """
+
+    def __init__(self, node_name: str = "speed_node", **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._log = self.get_logger()  # type: ignore[no-untyped-call]  # rclpy is not annotated
+        params = speed_node_parameters(declare_and_read(self, SPEED_NODE_SPECS))
+        self._params = params
+        stream_cfg = params.stream
+        model_path = params.node.model_path or str(default_model_path())
+        self._estimator = SpeedEstimator.load(
+            model_path,
+            num_threads=params.node.num_threads,
+            expected_window_s=stream_cfg.window_s,
+            expected_rate_hz=stream_cfg.rate_hz,
+        )
+        self._model_path = model_path
+        self._pending: deque[_Queued] = deque()
+        self._pending_lock = threading.Lock()
+        self._windows_dropped = 0
+        self._windows_dropped_reset = 0
+        self._speeds_published = 0
+        self._inference_errors = 0
+        self._errors_reported = 0
+        self._dropped_reported = 0
+        self._last_window_end_ns: int | None = None
+        self._latency = LatencyStats()
+        self._model_time = LatencyStats()
+
+        intake_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        inference_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        diagnostics_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
+        self._speed_pub = self.create_publisher(TwistWithCovarianceStamped, "speed", 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._wake = self.create_guard_condition(self._run_inference, callback_group=inference_group)
+        self._input = ImuInput(
+            self,
+            params.inputs,
+            ImuStream(stream_cfg, emit_samples=False, emit_windows=True),
+            callback_group=intake_group,
+            on_output=self._on_stream_output,
+            on_time_reset=self._on_time_reset,
+        )
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(
+            params.inputs.diagnostics_period_s,
+            self._publish_diagnostics,
+            callback_group=diagnostics_group,
+            clock=self._steady,
+        )
+        components = "yes" if self._estimator.provides_components else "no"
+        self._log.info(
+            f"model {model_path} ({self._estimator.architecture}, window {stream_cfg.window_s:g} s at "
+            f"{stream_cfg.rate_hz:g} Hz, components {components}); "
+            f"speed every {stream_cfg.hop_s:g} s on {self.resolve_topic_name('speed')}"
+        )
+
+    # ------------------------------------------------------------------------------------------ intake
+
+    def _send(self, publish: Callable[[Any], None], msg: Any) -> None:
+        """``publish(msg)``, unless the context is going down (SIGTERM races a callback): then drop it."""
+        try:
+            publish(msg)
+        except Exception:
+            if self.context.ok():
+                raise
+
+    def _on_stream_output(self, arrival_ns: int) -> None:
+        """Queue the windows the last IMU message completed (called under the input lock)."""
+        windows = self._input.stream.pop_windows()
+        if not windows:
+            return
+        frame_id = self._input.frame_id
+        with self._pending_lock:
+            for window in windows:
+                if len(self._pending) >= self._params.node.max_pending_windows:
+                    self._pending.popleft()
+                    self._windows_dropped += 1
+                self._pending.append(_Queued(window, frame_id, arrival_ns))
+        self._wake.trigger()  # type: ignore[no-untyped-call]
+
+    def _on_time_reset(self) -> None:
+        """The IMU clock jumped back (looped bag): drop the windows of the old epoch."""
+        with self._pending_lock:
+            self._windows_dropped_reset += len(self._pending)
+            self._pending.clear()
+        self._log.warning("IMU stamps jumped backward (clock reset, e.g. a looped bag): stream reset")
+
+    # --------------------------------------------------------------------------------------- inference
+
+    def _run_inference(self) -> None:
+        """Run the model on every queued window (one batch at a time) and publish the speeds."""
+        while True:
+            with self._pending_lock:
+                batch = list(self._pending)
+                self._pending.clear()
+            if not batch:
+                return
+            data = np.stack([q.window.data for q in batch])
+            start_ns = time.monotonic_ns()
+            try:
+                pred = self._estimator.predict(data)
+            except Exception as err:  # never die on data: count, log, go on
+                self._inference_errors += 1
+                self._log.error(f"inference failed on {len(batch)} window(s): {err}")
+                continue
+            self._model_time.add((time.monotonic_ns() - start_ns) / 1e6)
+            for i, queued in enumerate(batch):
+                msg = speed_to_msg(
+                    queued.window,
+                    float(pred.speed_mps[i]),
+                    float(pred.variance_mps2[i]),
+                    queued.frame_id,
+                    horizontal=_component(pred, "horizontal", i),
+                    vertical=_component(pred, "vertical", i),
+                )
+                self._send(self._speed_pub.publish, msg)
+                self._speeds_published += 1
+                self._last_window_end_ns = queued.window.t_end_ns
+                self._latency.add((time.monotonic_ns() - queued.arrival_ns) / 1e6)
+
+    # ------------------------------------------------------------------------------------- diagnostics
+
+    def _inference_status(self) -> tuple[int, dict[str, object], str]:
+        with self._pending_lock:
+            pending = len(self._pending)
+        values: dict[str, object] = {
+            "model_path": self._model_path,
+            "architecture": self._estimator.architecture,
+            "provides_components": self._estimator.provides_components,
+            "speeds_published": self._speeds_published,
+            "windows_pending": pending,
+            "windows_dropped_backlog": self._windows_dropped,
+            "windows_dropped_time_reset": self._windows_dropped_reset,
+            "inference_errors": self._inference_errors,
+            **self._latency.summary("inference_latency"),
+            **self._model_time.summary("model_time"),
+        }
+        if self._last_window_end_ns is not None:
+            values["last_window_end_ns"] = self._last_window_end_ns
+        errors, self._errors_reported = self._inference_errors - self._errors_reported, self._inference_errors
+        dropped, self._dropped_reported = (
+            self._windows_dropped - self._dropped_reported,
+            self._windows_dropped,
+        )
+        if errors > 0:
+            return LEVEL_ERROR, values, f"inference failed {errors} time(s)"
+        if dropped > 0:
+            return LEVEL_WARN, values, f"inference behind, {dropped} window(s) dropped"
+        return LEVEL_OK, values, f"{self._speeds_published} speeds published"
+
+    def _publish_diagnostics(self) -> None:
+        base = self.get_fully_qualified_name()
+        hardware_id = self._input.frame_id or "imu"
+        level, values, message = self._inference_status()
+        statuses = [
+            self._input.diagnostic(f"{base}: IMU input", hardware_id),
+            make_status(f"{base}: speed inference", hardware_id, level, message, values),
+        ]
+        self._send(self._diag_pub.publish, make_array(self.get_clock().now().to_msg(), statuses))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point (``ros2 run deep_speed_ins speed_node``, ``python -m deep_speed_ins.nodes.speed_node``)."""
+    rclpy.init(args=args)
+    try:
+        node = SpeedNode()
+    except (DeepSpeedInsError, OSError) as err:
+        print(f"speed_node: error: {' '.join(str(err).split())}", file=sys.stderr)
+        try_shutdown()
+        raise SystemExit(EXIT_CONFIG_ERROR) from None
+    except KeyboardInterrupt:
+        try_shutdown()
+        return
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()  # type: ignore[no-untyped-call]
+        try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
