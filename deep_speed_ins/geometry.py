@@ -23,15 +23,15 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "quat_conj",
     "quat_exp",
+    "quat_from_euler_rpy",
     "quat_from_rotmat",
     "quat_identity",
     "quat_log",
     "quat_mul",
     "quat_normalize",
     "quat_rotate",
-    "quat_to_rotmat",
     "quat_to_euler_rpy",
-    "quat_from_euler_rpy",
+    "quat_to_rotmat",
     "roll_pitch_from_accel",
     "rotmat_exp",
     "rotmat_log",
@@ -109,7 +109,7 @@ def quat_log(q: ArrayLike) -> FloatArray:
 
 
 def quat_to_rotmat(q: ArrayLike) -> FloatArray:
-    """Rotation matrix ``R(q)`` such that ``v_n = R @ v_b``; ``(4,)`` -> ``(3, 3)``, ``(n, 4)`` -> ``(n, 3, 3)``."""
+    """Rotation matrix ``R(q)``, ``v_n = R @ v_b``; ``(4,)`` -> ``(3, 3)``, ``(n, 4)`` -> ``(n, 3, 3)``."""
     q_arr = np.asarray(q, dtype=np.float64)
     w, x, y, z = np.moveaxis(q_arr, -1, 0)
     r = np.stack(
@@ -126,7 +126,7 @@ def quat_to_rotmat(q: ArrayLike) -> FloatArray:
         ],
         axis=-1,
     )
-    return r.reshape(q_arr.shape[:-1] + (3, 3))
+    return r.reshape((*q_arr.shape[:-1], 3, 3))
 
 
 def quat_from_rotmat(r: ArrayLike) -> FloatArray:
@@ -149,7 +149,7 @@ def quat_from_rotmat(r: ArrayLike) -> FloatArray:
             s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
             out[i] = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
     out = quat_normalize(out)
-    return out.reshape(r_arr.shape[:-2] + (4,))
+    return out.reshape((*r_arr.shape[:-2], 4))
 
 
 def quat_rotate(q: ArrayLike, v: ArrayLike) -> FloatArray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -38,16 +40,20 @@ def test_exp_log_and_matrix_round_trips(phi: np.ndarray) -> None:
 
 
 def test_hamilton_product_composes_rotations() -> None:
-    for p_phi, q_phi in zip(PHIS[:-1], PHIS[1:], strict=True):
+    for p_phi, q_phi in itertools.pairwise(PHIS):
         p, q = quat_exp(p_phi), quat_exp(q_phi)
-        np.testing.assert_allclose(quat_to_rotmat(quat_mul(p, q)), quat_to_rotmat(p) @ quat_to_rotmat(q), atol=1e-12)
+        np.testing.assert_allclose(
+            quat_to_rotmat(quat_mul(p, q)), quat_to_rotmat(p) @ quat_to_rotmat(q), atol=1e-12
+        )
         np.testing.assert_allclose(quat_mul(p, quat_conj(p)), [1, 0, 0, 0], atol=1e-12)
 
 
 def test_rotation_about_z_by_90_degrees() -> None:
     q = quat_exp([0.0, 0.0, np.pi / 2])
     np.testing.assert_allclose(quat_rotate(q, [1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-15)
-    np.testing.assert_allclose(rotmat_exp([0.0, 0.0, np.pi / 2]) @ [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(
+        rotmat_exp([0.0, 0.0, np.pi / 2]) @ [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], atol=1e-15
+    )
 
 
 def test_small_angles_are_exact_to_first_order() -> None:
