@@ -10,12 +10,13 @@ REQS    := requirements/ros.txt requirements/base.txt requirements/dev.txt
 NS      := scripts/loopback_ns.sh
 PIP_FLAGS ?= -q --disable-pip-version-check
 
-.PHONY: help venv test lint typecheck pytest demo bench clean
+.PHONY: help venv test lint typecheck pytest demo bench results clean
 
 help:
 	@echo "make demo   - simulate a walk, run the package on it, write demo-out/"
 	@echo "make test   - lint, type-check and run the whole test suite (DDS tests in a loopback-only netns)"
 	@echo "make bench  - run every benchmark and write bench-out/bench.json"
+	@echo "make results - leave-sequences-out evaluation on ../shared/data, regenerates docs/RESULTS.md"
 
 $(STAMP): $(REQS) setup.py
 	@test -x $(PY) || $(PYTHON3) -m venv $(VENV)
@@ -42,6 +43,9 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(NS) $(PY) -m deep_speed_ins.cli bench --out bench-out/bench.json
+
+results: $(STAMP)
+	PYTHON=$(PY) scripts/make_results.sh
 
 clean:
 	rm -rf build install log demo-out bench-out .mypy_cache .ruff_cache .pytest_cache

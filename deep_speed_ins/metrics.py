@@ -1,7 +1,9 @@
-"""Error metrics (numpy only): RMSE, MAE, bias, sigma coverage, variance-scale calibration.
+"""Error metrics (numpy only): RMSE, MAE, bias, sigma coverage, variance-scale calibration, and
+trajectory metrics (path length, position errors, yaw alignment at the start, ATE).
 
-All functions take 1-D arrays of equal length ``(n,)`` and ignore nothing silently: non-finite inputs
-or mismatched shapes raise ``ValueError``.
+The scalar metrics take 1-D arrays of equal length ``(n,)``, the trajectory metrics positions ``(n, 3)``
+(ENU, z up; the yaw is about z). Nothing is ignored silently: non-finite inputs or mismatched shapes
+raise ``ValueError``.
 """
 
 from __future__ import annotations
@@ -15,13 +17,18 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "GAUSSIAN_COVERAGE_1SIGMA",
     "GAUSSIAN_COVERAGE_2SIGMA",
+    "absolute_trajectory_error_m",
     "bias",
     "coverage",
     "fit_variance_scale",
     "gaussian_nll",
     "mae",
+    "path_length_m",
+    "position_errors_m",
     "regression_summary",
     "rmse",
+    "rotate_yaw",
+    "start_yaw_alignment_rad",
 ]
 
 GAUSSIAN_COVERAGE_1SIGMA = math.erf(1.0 / math.sqrt(2.0))  # 0.6827
@@ -124,3 +131,93 @@ def regression_summary(
             out[f"coverage_{k:g}sigma"] = coverage(p, t, variance, k)
         out["nll"] = gaussian_nll(p, t, variance)
     return out
+
+
+# ------------------------------------------------------------------------------- trajectory metrics
+
+
+def _positions(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    p = np.asarray(value, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0:
+        raise ValueError(f"{name} must have shape (n, 3) with n >= 1, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be finite")
+    return p
+
+
+def _trajectory_pair(
+    estimated: ArrayLike, truth: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    e = _positions("estimated", estimated)
+    t = _positions("truth", truth)
+    if e.shape != t.shape:
+        raise ValueError(f"estimated and truth positions differ in shape: {e.shape} and {t.shape}")
+    return e, t
+
+
+def path_length_m(position_m: ArrayLike) -> float:
+    """Distance travelled along positions ``(n, 3)``: the sum of the step lengths (m)."""
+    p = _positions("position_m", position_m)
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+def position_errors_m(estimated: ArrayLike, truth: ArrayLike) -> NDArray[np.float64]:
+    """Euclidean 3-D position errors ``(n,)`` between ``estimated`` and ``truth`` ``(n, 3)``."""
+    e, t = _trajectory_pair(estimated, truth)
+    out: NDArray[np.float64] = np.linalg.norm(e - t, axis=1)
+    return out
+
+
+def rotate_yaw(
+    position_m: ArrayLike, yaw_rad: float, origin_m: ArrayLike | None = None
+) -> NDArray[np.float64]:
+    """Positions ``(n, 3)`` rotated by ``yaw_rad`` about the vertical through ``origin_m`` ``(3,)``
+    (default: the first position)."""
+    p = _positions("position_m", position_m)
+    o = p[0] if origin_m is None else np.asarray(origin_m, dtype=np.float64).reshape(3)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    d = p - o
+    out = np.empty_like(p)
+    out[:, 0] = o[0] + c * d[:, 0] - s * d[:, 1]
+    out[:, 1] = o[1] + s * d[:, 0] + c * d[:, 1]
+    out[:, 2] = p[:, 2]
+    return out
+
+
+def start_yaw_alignment_rad(estimated: ArrayLike, truth: ArrayLike, distance_m: float) -> float:
+    """Yaw (rad) that best rotates the start of ``estimated`` onto ``truth`` (both ``(n, 3)``).
+
+    Uses the samples up to where the truth has first moved ``distance_m`` horizontally from its start
+    (all samples when it never does): the least-squares rotation about the vertical through the first
+    points of the horizontal displacements from the start, ``atan2(sum(e x t), sum(e . t))``. Returns
+    0.0 when the estimate did not move horizontally there.
+    """
+    e, t = _trajectory_pair(estimated, truth)
+    if not (math.isfinite(distance_m) and distance_m > 0.0):
+        raise ValueError(f"distance_m must be finite and > 0, got {distance_m}")
+    de = e[:, :2] - e[0, :2]
+    dt = t[:, :2] - t[0, :2]
+    far = np.flatnonzero(np.linalg.norm(dt, axis=1) >= distance_m)
+    end = int(far[0]) + 1 if far.size else e.shape[0]
+    cross = float(np.sum(de[:end, 0] * dt[:end, 1] - de[:end, 1] * dt[:end, 0]))
+    dot = float(np.sum(de[:end, 0] * dt[:end, 0] + de[:end, 1] * dt[:end, 1]))
+    if cross == 0.0 and dot == 0.0:
+        return 0.0
+    return math.atan2(cross, dot)
+
+
+def absolute_trajectory_error_m(
+    estimated: ArrayLike, truth: ArrayLike, *, align_yaw_distance_m: float | None = None
+) -> float:
+    """ATE: RMSE (m) of the 3-D position error after aligning the start, positions ``(n, 3)``.
+
+    The translation is aligned at the first sample (the estimate is shifted so that it starts at the
+    truth's start). With ``align_yaw_distance_m`` the estimate is also rotated about the vertical by
+    :func:`start_yaw_alignment_rad` over the first that many metres of travel; without it, no rotation.
+    There is deliberately no best fit over the whole trajectory: it would hide the heading drift.
+    """
+    e, t = _trajectory_pair(estimated, truth)
+    shifted = e - e[0] + t[0]
+    if align_yaw_distance_m is not None:
+        shifted = rotate_yaw(shifted, start_yaw_alignment_rad(shifted, t, align_yaw_distance_m))
+    return float(np.sqrt(np.mean(np.sum((shifted - t) ** 2, axis=1))))

@@ -1,0 +1,313 @@
+"""Evaluation harness on simulated recordings and generated ADVIO-format fixture folders (fast)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from deep_speed_ins.datasets import mode_intervals
+from deep_speed_ins.ekf import SpeedMeasurement
+from deep_speed_ins.evaluation import (
+    EXTRA_PATH_MODES,
+    PATH_MODES,
+    EvalConfig,
+    Recording,
+    dead_reckoning,
+    initial_state,
+    path_experiment,
+    recording_from_arrays,
+    run_evaluation,
+)
+from deep_speed_ins.geometry import quat_to_euler_rpy
+from deep_speed_ins.metrics import (
+    absolute_trajectory_error_m,
+    path_length_m,
+    rotate_yaw,
+    start_yaw_alignment_rad,
+)
+from deep_speed_ins.model_file import default_model_path, read_metadata
+from deep_speed_ins.simulator import MODE_NAMES, ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.training import TrainConfig
+
+_NS = 1_000_000_000
+SIM_START_NS = 100 * _NS
+
+
+def _sim(scenario: str, duration_s: float, seed: int) -> SimRecording:
+    noise = dataclasses.replace(ImuNoiseConfig(), stamp_jitter_s=0.0, dropout_probability=0.0)
+    return simulate(
+        scenario, duration_s, seed=seed, config=SimConfig(noise=noise, start_time_ns=SIM_START_NS)
+    )
+
+
+def write_advio_fixture(folder: Path, rec: SimRecording) -> Path:
+    """A simulated recording as an ADVIO sequence folder (y-up ground truth, separate IMU files)."""
+    (folder / "iphone").mkdir(parents=True)
+    (folder / "ground-truth").mkdir()
+    t_s = rec.imu_t_ns / _NS
+    np.savetxt(
+        folder / "iphone" / "gyro.csv", np.column_stack([t_s, rec.gyro_rad_s]), delimiter=",", fmt="%.9f"
+    )
+    np.savetxt(
+        folder / "iphone" / "accelerometer.csv",
+        np.column_stack([t_s, rec.accel_mps2]),
+        delimiter=",",
+        fmt="%.9f",
+    )
+    p = rec.position_m
+    y_up = np.column_stack([p[:, 0], p[:, 2], -p[:, 1]])  # ENU (x, y, z) -> y up (x, z, -y)
+    gt = np.column_stack([rec.truth_t_ns / _NS, y_up, np.tile([1.0, 0.0, 0.0, 0.0], (p.shape[0], 1))])
+    sel = slice(None, None, 2)  # ARKit at 50 Hz here
+    np.savetxt(folder / "iphone" / "arkit.csv", gt[sel], delimiter=",", fmt="%.9f")
+    np.savetxt(folder / "ground-truth" / "pose.csv", gt, delimiter=",", fmt="%.9f")
+    t0 = float(t_s[0])
+    rows = ["start_s,end_s,mode"]
+    for start, end, mode in mode_intervals(rec.truth_t_ns, rec.mode, MODE_NAMES):
+        rows.append(f"{max(start - t0, 0.0):.3f},{end - t0:.3f},{mode}")
+    (folder / "labels.csv").write_text("\n".join(rows) + "\n")
+    return folder
+
+
+def _recording(rec: SimRecording, config: EvalConfig) -> Recording:
+    return recording_from_arrays(
+        "sim",
+        rec.imu_t_ns,
+        rec.gyro_rad_s,
+        rec.imu_t_ns,
+        rec.accel_mps2,
+        truth_t_ns=rec.truth_t_ns,
+        truth_position_m=rec.position_m,
+        config=config,
+        labels=mode_intervals(rec.truth_t_ns, rec.mode, MODE_NAMES),
+        merged=True,
+        source="simulator",
+        ground_truth="simulator",
+    )
+
+
+def _true_speeds(sim: SimRecording, rec: Recording) -> list[SpeedMeasurement]:
+    ends = rec.window_end_ns
+    speed = sim.window_speed_mps(ends, 2.0)
+    return [
+        SpeedMeasurement(int(t) - 2 * _NS, int(t), float(s), 0.05**2)
+        for t, s in zip(ends, speed, strict=True)
+    ]
+
+
+# ------------------------------------------------------------------------------------------ metrics
+
+
+def test_trajectory_metrics_recover_a_start_rotation() -> None:
+    rng = np.random.default_rng(1)
+    steps = rng.normal(size=(300, 3)) * [0.3, 0.3, 0.01] + [0.2, 0.05, 0.0]
+    truth = np.cumsum(steps, axis=0) + np.array([5.0, -3.0, 1.0])
+    est = rotate_yaw(truth, -0.4) + np.array([1.0, 2.0, 0.0])  # rotated about its start, then shifted
+    assert path_length_m(truth) == pytest.approx(float(np.sum(np.linalg.norm(steps[1:], axis=1))))
+    assert start_yaw_alignment_rad(est - est[0] + truth[0], truth, 10.0) == pytest.approx(0.4, abs=1e-9)
+    assert absolute_trajectory_error_m(est, truth, align_yaw_distance_m=10.0) == pytest.approx(0.0, abs=1e-9)
+    no_rot = absolute_trajectory_error_m(est, truth)
+    assert no_rot > 1.0  # without the yaw alignment the rotation shows
+    with pytest.raises(ValueError, match="shape"):
+        absolute_trajectory_error_m(est[:5], truth)
+
+
+def test_eval_config_is_validated() -> None:
+    from deep_speed_ins.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="fix_interval_s"):
+        EvalConfig(fix_interval_s=0.0)
+    with pytest.raises(ConfigError, match="ground_truth"):
+        EvalConfig(ground_truth="gps")
+    with pytest.raises(ConfigError, match="max_path_s"):
+        EvalConfig(max_path_s=-1.0)
+
+
+# ------------------------------------------------------------------------------------- experiments
+
+
+@pytest.fixture(scope="module")
+def walk() -> tuple[SimRecording, Recording]:
+    sim = _sim("walk_turns", 70.0, seed=5)
+    return sim, _recording(sim, EvalConfig())
+
+
+def test_true_speeds_beat_no_speed_in_the_fix_point_experiment(walk: tuple[SimRecording, Recording]) -> None:
+    sim, rec = walk
+    cfg = EvalConfig()
+    speeds = _true_speeds(sim, rec)
+    dr, init = dead_reckoning(rec, initial_state(rec, cfg), speeds, cfg, 2.0)
+    assert init.still  # the scenario starts standing
+    # roll/pitch from gravity and yaw from the first metres of travel match the simulator's device pose
+    true_rpy = quat_to_euler_rpy(sim.orientation_wxyz[0])
+    assert init.roll_rad == pytest.approx(true_rpy[0], abs=0.02)
+    assert init.pitch_rad == pytest.approx(true_rpy[1], abs=0.02)
+    assert abs(math.remainder(init.yaw_rad - true_rpy[2], math.tau)) < 0.05
+    res = {m: path_experiment(rec, init, m, speeds, config=cfg, window_s=2.0) for m in PATH_MODES}
+    print({m: round(r.rmse_m, 3) for m, r in res.items()}, "dead reckoning", dr.final_error_pct)
+    assert res["cnn"].rmse_m < 0.5 * res["none"].rmse_m
+    assert res["cnn"].rmse_m < 0.5
+    assert res["cnn"].fix_t_ns.size == 5  # 0, 17, 34, 51, 68 s
+    # with exact speeds the dead-reckoning error is heading drift from the simulated gyro bias (~9 %)
+    assert dr.distance_m == pytest.approx(path_length_m(sim.position_m), rel=0.05)
+    assert dr.final_error_pct < 15.0
+    assert dr.ate_m < 6.0
+
+
+def _check_keys(report: dict[str, Any]) -> None:
+    assert set(report) >= {"model", "sequences", "pooled", "config", "report_version"}
+    for seq in report["sequences"]:
+        assert set(seq) >= {"name", "duration_s", "distance_m", "speed", "path_rmse_m", "dead_reckoning"}
+        s = seq["speed"]
+        for key in ("rmse_mps", "rmse_const_mps", "rmse_mean_mps", "coverage_1sigma", "coverage_2sigma"):
+            assert math.isfinite(s[key]), key
+        assert s["n_windows"] > 0
+        assert s["by_mode"]
+        assert all(math.isfinite(v) for v in s["by_mode"].values())
+        assert all(math.isfinite(seq["path_rmse_m"][m]) for m in PATH_MODES)
+        assert all(math.isfinite(seq["path_rmse_m"][m]) for m in EXTRA_PATH_MODES)
+        for block in ("dead_reckoning", "dead_reckoning_no_gate"):
+            dr = seq[block]
+            assert all(math.isfinite(dr[k]) for k in ("final_error_m", "final_error_pct", "ate_m"))
+        gate = seq["dead_reckoning"]
+        assert gate["speeds_applied"] + gate["speeds_rejected_gate"] <= gate["speeds_in"]
+        assert gate["speeds_in"] > 0
+        assert 0.0 <= s["coverage_1sigma"] <= s["coverage_2sigma"] <= 1.0
+    pooled = report["pooled"]
+    for key in (
+        "speed_rmse_mps",
+        "speed_rmse_const_mps",
+        "dead_reckoning_final_error_pct_median",
+        "dead_reckoning_no_gate_final_error_pct_median",
+        "dead_reckoning_speeds_rejected_share",
+    ):
+        assert math.isfinite(pooled[key]), key
+    assert all(math.isfinite(pooled["path_rmse_m"][m]) for m in PATH_MODES)
+
+
+@pytest.fixture(scope="module")
+def fixture_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("advio_fixture")
+    for i, name in enumerate(("sim-a", "sim-b", "sim-c", "advio-02")):
+        write_advio_fixture(root / name, _sim("walk_stops", 26.0, seed=10 + i))
+    return root
+
+
+def test_shipped_model_report_has_documented_keys_and_in_sample_flag(
+    fixture_root: Path, tmp_path: Path
+) -> None:
+    cfg = EvalConfig(ground_truth="pose")
+    report = run_evaluation(
+        [fixture_root / "sim-a", fixture_root / "advio-02"], config=cfg, plots_dir=tmp_path / "plots"
+    )
+    json.dumps(report, allow_nan=False)  # strict JSON
+    _check_keys(report)
+    trained = read_metadata(default_model_path())["training"]["data"]["sequences"]
+    flags = {s["name"]: s["in_sample"] for s in report["sequences"]}
+    assert "advio-02" in trained
+    assert flags == {"sim-a": False, "advio-02": True}
+    assert report["model"]["source"] == "file"
+    pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+    per_sequence = [f"{kind}_{name}.png" for kind in ("speed", "paths") for name in ("sim-a", "advio-02")]
+    assert pngs == sorted(["scatter_by_mode.png", "error_histograms.png", *per_sequence])
+    assert all((tmp_path / "plots" / p).stat().st_size < 200_000 for p in pngs)
+    # the results page renders every pooled number of the report, and only figures that exist
+    page = _render_module().render(report, "plots", set(pngs))
+    assert f"{report['pooled']['speed_rmse_mps']:.3f}" in page
+    assert f"{report['pooled']['path_rmse_m']['cnn']:.2f}" in page
+    assert "(plots/paths_sim-a.png)" in page
+    assert "| advio-02 (in-sample) |" in page
+    assert "Protocol: one model file" in page
+
+
+def _render_module() -> Any:
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "render_results.py"
+    spec = importlib.util.spec_from_file_location("render_results", path)
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cross_validation_never_evaluates_a_sequence_with_its_own_model(
+    fixture_root: Path, tmp_path: Path
+) -> None:
+    tiny = TrainConfig(epochs=1, batch_size=32, max_train_windows=64, progress=False, num_threads=1)
+    cfg = EvalConfig(ground_truth="arkit", max_path_s=15.0)
+    cache = tmp_path / "folds"
+    kwargs: dict[str, Any] = {
+        "config": cfg,
+        "cross_validate": True,
+        "folds": 2,
+        "train_config": tiny,
+        "fold_cache_dir": cache,
+    }
+    report = run_evaluation([fixture_root], **kwargs)
+    _check_keys(report)
+    folds = report["model"]["folds"]
+    assert len(folds) == 2
+    names = sorted(s["name"] for s in report["sequences"])
+    assert sorted(n for f in folds for n in f["test_sequences"]) == names
+    for seq in report["sequences"]:
+        assert seq["in_sample"] is False
+        assert seq["name"] not in seq["model_training_sequences"]
+        meta = read_metadata(seq["model_path"])
+        assert seq["name"] not in meta["training"]["data"]["sequences"]
+        assert seq["name"] in meta["training"]["data"]["test_sequences"]
+        # the mean baseline is the fold's training mean, not the sequence's own
+        assert seq["speed"]["mean_baseline_source"] == "training"
+    for f in folds:
+        assert not set(f["test_sequences"]) & set(f["train_sequences"])
+        assert f["cached"] is False
+    mtimes = {p: p.stat().st_mtime_ns for p in cache.glob("*.safetensors")}
+    assert len(mtimes) == 2
+    again = run_evaluation([fixture_root / "sim-a", fixture_root / "sim-b", fixture_root / "sim-c"], **kwargs)
+    # another pool: only the fold whose training sequences (and settings) were seen before is reused
+    seen = {tuple(f["train_sequences"]) for f in folds}
+    assert [f["cached"] for f in again["model"]["folds"]] == [
+        tuple(f["train_sequences"]) in seen for f in again["model"]["folds"]
+    ]
+    assert any(f["cached"] for f in again["model"]["folds"])
+    assert not all(f["cached"] for f in again["model"]["folds"])
+    mtimes = {p: p.stat().st_mtime_ns for p in cache.glob("*.safetensors")}
+    third = run_evaluation([fixture_root], **kwargs)
+    assert all(f["cached"] is True for f in third["model"]["folds"])
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
+    assert [s["speed"]["rmse_mps"] for s in third["sequences"]] == [
+        s["speed"]["rmse_mps"] for s in report["sequences"]
+    ]
+
+
+def test_cli_evaluates_a_simulated_bag(tmp_path: Path) -> None:
+    from deep_speed_ins.bag_io import write_recording
+    from deep_speed_ins.cli import main
+
+    bag = tmp_path / "walk_bag"
+    write_recording(bag, _sim("walk_stops", 30.0, seed=21), ground_truth_every=2)
+    out = tmp_path / "report.json"
+    assert main(["evaluate", str(bag), "--json", str(out), "--fix-interval-s", "10", "--quiet"]) == 0
+    report = json.loads(out.read_text())
+    _check_keys(report)
+    (seq,) = report["sequences"]
+    assert seq["name"] == "walk_bag"
+    assert seq["path"]["n_fixes"] == 4  # 0, 10, 20, 30 s
+    assert seq["in_sample"] is False
+    assert seq["speed"]["rmse_mps"] < seq["speed"]["rmse_const_mps"]
+
+
+def test_cli_reports_a_missing_input_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from deep_speed_ins.cli import main
+
+    assert main(["evaluate", str(tmp_path / "nope"), "--json", str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("deep-speed-ins: error:")
+    assert "does not exist" in err
+    assert "\n" not in err

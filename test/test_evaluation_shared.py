@@ -1,0 +1,59 @@
+"""Evaluation harness on real recordings (../shared/data or $DEEP_SPEED_INS_DATA; skipped without it).
+
+The data is CC BY-NC: nothing read here is written into the repository (reports go to ``tmp_path``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import shared_data_dir
+
+from deep_speed_ins.datasets import resolve_data_dir
+from deep_speed_ins.evaluation import EvalConfig, load_recording, run_evaluation
+
+pytestmark = pytest.mark.shared_data
+
+
+def _data() -> Path:
+    return resolve_data_dir(shared_data_dir())
+
+
+def test_one_advio_sequence_gives_sane_finite_numbers() -> None:
+    cfg = EvalConfig(ground_truth="arkit", max_path_s=120.0)  # path experiments on the first 2 min
+    report = run_evaluation([_data() / "advio" / "advio-02"], config=cfg)
+    json.dumps(report, allow_nan=False)
+    (seq,) = report["sequences"]
+    assert seq["in_sample"] is True  # the shipped model trained on every shared sequence
+    s = seq["speed"]
+    assert s["n_windows"] > 300  # ~200 s at hop 0.5 s
+    assert 0.02 < s["rmse_mps"] < 0.3
+    assert s["rmse_mps"] < 0.6 * s["rmse_const_mps"]
+    assert 0.4 < s["coverage_1sigma"] <= s["coverage_2sigma"] <= 1.0
+    assert 60.0 < seq["distance_m"] < 300.0  # walking ~1.2 m/s for most of 120 s
+    paths = seq["path_rmse_m"]
+    assert all(math.isfinite(paths[m]) and paths[m] > 0.0 for m in ("none", "constant", "cnn"))
+    assert paths["cnn"] < 5.0
+    assert paths["ins_only"] > paths["cnn"]  # without ZUPTs or speeds the INS drifts between fixes
+    dr = seq["dead_reckoning"]
+    assert 0.0 < dr["final_error_pct"] < 60.0
+    assert 0.0 < dr["ate_m"] < 100.0
+    assert seq["path"]["init_still"] is True
+    assert seq["path"]["n_fixes"] == 8  # 0, 17, ..., 119 s
+    assert seq["path"]["duration_s"] == pytest.approx(120.0, abs=0.02)
+
+
+def test_aalto_recording_is_z_up_and_windows_match_training() -> None:
+    rec = load_recording(_data() / "aalto" / "swing-01", EvalConfig(hop_s=0.2))
+    assert len(rec.labelled) == 791  # the model card's count for swing-01 at hop 0.2 s
+    step = np.diff(rec.truth_position_m[:, 2])
+    # ENU z up: walking on one floor keeps the height within a metre or so
+    assert float(np.ptp(rec.truth_position_m[:, 2])) < 2.0
+    assert float(np.max(np.ptp(rec.truth_position_m[:, :2], axis=0))) > 10.0
+    assert np.all(np.isfinite(step))
+    assert np.all(np.diff(rec.imu_t_ns) > 0)
+    assert np.all(rec.imu_t_ns % 10_000_000 == 0)
