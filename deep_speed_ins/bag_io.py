@@ -19,11 +19,13 @@ one-line message.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import shutil
+import sqlite3
 import struct
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -41,20 +43,34 @@ from deep_speed_ins.geometry import quat_conj, quat_rotate
 from deep_speed_ins.simulator import SimRecording
 
 __all__ = [
+    "MSGTYPE_ACCEL_STAMPED",
     "MSGTYPE_IMU",
     "MSGTYPE_ODOMETRY",
     "MSGTYPE_SPEED",
+    "MSGTYPE_TWIST_STAMPED",
+    "MSGTYPE_VECTOR3_STAMPED",
     "STORAGES",
     "TOPIC_GROUND_TRUTH",
     "TOPIC_IMU",
     "TOPIC_ODOM",
     "TOPIC_SPEED",
+    "BagStream",
     "BagSummary",
     "BagWriter",
+    "DecodedVectors",
     "ImuArrays",
     "OdometryArrays",
+    "RawMessage",
     "SpeedArrays",
     "TopicSummary",
+    "decode_accel_batch",
+    "decode_gyro_batch",
+    "decode_imu_batch",
+    "decode_odometry_batch",
+    "encode_imu_batch",
+    "encode_odometry_batch",
+    "encode_speed_batch",
+    "encode_vector_batch",
     "imu_message",
     "odometry_message",
     "read_imu",
@@ -74,6 +90,9 @@ TOPIC_ODOM = "/odom"
 MSGTYPE_IMU = "sensor_msgs/msg/Imu"
 MSGTYPE_ODOMETRY = "nav_msgs/msg/Odometry"
 MSGTYPE_SPEED = "geometry_msgs/msg/TwistWithCovarianceStamped"
+MSGTYPE_ACCEL_STAMPED = "geometry_msgs/msg/AccelStamped"
+MSGTYPE_VECTOR3_STAMPED = "geometry_msgs/msg/Vector3Stamped"
+MSGTYPE_TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 
 STORAGES: tuple[str, ...] = ("mcap", "sqlite3")
 _PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
@@ -643,6 +662,31 @@ class BagWriter:
         )
         self._write(topic, MSGTYPE_SPEED, items)
 
+    def write_raw(self, batches: Sequence[tuple[str, str, ArrayLike, Sequence[bytes | memoryview]]]) -> None:
+        """Write already serialised CDR messages: ``(topic, msgtype, t_ns (n,), raws (n,))`` batches,
+        merged by log time ``t_ns`` (ties keep the order of ``batches``, then of each batch).
+
+        ``raws`` come from the ``encode_*_batch`` functions or straight from another bag.
+        """
+        conns = [self._connection(topic, msgtype) for topic, msgtype, _, _ in batches]
+        stamps = [_stamps(f"write_raw {topic}", t) for topic, _, t, _ in batches]
+        for (topic, _, _, raws), t in zip(batches, stamps, strict=True):
+            if len(raws) != t.shape[0]:
+                raise BagError(f"write_raw {topic}: {t.shape[0]} stamps but {len(raws)} messages")
+        if not stamps:
+            return
+        all_t = np.concatenate(stamps)
+        kind = np.concatenate([np.full(t.shape[0], k, dtype=np.int64) for k, t in enumerate(stamps)])
+        index = np.concatenate([np.arange(t.shape[0], dtype=np.int64) for t in stamps])
+        order = np.argsort(all_t, kind="stable")
+        write = self._writer.write
+        try:
+            rows = zip(all_t[order].tolist(), kind[order].tolist(), index[order].tolist(), strict=True)
+            for t_ns, k, i in rows:
+                write(conns[k], t_ns, batches[k][3][i])
+        except (WriterError, OSError) as err:
+            raise BagError(f"cannot write to {self.path}: {err}") from err
+
     def write_interleaved(self, streams: Sequence[tuple[str, str, Iterable[tuple[int, Message]]]]) -> None:
         """Write several ``(topic, msgtype, items)`` streams merged in stamp order.
 
@@ -842,3 +886,507 @@ def read_speed(path: str | Path, topic: str = TOPIC_SPEED) -> SpeedArrays:
         cov[:, 14].copy(),
         frame,
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# Streaming reads: bounded memory however long the bag, damaged sqlite3 bags read up to the damage.
+
+
+class RawMessage(NamedTuple):
+    """One serialised message: topic, type, log time (ns) and its CDR bytes."""
+
+    topic: str
+    msgtype: str
+    log_ns: int
+    data: bytes | memoryview
+
+
+def _stream_errors() -> tuple[type[BaseException], ...]:
+    """What reading a damaged bag can raise: rosbags' own errors, sqlite (stdlib and apsw), I/O."""
+    errors: list[type[BaseException]] = [*_READ_ERRORS, sqlite3.Error]
+    try:
+        import apsw  # noqa: PLC0415  (rosbags' sqlite driver; its errors escape mid-iteration)
+    except ImportError:  # pragma: no cover - rosbags depends on it
+        pass
+    else:
+        errors.append(apsw.Error)
+    return tuple(errors)
+
+
+def _db3_file(path: Path) -> Path | None:
+    if path.is_file():
+        return path if path.suffix == ".db3" else None
+    if path.is_dir():
+        files = sorted(path.glob("*.db3"))
+        return files[0] if files else None
+    return None
+
+
+class BagStream:
+    """Reads a bag's messages in log-time order, ``max_messages`` at a time; a context manager.
+
+    Memory stays bounded whatever the bag's length: rosbags reads mcap chunk by chunk and sqlite3
+    through a cursor, and :meth:`chunks` yields lists of at most ``max_messages`` :class:`RawMessage`.
+
+    ``topics`` (names) restricts reading; None reads everything. Damage is handled so that what can be
+    read is read:
+
+    * a bag that cannot be opened at all raises :class:`BagError` (one line);
+    * a sqlite3 bag that rosbags refuses (damaged pages, lost ``metadata.yaml``) is opened directly with
+      ``sqlite3`` (read-only, immutable) and read row by row (``salvaged`` is True);
+    * an error while reading (either storage) ends the iteration: :attr:`damage` then says where it
+      stopped (messages read, last log time, the error) instead of raising.
+    """
+
+    def __init__(self, path: str | Path, topics: Collection[str] | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise BagError(f"bag {self.path} does not exist")
+        self.storage = _storage_of(self.path)
+        self.salvaged = False
+        self.damage: str | None = None
+        self.messages_read = 0
+        self.last_log_ns = -1
+        self._wanted = None if topics is None else frozenset(topics)
+        self._reader: Reader | None = None
+        self._db: sqlite3.Connection | None = None
+        self._db_topics: dict[int, tuple[str, str]] = {}
+        try:
+            reader = Reader(self.path)
+            reader.open()
+        except _stream_errors() as err:
+            db3 = _db3_file(self.path)
+            if db3 is None:
+                raise BagError(f"cannot open bag {self.path}: {_one_line(err)}") from err
+            self._open_salvage(db3, err)
+        else:
+            self._reader = reader
+            try:
+                self.topics = tuple(
+                    TopicSummary(name, info.msgtype or "", int(info.msgcount))
+                    for name, info in sorted(reader.topics.items())
+                )
+                count = reader.message_count
+                self.start_ns = int(reader.start_time) if count else 0
+                self.end_ns = int(reader.end_time) - 1 if count else 0
+            except _stream_errors() as err:
+                self.close()
+                raise BagError(f"cannot read bag {self.path}: {_one_line(err)}") from err
+
+    def _open_salvage(self, db3: Path, first_error: BaseException) -> None:
+        """Open a sqlite3 bag that rosbags refused, with the stdlib driver; topics must be readable."""
+        try:
+            db = sqlite3.connect(f"file:{db3}?mode=ro&immutable=1", uri=True)
+            rows = db.execute("SELECT id, name, type FROM topics ORDER BY id").fetchall()
+        except sqlite3.Error as err:
+            raise BagError(
+                f"cannot open bag {self.path}: {_one_line(first_error)} (sqlite3: {_one_line(err)})"
+            ) from err
+        self._db = db
+        self.storage = "sqlite3"
+        self.salvaged = True
+        self._db_topics = {int(i): (str(name), str(msgtype)) for i, name, msgtype in rows}
+        counts: dict[int, int] = {}
+        try:
+            for topic_id, n in db.execute("SELECT topic_id, count(*) FROM messages GROUP BY topic_id"):
+                counts[int(topic_id)] = int(n)
+            span = db.execute("SELECT MIN(timestamp), MAX(timestamp) FROM messages").fetchone()
+        except sqlite3.Error:
+            span = (None, None)  # the counts are unknown; reading still goes as far as it can
+        found = [TopicSummary(name, kind, counts.get(i, 0)) for i, (name, kind) in self._db_topics.items()]
+        self.topics = tuple(sorted(found, key=lambda t: t.name))
+        self.start_ns = int(span[0]) if span[0] is not None else 0
+        self.end_ns = int(span[1]) if span[1] is not None else 0
+
+    @property
+    def message_count(self) -> int:
+        """Messages on the selected topics according to the bag's index (0 when unknown)."""
+        return sum(t.count for t in self.topics if self._wanted is None or t.name in self._wanted)
+
+    def msgtype(self, topic: str) -> str | None:
+        """Type of ``topic``, None when the bag has no such topic."""
+        return next((t.msgtype for t in self.topics if t.name == topic), None)
+
+    def __enter__(self) -> BagStream:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the bag (idempotent)."""
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            with contextlib.suppress(*_stream_errors()):
+                reader.close()
+        db, self._db = self._db, None
+        if db is not None:
+            db.close()
+
+    def _raw_rosbags(self) -> Iterator[RawMessage]:
+        assert self._reader is not None
+        conns = [c for c in self._reader.connections if self._wanted is None or c.topic in self._wanted]
+        if not conns:
+            return
+        for conn, t_ns, raw in self._reader.messages(connections=conns):
+            yield RawMessage(conn.topic, conn.msgtype, int(t_ns), raw)
+
+    def _raw_sqlite(self) -> Iterator[RawMessage]:
+        assert self._db is not None
+        ids = [i for i, (name, _) in self._db_topics.items() if self._wanted is None or name in self._wanted]
+        if not ids:
+            return
+        marks = ",".join("?" for _ in ids)
+        base = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks})"
+        try:
+            cursor = self._db.execute(base + " ORDER BY timestamp", ids)
+        except sqlite3.Error:
+            cursor = self._db.execute(base + " ORDER BY id", ids)  # a damaged timestamp index
+        topics = self._db_topics
+        for topic_id, t_ns, raw in cursor:
+            name, msgtype = topics[int(topic_id)]
+            yield RawMessage(name, msgtype, int(t_ns), raw)
+
+    def chunks(self, max_messages: int = 4096) -> Iterator[list[RawMessage]]:
+        """Lists of at most ``max_messages`` messages, in log-time order; stops early on damage."""
+        if max_messages < 1:
+            raise BagError(f"max_messages must be >= 1, got {max_messages}")
+        source = self._raw_sqlite() if self._db is not None else self._raw_rosbags()
+        chunk: list[RawMessage] = []
+        errors = _stream_errors()
+        while True:
+            try:
+                msg = next(source)
+            except StopIteration:
+                break
+            except errors as err:
+                where = f"log time {self.last_log_ns} ns" if self.last_log_ns >= 0 else "the first message"
+                self.damage = (
+                    f"bag {self.path} is damaged: reading stopped after {self.messages_read} messages "
+                    f"(at {where}): {_one_line(err)}"
+                )
+                break
+            chunk.append(msg)
+            self.messages_read += 1
+            self.last_log_ns = msg.log_ns
+            if len(chunk) >= max_messages:
+                yield chunk
+                chunk = []
+        if chunk:
+            yield chunk
+
+
+# --------------------------------------------------------------------------------------------------
+# Fast batch codecs: CDR (little endian) of fixed-layout messages with numpy, one array per batch.
+#
+# Every message used here is a header (stamp: int32 sec, uint32 nanosec; frame_id string), maybe more
+# strings, then only float64 fields. With equal string lengths the layout is the same for every message
+# of a batch, so a batch is an ``(n, bytes)`` array. Anything else (big-endian, varying frame ids,
+# malformed data) falls back to rosbags, message by message; the results are identical either way.
+
+_CDR_LE = b"\x00\x01\x00\x00"
+_IMU_DOUBLES = 37  # orientation 4, covariance 9, angular velocity 3, covariance 9, acceleration 3, cov 9
+_ODOM_DOUBLES = 85  # position 3, orientation 4, pose covariance 36, linear 3, angular 3, twist covariance 36
+_SPEED_DOUBLES = 42  # linear 3, angular 3, covariance 36
+_VECTOR_DOUBLES = {MSGTYPE_ACCEL_STAMPED: 6, MSGTYPE_VECTOR3_STAMPED: 3, MSGTYPE_TWIST_STAMPED: 6}
+_ACCEL_SLICE = {MSGTYPE_ACCEL_STAMPED: slice(0, 3), MSGTYPE_VECTOR3_STAMPED: slice(0, 3)}
+_GYRO_SLICE = {MSGTYPE_TWIST_STAMPED: slice(3, 6), MSGTYPE_VECTOR3_STAMPED: slice(0, 3)}
+
+
+class DecodedVectors(NamedTuple):
+    """A decoded batch of ``offered`` messages: t_ns (m,) header stamps, values (m, k), frame_id of the
+    first decoded message, and rows (m,): the position of each decoded message in the batch
+    (undecodable messages are dropped, so ``m <= offered``)."""
+
+    t_ns: IntArray
+    values: FloatArray
+    frame_id: str
+    rows: IntArray
+    offered: int
+
+    @property
+    def undecodable(self) -> int:
+        """Messages that could not be decoded."""
+        return self.offered - int(self.rows.shape[0])
+
+
+def _strings_layout(strings: Sequence[str]) -> tuple[bytes, int]:
+    """Payload bytes from offset 8 (after the stamp) to the first float64, and that offset."""
+    buf = bytearray()
+    off = 8
+    for text in strings:
+        pad = -off % 4
+        buf += b"\0" * pad
+        data = text.encode() + b"\0"
+        buf += struct.pack("<I", len(data)) + data
+        off += pad + 4 + len(data)
+    pad = -off % 8
+    buf += b"\0" * pad
+    return bytes(buf), off + pad
+
+
+def _encode_rows(t_ns: IntArray, strings: Sequence[str], doubles: FloatArray) -> list[memoryview]:
+    """CDR messages ``header(t, strings[0]) + strings[1:] + doubles (n, k)``, one memoryview each."""
+    n, k = doubles.shape
+    if t_ns.shape != (n,):
+        raise BagError(f"encode: {t_ns.shape[0]} stamps for {n} messages")
+    if n and (t_ns.min() < 0 or t_ns.max() // _NS_PER_S >= 2**31):
+        raise BagError("encode: stamps must be non-negative and below 2**31 s")
+    prefix, off = _strings_layout(strings)
+    width = 4 + off + 8 * k
+    rows = np.zeros((n, width), dtype=np.uint8)
+    rows[:, 0:4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
+    sec, nanosec = np.divmod(t_ns, _NS_PER_S)
+    rows[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(n, 4)
+    rows[:, 8:12] = nanosec.astype("<u4").view(np.uint8).reshape(n, 4)
+    rows[:, 12 : 4 + off] = np.frombuffer(prefix, dtype=np.uint8)
+    rows[:, 4 + off :] = np.ascontiguousarray(doubles, dtype="<f8").view(np.uint8).reshape(n, 8 * k)
+    view = memoryview(rows.tobytes())
+    return [view[i * width : (i + 1) * width] for i in range(n)]
+
+
+def _decode_rows(raws: Sequence[bytes | memoryview], n_strings: int, n_doubles: int) -> DecodedVectors | None:
+    """Vectorised decode of a uniform batch; None when the batch is not uniform (use the fallback)."""
+    n = len(raws)
+    if n == 0:
+        return DecodedVectors(np.zeros(0, np.int64), np.zeros((0, n_doubles)), "", np.zeros(0, np.int64), 0)
+    first = bytes(raws[0])
+    width = len(first)
+    if first[:4] != _CDR_LE or any(len(r) != width for r in raws):
+        return None
+    strings: list[str] = []
+    off = 8
+    for _ in range(n_strings):
+        off += -off % 4
+        if 4 + off + 4 > width:
+            return None
+        (length,) = struct.unpack_from("<I", first, 4 + off)
+        if length < 1 or 4 + off + 4 + length > width:
+            return None
+        strings.append(first[4 + off + 4 : 4 + off + 3 + length].decode(errors="replace"))
+        off += 4 + length
+    off += -off % 8
+    if width != 4 + off + 8 * n_doubles:
+        return None
+    rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(n, width)
+    if not np.array_equal(rows[:, 0:4], np.broadcast_to(rows[0, 0:4], (n, 4))):
+        return None
+    # Every row must have the first row's string lengths, or its doubles would sit elsewhere.
+    pos = 8
+    for text in strings:
+        pos += -pos % 4
+        lengths = np.ascontiguousarray(rows[:, 4 + pos : 8 + pos]).view("<u4").reshape(n)
+        if not np.all(lengths == len(text.encode()) + 1):
+            return None
+        pos += 4 + len(text.encode()) + 1
+    sec = np.ascontiguousarray(rows[:, 4:8]).view("<i4").reshape(n).astype(np.int64)
+    nanosec = np.ascontiguousarray(rows[:, 8:12]).view("<u4").reshape(n).astype(np.int64)
+    values = np.ascontiguousarray(rows[:, 4 + off :]).view("<f8").reshape(n, n_doubles).astype(np.float64)
+    frame = strings[0] if strings else ""
+    return DecodedVectors(sec * _NS_PER_S + nanosec, values, frame, np.arange(n, dtype=np.int64), n)
+
+
+def _decode_fallback(
+    raws: Sequence[bytes | memoryview], msgtype: str, extract: Callable[[Message], Sequence[float]], k: int
+) -> DecodedVectors:
+    """Message-by-message decode with rosbags; undecodable messages are dropped and counted."""
+    store = typestore()
+    t = np.empty(len(raws), dtype=np.int64)
+    values = np.empty((len(raws), k))
+    index = np.empty(len(raws), dtype=np.int64)
+    frame = ""
+    m = 0
+    for i, raw in enumerate(raws):
+        try:
+            msg: Message = store.deserialize_cdr(raw, msgtype)
+            row = extract(msg)
+            stamp = _stamp_ns(msg.header)
+        except Exception:  # any malformed CDR: the message is dropped and counted
+            continue
+        if m == 0:
+            frame = str(msg.header.frame_id)
+        t[m] = stamp
+        values[m] = row
+        index[m] = i
+        m += 1
+    return DecodedVectors(t[:m], values[:m], frame, index[:m], len(raws))
+
+
+def _xyz_of(v: Message) -> tuple[float, float, float]:
+    return (float(v.x), float(v.y), float(v.z))
+
+
+def decode_imu_batch(raws: Sequence[bytes | memoryview]) -> DecodedVectors:
+    """``sensor_msgs/Imu`` CDR messages -> values (n, 6) ``[gx, gy, gz, ax, ay, az]`` (header stamps)."""
+    fast = _decode_rows(raws, 1, _IMU_DOUBLES)
+    if fast is not None:
+        v = fast.values
+        return fast._replace(values=np.ascontiguousarray(np.hstack((v[:, 13:16], v[:, 25:28]))))
+    return _decode_fallback(
+        raws,
+        MSGTYPE_IMU,
+        lambda m: (*_xyz_of(m.angular_velocity), *_xyz_of(m.linear_acceleration)),
+        6,
+    )
+
+
+def _vector_batch(
+    raws: Sequence[bytes | memoryview], msgtype: str, slices: dict[str, slice], what: str
+) -> DecodedVectors:
+    if msgtype not in slices:
+        raise BagError(f"cannot read a {what} from {msgtype}; expected one of {', '.join(sorted(slices))}")
+    part = slices[msgtype]
+    fast = _decode_rows(raws, 1, _VECTOR_DOUBLES[msgtype])
+    if fast is not None:
+        return fast._replace(values=np.ascontiguousarray(fast.values[:, part]))
+
+    def extract(m: Message) -> Sequence[float]:
+        if msgtype == MSGTYPE_ACCEL_STAMPED:
+            return _xyz_of(m.accel.linear)
+        if msgtype == MSGTYPE_TWIST_STAMPED:
+            return _xyz_of(m.twist.angular)
+        return _xyz_of(m.vector)
+
+    return _decode_fallback(raws, msgtype, extract, 3)
+
+
+def decode_accel_batch(raws: Sequence[bytes | memoryview], msgtype: str) -> DecodedVectors:
+    """Accelerometer messages (``AccelStamped``: ``accel.linear``; ``Vector3Stamped``) -> values (n, 3)."""
+    return _vector_batch(raws, msgtype, _ACCEL_SLICE, "accelerometer")
+
+
+def decode_gyro_batch(raws: Sequence[bytes | memoryview], msgtype: str) -> DecodedVectors:
+    """Gyroscope messages (``TwistStamped``: ``twist.angular``; ``Vector3Stamped``) -> values (n, 3)."""
+    return _vector_batch(raws, msgtype, _GYRO_SLICE, "gyroscope")
+
+
+def decode_odometry_batch(raws: Sequence[bytes | memoryview]) -> tuple[IntArray, FloatArray, FloatArray]:
+    """``nav_msgs/Odometry`` messages -> t_ns (n,), position_m (n, 3), orientation_wxyz (n, 4).
+
+    Undecodable messages are dropped.
+    """
+    fast = _decode_rows(raws, 2, _ODOM_DOUBLES)
+    if fast is None:
+
+        def extract(m: Message) -> Sequence[float]:
+            p, o = m.pose.pose.position, m.pose.pose.orientation
+            return (p.x, p.y, p.z, o.w, o.x, o.y, o.z)
+
+        slow = _decode_fallback(raws, MSGTYPE_ODOMETRY, extract, 7)
+        return slow.t_ns, slow.values[:, 0:3].copy(), slow.values[:, 3:7].copy()
+    v = fast.values
+    q = np.ascontiguousarray(np.hstack((v[:, 6:7], v[:, 3:6])))  # CDR order x y z w -> w x y z
+    return fast.t_ns, np.ascontiguousarray(v[:, 0:3]), q
+
+
+def encode_imu_batch(
+    t_ns: ArrayLike,
+    gyro_rad_s: ArrayLike,
+    accel_mps2: ArrayLike,
+    *,
+    frame_id: str = "imu_link",
+    gyro_variance: ArrayLike | None = None,
+    accel_variance: ArrayLike | None = None,
+) -> list[memoryview]:
+    """``sensor_msgs/Imu`` CDR messages (the layout of :func:`imu_message` without an orientation:
+    identity quaternion, ``orientation_covariance[0] = -1``); gyro/accel (n, 3), variances a scalar, (3,)
+    or (n, 3) on the covariance diagonals (None: zeros, unknown)."""
+    t = _stamps("encode_imu_batch", t_ns)
+    n = t.shape[0]
+    doubles = np.zeros((n, _IMU_DOUBLES))
+    doubles[:, 3] = 1.0  # w of the identity quaternion (CDR order x y z w)
+    doubles[:, 4] = _UNKNOWN_VARIANCE
+    doubles[:, 13:16] = _rows("encode_imu_batch", "gyro_rad_s", gyro_rad_s, n, 3)
+    doubles[:, 25:28] = _rows("encode_imu_batch", "accel_mps2", accel_mps2, n, 3)
+    for variance, start in ((gyro_variance, 16), (accel_variance, 28)):
+        diag = _diag_variances("encode_imu_batch", "variance", variance, n)
+        if diag is not None:
+            doubles[:, start : start + 9] = diag
+    return _encode_rows(t, [frame_id], doubles)
+
+
+def encode_odometry_batch(
+    t_ns: ArrayLike,
+    position_m: ArrayLike,
+    orientation_wxyz: ArrayLike,
+    velocity_body_mps: ArrayLike,
+    angular_rate_body_rad_s: ArrayLike,
+    *,
+    pose_covariance: ArrayLike | None = None,
+    twist_covariance: ArrayLike | None = None,
+    frame_id: str = "odom",
+    child_frame_id: str = "base_link",
+) -> list[memoryview]:
+    """``nav_msgs/Odometry`` CDR messages, the layout of :func:`odometry_message`: position (n, 3),
+    orientation (n, 4) ``[w, x, y, z]``, body twist (n, 3) + (n, 3), covariances (6, 6) or (n, 6, 6)."""
+    t = _stamps("encode_odometry_batch", t_ns)
+    n = t.shape[0]
+    q = _rows("encode_odometry_batch", "orientation_wxyz", orientation_wxyz, n, 4)
+    doubles = np.zeros((n, _ODOM_DOUBLES))
+    doubles[:, 0:3] = _rows("encode_odometry_batch", "position_m", position_m, n, 3)
+    doubles[:, 3:6] = q[:, 1:4]
+    doubles[:, 6] = q[:, 0]
+    doubles[:, 43:46] = _rows("encode_odometry_batch", "velocity_body_mps", velocity_body_mps, n, 3)
+    doubles[:, 46:49] = _rows("encode_odometry_batch", "angular_rate", angular_rate_body_rad_s, n, 3)
+    for cov, start in ((pose_covariance, 7), (twist_covariance, 49)):
+        full = _matrices("encode_odometry_batch", "covariance", cov, n)
+        if full is not None:
+            doubles[:, start : start + 36] = full
+    return _encode_rows(t, [frame_id, child_frame_id], doubles)
+
+
+def encode_speed_batch(
+    t_ns: ArrayLike,
+    speed_mps: ArrayLike,
+    variance_mps2: ArrayLike,
+    *,
+    frame_id: str = "imu_link",
+    horizontal: tuple[ArrayLike, ArrayLike] | None = None,
+    vertical: tuple[ArrayLike, ArrayLike] | None = None,
+    node_layout: bool = False,
+) -> list[memoryview]:
+    """Speed CDR messages, the layout of :func:`speed_message` (NaN, variance -1 where not provided).
+
+    ``node_layout``: the angular part and its variances 0 instead of NaN / -1, as ``speed_node``
+    publishes them (:mod:`deep_speed_ins.nodes.conversions`); the linear part is the same.
+    """
+    t = _stamps("encode_speed_batch", t_ns)
+    n = t.shape[0]
+    speed = np.asarray(speed_mps, dtype=np.float64)
+    var = np.asarray(variance_mps2, dtype=np.float64)
+    if speed.shape != (n,) or var.shape != (n,):
+        raise BagError(f"encode_speed_batch: speed_mps and variance_mps2 must have shape ({n},)")
+    doubles = np.zeros((n, _SPEED_DOUBLES))
+    doubles[:, 0] = speed
+    doubles[:, 1:3] = math.nan
+    doubles[:, 6] = var
+    doubles[:, 6 + np.array([7, 14])] = _UNKNOWN_VARIANCE
+    if not node_layout:
+        doubles[:, 3:6] = math.nan
+        doubles[:, 6 + np.array([21, 28, 35])] = _UNKNOWN_VARIANCE
+    for part, column, cov_index in ((horizontal, 1, 7), (vertical, 2, 14)):
+        comp = _component("encode_speed_batch", "component", part, n)
+        if comp is not None:
+            doubles[:, column] = comp[0]
+            doubles[:, 6 + cov_index] = comp[1]
+    return _encode_rows(t, [frame_id], doubles)
+
+
+def encode_vector_batch(
+    msgtype: str, t_ns: ArrayLike, vectors: ArrayLike, *, frame_id: str = "imu_link"
+) -> list[memoryview]:
+    """Split-IMU CDR messages: ``AccelStamped`` (``accel.linear``), ``TwistStamped`` (``twist.angular``)
+    or ``Vector3Stamped`` (``vector``) holding ``vectors`` (n, 3); the other half of a message is zero."""
+    if msgtype not in _VECTOR_DOUBLES:
+        raise BagError(f"encode_vector_batch: {msgtype} is not one of {', '.join(sorted(_VECTOR_DOUBLES))}")
+    t = _stamps("encode_vector_batch", t_ns)
+    n = t.shape[0]
+    doubles = np.zeros((n, _VECTOR_DOUBLES[msgtype]))
+    column = 3 if msgtype == MSGTYPE_TWIST_STAMPED else 0
+    doubles[:, column : column + 3] = _rows("encode_vector_batch", "vectors", vectors, n, 3)
+    return _encode_rows(t, [frame_id], doubles)

@@ -33,6 +33,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "replay",
     "play",
     "import_cmd",
+    "evaluate",
 )
 """Modules of :mod:`deep_speed_ins.commands`, in the order ``--help`` lists them."""
 

@@ -106,25 +106,28 @@ def test_ctrl_c_exits_130(
 
 
 def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The offline demo (the live one over DDS is exercised by test_bag_replay_nodes)."""
     out_dir = tmp_path / "demo-out"
-    assert cli.main(["demo", "--out", str(out_dir)]) == 0
+    assert cli.main(["demo", "--out", str(out_dir), "--offline"]) == 0
     first = capsys.readouterr().out
     bag = out_dir / "walk.mcap"
     summary = summarize_bag(bag)
     assert summary.count(TOPIC_IMU) > 5900
     assert summary.count(TOPIC_GROUND_TRUTH) == 6001
     assert summary.duration_s == pytest.approx(60.0, abs=0.01)
-    for word in ("standing", "walking", "stairs", "turn", TOPIC_IMU, TOPIC_GROUND_TRUTH, "Walked"):
+    for word in ("standing", "walking", "stairs", "turn", TOPIC_IMU, TOPIC_GROUND_TRUTH, "Walked", "baseline"):
         assert word in first
+    for name in ("odometry.mcap", "baseline_constant.mcap", "demo.png", "summary.json"):
+        assert (out_dir / name).exists(), name
     (bag / "stale.txt").write_text("from an old run")
-    assert cli.main(["demo", "--out", str(out_dir)]) == 0
+    assert cli.main(["demo", "--out", str(out_dir), "--offline"]) == 0
     assert not (bag / "stale.txt").exists()
     assert capsys.readouterr().out == first  # deterministic
     # Something at OUT/walk.mcap that is not a bag is never removed.
     other = tmp_path / "other"
     other.mkdir()
     (other / "walk.mcap").write_text("my notes")
-    assert cli.main(["demo", "--out", str(other)]) == 2
+    assert cli.main(["demo", "--out", str(other), "--offline"]) == 2
     assert "not removing" in _one_error_line(capsys.readouterr().err)
     assert (other / "walk.mcap").read_text() == "my notes"
 

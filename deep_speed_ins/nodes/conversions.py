@@ -54,6 +54,7 @@ __all__ = [
     "gyro_msg_to_arrays",
     "imu_msg_to_arrays",
     "ns_to_stamp",
+    "speed_measurement_to_msg",
     "speed_msg_to_measurement",
     "speed_to_msg",
     "stamp_to_ns",
@@ -143,6 +144,26 @@ def speed_to_msg(
     msg.twist.twist.linear.z = v_val
     cov = np.zeros(36, dtype=np.float64)
     cov[0] = float(variance_mps2)
+    cov[7] = h_var
+    cov[14] = v_var
+    msg.twist.covariance = cov
+    return msg
+
+
+def speed_measurement_to_msg(measurement: SpeedMeasurement, frame_id: str) -> TwistWithCovarianceStamped:
+    """The speed message of a :class:`~deep_speed_ins.ekf.SpeedMeasurement` (what the speed pipeline
+    produces; ``header.stamp`` = its ``t_end_ns``), the layout of :func:`speed_to_msg`."""
+    m = measurement
+    msg = TwistWithCovarianceStamped()
+    msg.header.stamp = ns_to_stamp(m.t_end_ns)
+    msg.header.frame_id = frame_id
+    h_val, h_var = _component(m.horizontal_mps, m.horizontal_variance_mps2)
+    v_val, v_var = _component(m.vertical_mps, m.vertical_variance_mps2)
+    msg.twist.twist.linear.x = float(m.speed_mps)
+    msg.twist.twist.linear.y = h_val
+    msg.twist.twist.linear.z = v_val
+    cov = np.zeros(36, dtype=np.float64)
+    cov[0] = float(m.variance_mps2)
     cov[7] = h_var
     cov[14] = v_var
     msg.twist.covariance = cov

@@ -19,6 +19,11 @@ still), reports WARN in diagnostics, and returns to the CNN speeds as soon as on
 A backward jump of the IMU stamps beyond ``backward_jump_reset_s`` (a looped bag) resets the stream and
 the filter and is logged and counted; a forward jump is a gap (the stream restarts its windows, the
 filter inflates its covariance). This module never imports torch.
+
+The node is a shell: everything above except the ROS plumbing is
+:class:`~deep_speed_ins.pipeline.OdometryPipeline`, the code ``deep-speed-ins replay`` runs offline.
+A speed received before the filter reached its window end waits in the pipeline and is applied right
+after the sample at that end, one received later is applied by the filter's rollback.
 """
 
 from __future__ import annotations
@@ -29,7 +34,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistWithCovarianceStamped
@@ -41,9 +45,8 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
-from deep_speed_ins.ekf import InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf import SpeedMode
 from deep_speed_ins.errors import ConfigError, DeepSpeedInsError
-from deep_speed_ins.imu_stream import ImuStream
 from deep_speed_ins.nodes.conversions import (
     estimate_to_odometry,
     estimate_to_transform,
@@ -59,6 +62,7 @@ from deep_speed_ins.nodes.diagnostics import (
 )
 from deep_speed_ins.nodes.imu_input import ImuInput
 from deep_speed_ins.nodes.parameters import EKF_NODE_SPECS, declare_and_read, ekf_node_parameters
+from deep_speed_ins.pipeline import OdometryPipeline, warm_up
 
 __all__ = ["EXIT_CONFIG_ERROR", "EkfNode", "main"]
 
@@ -110,24 +114,19 @@ class EkfNode(Node):
         params = ekf_node_parameters(declare_and_read(self, EKF_NODE_SPECS))
         self._params = params
         self._tf = _make_tf_broadcaster(self) if params.node.publish_tf else None
-        self._ekf = InsEkf(params.ekf)
+        warm_up(params.stream, params.ekf)  # load the filter's kernels before the first IMU message
+        self._pipeline = OdometryPipeline(
+            params.stream,
+            params.ekf,
+            speed_timeout_s=params.node.speed_timeout_s,
+            publish_rate_hz=params.node.publish_rate_hz,
+            device_to_body_rpy_rad=params.inputs.device_to_body_rpy_rad,
+        )
         self._mode = params.ekf.speed_mode
         self._window_ns = params.stream.window_ns
-        self._hop_ns = params.stream.hop_ns
-        self._timeout_ns = round(params.node.speed_timeout_s * 1e9)
-        rate = params.node.publish_rate_hz
-        self._publish_period_ns = round(1e9 / rate) if rate > 0.0 else 0
-        self._last_publish_bucket: int | None = None
-        self._counter_base: dict[str, int] = {}
-        self._time_resets = 0
         self._odom_published = 0
         self._speed_msgs_in = 0
         self._speed_errors = 0
-        self._non_finite_resets = 0
-        self._fallback_speeds = 0
-        self._fallback_entries = 0
-        self._fallback_active = False
-        self._speed_ref_ns: int | None = None
         self._latency = LatencyStats()
 
         filter_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
@@ -137,7 +136,7 @@ class EkfNode(Node):
         self._input = ImuInput(
             self,
             params.inputs,
-            ImuStream(params.stream, emit_samples=True, emit_windows=False),
+            self._pipeline,
             callback_group=filter_group,
             on_output=self._on_stream_output,
             on_time_reset=self._on_time_reset,
@@ -168,123 +167,74 @@ class EkfNode(Node):
             if self.context.ok():
                 raise
 
-    def _filter_counters(self) -> dict[str, int]:
-        """Filter counters summed over resets (``InsEkf.reset`` zeroes its own)."""
-        current = self._ekf.counters
-        return {k: v + self._counter_base.get(k, 0) for k, v in current.items()}
-
-    def _reset_filter(self) -> None:
-        self._counter_base = self._filter_counters()
-        self._ekf.reset()
-        self._fallback_active = False
-        self._speed_ref_ns = None
-        self._last_publish_bucket = None
+    def _log_events(self) -> None:
+        """Log what the pipeline reported (fallback on/off, non-finite resets; clock resets are logged by
+        :meth:`_on_time_reset`)."""
+        for event in self._pipeline.pop_events():
+            if event.kind in ("fallback_on", "non_finite_reset"):
+                (self._log.warning if event.kind == "fallback_on" else self._log.error)(event.detail)
+            elif event.kind == "fallback_off":
+                self._log.info(event.detail)
 
     def _on_time_reset(self) -> None:
-        """The IMU clock jumped back (looped bag): start the filter over."""
-        self._time_resets += 1
-        self._reset_filter()
+        """The IMU clock jumped back (looped bag): the pipeline restarts the filter at the next sample."""
         self._log.warning("IMU stamps jumped backward (clock reset, e.g. a looped bag): filter reset")
 
     def _on_stream_output(self, arrival_ns: int) -> None:
-        """Run the filter over the grid samples the last IMU message produced (under the input lock)."""
-        samples = self._input.stream.pop_samples()
-        for k in range(samples.t_ns.shape[0]):
-            t_ns = int(samples.t_ns[k])
-            self._ekf.on_imu(t_ns, samples.gyro_rad_s[k], samples.accel_mps2[k])
-            if not self._ekf.initialized:
-                continue
-            if self._mode is SpeedMode.CNN:
-                self._speed_watchdog(t_ns)
-            self._publish_odom(t_ns, arrival_ns)
-
-    def _speed_watchdog(self, t_ns: int) -> None:
-        """Enter the constant pseudo-speed fallback when speeds stop; apply it while active."""
-        if self._speed_ref_ns is None or t_ns < self._speed_ref_ns:
-            self._speed_ref_ns = t_ns
-        if not self._fallback_active and t_ns - self._speed_ref_ns > self._timeout_ns:
-            self._fallback_active = True
-            self._fallback_entries += 1
-            self._log.warning(
-                f"no speed for {(t_ns - self._speed_ref_ns) / 1e9:.1f} s: constant pseudo-speed "
-                f"{self._params.ekf.constant_speed_mps:g} m/s until speeds resume"
-            )
-        if self._fallback_active and t_ns % self._hop_ns == 0 and not self._ekf.is_still:
-            cfg = self._params.ekf
-            pseudo = SpeedMeasurement(
-                t_ns - self._window_ns, t_ns, cfg.constant_speed_mps, cfg.constant_speed_sigma_mps**2
-            )
-            if self._ekf.on_speed(pseudo).accepted:
-                self._fallback_speeds += 1
-
-    def _publish_odom(self, t_ns: int, arrival_ns: int) -> None:
-        if self._publish_period_ns:
-            bucket = t_ns // self._publish_period_ns
-            if bucket == self._last_publish_bucket:
-                return
-            self._last_publish_bucket = bucket
-        estimate = self._ekf.estimate()
-        if not (np.all(np.isfinite(estimate.position_m)) and np.all(np.isfinite(estimate.pose_covariance))):
-            self._non_finite_resets += 1
-            self._log.error("filter state became non-finite: filter reset")
-            self._reset_filter()
-            return
+        """Run the pipeline over what the last IMU message produced and publish (under the input lock)."""
+        rows = self._pipeline.process()
         frame, child = self._params.node.odom_frame_id, self._params.node.base_frame_id
-        self._send(self._odom_pub.publish, estimate_to_odometry(estimate, frame, child))
-        if self._tf is not None:
-            self._send(self._tf.sendTransform, estimate_to_transform(estimate, frame, child))
-        self._odom_published += 1
-        self._latency.add((time.monotonic_ns() - arrival_ns) / 1e6)
+        for estimate in rows.rows():
+            self._send(self._odom_pub.publish, estimate_to_odometry(estimate, frame, child))
+            if self._tf is not None:
+                self._send(self._tf.sendTransform, estimate_to_transform(estimate, frame, child))
+            self._odom_published += 1
+            self._latency.add((time.monotonic_ns() - arrival_ns) / 1e6)
+        self._log_events()
 
     def _on_speed(self, msg: TwistWithCovarianceStamped) -> None:
         with self._input.lock:
             self._speed_msgs_in += 1
             try:
                 measurement = speed_msg_to_measurement(msg, self._window_ns)
-                self._ekf.on_speed(measurement)
+                self._pipeline.push_speed(measurement)
             except Exception as err:  # never die on data: count, log, go on
                 self._speed_errors += 1
                 self._log.error(f"speed message could not be used: {err}")
                 return
-            if not (math.isfinite(measurement.speed_mps) and math.isfinite(measurement.variance_mps2)):
-                return
-            t_end = measurement.t_end_ns
-            if self._speed_ref_ns is None or t_end > self._speed_ref_ns:
-                self._speed_ref_ns = t_end
-            if self._fallback_active:
-                self._fallback_active = False
-                self._log.info("speeds resumed: constant pseudo-speed fallback ended")
+            self._log_events()
 
     # ------------------------------------------------------------------------------------- diagnostics
 
     def _filter_status(self) -> tuple[int, dict[str, object], str]:
         with self._input.lock:
-            counters = self._filter_counters()
-            nis = self._ekf.nis_summary()
-            initialized = self._ekf.initialized
-            t_ns = self._ekf.t_ns
-            fallback = self._fallback_active
-            speed_age_s = (
-                (t_ns - self._speed_ref_ns) / 1e9
-                if self._speed_ref_ns is not None and initialized
-                else math.nan
-            )
+            pipe = self._pipeline
+            counters = pipe.counters
+            nis = pipe.ekf.nis_summary()
+            initialized = pipe.ekf.initialized
+            t_ns = pipe.ekf.t_ns
+            fallback = pipe.fallback_active
+            speed_age_s = pipe.last_speed_age_s if initialized else math.nan
+            held = pipe.held_speeds
+        non_finite_resets = counters["non_finite_resets"]
         values: dict[str, object] = {
             "speed_mode": self._mode.value,
             "initialized": initialized,
             "fallback_active": fallback,
-            "fallback_entries": self._fallback_entries,
-            "fallback_speeds_applied": self._fallback_speeds,
+            "fallback_entries": counters["fallback_activations"],
+            "fallback_speeds_applied": counters["fallback_speeds_applied"],
             "speed_age_s": speed_age_s,
             "speed_messages_in": self._speed_msgs_in,
             "speed_message_errors": self._speed_errors,
+            "speeds_waiting_for_imu": held,
+            "speeds_dropped_stale": counters["speeds_dropped_stale"],
             "odom_published": self._odom_published,
-            "time_resets": self._time_resets,
-            "non_finite_resets": self._non_finite_resets,
+            "time_resets": counters["time_resets"],
+            "non_finite_resets": non_finite_resets,
             **self._latency.summary("odom_latency"),
         }
         for key in _REPORTED_FILTER_COUNTERS:
-            values[f"filter_{key}"] = counters.get(key, 0)
+            values[f"filter_{key}"] = counters.get(f"ekf_{key}", 0)
         for kind, summary in nis.items():
             values[f"nis_{kind}_mean"] = summary["mean_nis"]
             values[f"nis_{kind}_count"] = int(summary["count"])
@@ -298,11 +248,11 @@ class EkfNode(Node):
                 values,
                 f"degraded: no speed for {speed_age_s:.1f} s, constant pseudo-speed in use",
             )
-        if self._non_finite_resets:
+        if non_finite_resets:
             return (
                 LEVEL_ERROR,
                 values,
-                f"filter was reset {self._non_finite_resets} time(s) (non-finite)",
+                f"filter was reset {non_finite_resets} time(s) (non-finite)",
             )
         return LEVEL_OK, values, f"tracking ({self._mode.value} speed)"
 

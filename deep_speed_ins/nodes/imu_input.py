@@ -1,13 +1,14 @@
-"""IMU intake shared by both nodes: subscriptions, the device-to-body rotation, the stream core, counters.
+"""IMU intake shared by both nodes: subscriptions, message conversion, counters.
 
 :class:`ImuInput` subscribes either ``imu`` (``sensor_msgs/Imu``) or the split phone-bridge topics
 ``accel`` (``AccelStamped`` / ``Vector3Stamped``) and ``gyro`` (``TwistStamped`` / ``Vector3Stamped``),
 all with SensorDataQoS (best effort) and a configurable depth, and remappable. Each message is turned
-into arrays (header stamp, never arrival time), rotated by ``R_bd`` when a device-to-body rotation is
-set, and offered to the :class:`~deep_speed_ins.imu_stream.ImuStream`, which validates, resamples and
-counts. The owner's ``on_output`` then pops what the stream produced. A backward stamp jump that the
-stream treats as a clock reset (a looped bag) calls ``on_time_reset`` first, so the owner can reset its
-filter and buffers.
+into arrays (header stamp, never arrival time) and pushed into the node's processing chain, a
+:class:`~deep_speed_ins.pipeline.SpeedPipeline` or :class:`~deep_speed_ins.pipeline.OdometryPipeline`
+(the code the offline replay runs too), which applies the device-to-body rotation and feeds its
+:class:`~deep_speed_ins.imu_stream.ImuStream` (validation, resampling, counters). The owner's
+``on_output`` then processes what the chain produced. A backward stamp jump that the stream treats as a
+clock reset (a looped bag) calls ``on_time_reset`` first.
 
 Bad data never raises here: the stream counts it (``rejected_*``), and :meth:`ImuInput.status` reports
 it with the message counts, gaps, input rate and time resets.
@@ -18,6 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -33,7 +35,7 @@ from deep_speed_ins.nodes.conversions import accel_msg_to_arrays, gyro_msg_to_ar
 from deep_speed_ins.nodes.diagnostics import LEVEL_OK, LEVEL_WARN, RateMeter, make_status
 from deep_speed_ins.nodes.parameters import InputConfig
 
-__all__ = ["STREAM_REJECTION_COUNTERS", "ImuInput", "sensor_qos"]
+__all__ = ["STREAM_REJECTION_COUNTERS", "ImuInput", "ImuSink", "sensor_qos"]
 
 FloatArray = NDArray[np.float64]
 
@@ -48,6 +50,16 @@ STREAM_REJECTION_COUNTERS: tuple[str, ...] = (
 _WARN_REJECTED_FRACTION = 0.1
 
 
+class ImuSink(Protocol):
+    """Where the IMU goes: the push methods and the stream of a :mod:`deep_speed_ins.pipeline` chain."""
+
+    @property
+    def stream(self) -> ImuStream: ...
+    def push_imu(self, t_ns: int, gyro_rad_s: FloatArray, accel: FloatArray) -> None: ...
+    def push_gyro(self, t_ns: int, gyro_rad_s: FloatArray) -> None: ...
+    def push_accel(self, t_ns: int, accel: FloatArray) -> None: ...
+
+
 def sensor_qos(depth: int) -> QoSProfile:
     """SensorDataQoS (best effort, volatile, keep last) with ``depth``."""
     return QoSProfile(  # type: ignore[no-untyped-call]
@@ -59,12 +71,12 @@ def sensor_qos(depth: int) -> QoSProfile:
 
 
 class ImuInput:
-    """Subscriptions of one node's IMU input, feeding ``stream`` (see the module docstring).
+    """Subscriptions of one node's IMU input, feeding ``sink`` (see the module docstring).
 
     Args:
         node: the node that owns the subscriptions.
-        inputs: topics, message types, rotation, queue depth.
-        stream: the stream core; only this object pushes into it, under :attr:`lock`.
+        inputs: topics, message types, queue depth (the sink applies the rotation).
+        sink: the processing chain; only this object pushes into it, under :attr:`lock`.
         callback_group: group of the subscription callbacks.
         on_output: called (under :attr:`lock`) after every accepted-or-not offer; pops stream output.
         on_time_reset: called (under :attr:`lock`) when the stream detected a clock reset.
@@ -74,7 +86,7 @@ class ImuInput:
         self,
         node: Node,
         inputs: InputConfig,
-        stream: ImuStream,
+        sink: ImuSink,
         *,
         callback_group: CallbackGroup,
         on_output: Callable[[int], None],
@@ -83,10 +95,10 @@ class ImuInput:
         self.lock = threading.Lock()
         self._node = node
         self._inputs = inputs
-        self._stream = stream
+        self._sink = sink
+        self._stream = sink.stream
         self._on_output = on_output
         self._on_time_reset = on_time_reset
-        self._rot = inputs.device_to_body_matrix()
         self._time_resets = 0
         self._rate = RateMeter()
         self._prev_rejected = 0
@@ -113,9 +125,6 @@ class ImuInput:
         """The stream core (read it under :attr:`lock`)."""
         return self._stream
 
-    def _rotate(self, v: FloatArray) -> FloatArray:
-        return v if self._rot is None else self._rot @ v
-
     def _arrived(self, topic: str, frame_id: str) -> int:
         now = time.monotonic_ns()
         self.messages_in += 1
@@ -136,21 +145,21 @@ class ImuInput:
         t_ns, gyro, accel = imu_msg_to_arrays(msg)
         with self.lock:
             arrival = self._arrived("imu", msg.header.frame_id)
-            self._stream.push_imu(t_ns, self._rotate(gyro), self._rotate(accel))
+            self._sink.push_imu(t_ns, gyro, accel)
             self._after_push(arrival)
 
     def _on_accel(self, msg: AccelStamped | Vector3Stamped) -> None:
         t_ns, accel = accel_msg_to_arrays(msg)
         with self.lock:
             arrival = self._arrived("accel", msg.header.frame_id)
-            self._stream.push_accel(t_ns, self._rotate(accel))
+            self._sink.push_accel(t_ns, accel)
             self._after_push(arrival)
 
     def _on_gyro(self, msg: TwistStamped | Vector3Stamped) -> None:
         t_ns, gyro = gyro_msg_to_arrays(msg)
         with self.lock:
             arrival = self._arrived("gyro", msg.header.frame_id)
-            self._stream.push_gyro(t_ns, self._rotate(gyro))
+            self._sink.push_gyro(t_ns, gyro)
             self._after_push(arrival)
 
     def status(self, now_ns: int | None = None) -> tuple[int, dict[str, object], str]:

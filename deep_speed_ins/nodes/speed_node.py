@@ -15,6 +15,10 @@ are dropped and counted.
 
 Start-up refuses (one line on stderr, exit status 2) bad parameters and a model whose window length or
 rate differs from the shared ``window_s`` / ``rate_hz``.
+
+The node is a shell around :class:`~deep_speed_ins.pipeline.SpeedPipeline` (the code ``deep-speed-ins
+replay`` runs offline): the intake takes its windows, the inference thread has it predict them. A model
+output that is not finite is not published (counted as ``speeds_non_finite``).
 """
 
 from __future__ import annotations
@@ -38,10 +42,10 @@ from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
 from deep_speed_ins.errors import DeepSpeedInsError
-from deep_speed_ins.imu_stream import ImuStream, ImuWindow
-from deep_speed_ins.inference import SpeedEstimator, SpeedPrediction
+from deep_speed_ins.imu_stream import ImuWindow
+from deep_speed_ins.inference import SpeedEstimator
 from deep_speed_ins.model_file import default_model_path
-from deep_speed_ins.nodes.conversions import speed_to_msg
+from deep_speed_ins.nodes.conversions import speed_measurement_to_msg
 from deep_speed_ins.nodes.diagnostics import (
     LEVEL_ERROR,
     LEVEL_OK,
@@ -52,6 +56,7 @@ from deep_speed_ins.nodes.diagnostics import (
 )
 from deep_speed_ins.nodes.imu_input import ImuInput
 from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
+from deep_speed_ins.pipeline import SpeedPipeline
 
 __all__ = ["EXIT_CONFIG_ERROR", "SpeedNode", "main"]
 
@@ -68,14 +73,6 @@ class _Queued:
         self.window = window
         self.frame_id = frame_id
         self.arrival_ns = arrival_ns
-
-
-def _component(pred: SpeedPrediction, name: str, i: int) -> tuple[float, float] | None:
-    value = getattr(pred, f"{name}_mps")
-    variance = getattr(pred, f"{name}_variance_mps2")
-    if value is None or variance is None:
-        return None
-    return float(value[i]), float(variance[i])
 
 
 class SpeedNode(Node):
@@ -98,6 +95,12 @@ class SpeedNode(Node):
             expected_rate_hz=stream_cfg.rate_hz,
         )
         self._model_path = model_path
+        # One inference now: the first call sets up torch's kernels (tens to hundreds of ms), which would
+        # otherwise delay the first speeds, long enough on a busy machine for ekf_node to time out.
+        self._estimator.predict(np.zeros((1, self._estimator.window_samples, 6), dtype=np.float32))
+        self._pipeline = SpeedPipeline(
+            stream_cfg, self._estimator, device_to_body_rpy_rad=params.inputs.device_to_body_rpy_rad
+        )
         self._pending: deque[_Queued] = deque()
         self._pending_lock = threading.Lock()
         self._windows_dropped = 0
@@ -119,7 +122,7 @@ class SpeedNode(Node):
         self._input = ImuInput(
             self,
             params.inputs,
-            ImuStream(stream_cfg, emit_samples=False, emit_windows=True),
+            self._pipeline,
             callback_group=intake_group,
             on_output=self._on_stream_output,
             on_time_reset=self._on_time_reset,
@@ -150,7 +153,7 @@ class SpeedNode(Node):
 
     def _on_stream_output(self, arrival_ns: int) -> None:
         """Queue the windows the last IMU message completed (called under the input lock)."""
-        windows = self._input.stream.pop_windows()
+        windows = self._pipeline.take_windows()
         if not windows:
             return
         frame_id = self._input.frame_id
@@ -179,27 +182,20 @@ class SpeedNode(Node):
                 self._pending.clear()
             if not batch:
                 return
-            data = np.stack([q.window.data for q in batch])
             start_ns = time.monotonic_ns()
             try:
-                pred = self._estimator.predict(data)
+                speeds = self._pipeline.predict([q.window for q in batch])
             except Exception as err:  # never die on data: count, log, go on
                 self._inference_errors += 1
                 self._log.error(f"inference failed on {len(batch)} window(s): {err}")
                 continue
             self._model_time.add((time.monotonic_ns() - start_ns) / 1e6)
-            for i, queued in enumerate(batch):
-                msg = speed_to_msg(
-                    queued.window,
-                    float(pred.speed_mps[i]),
-                    float(pred.variance_mps2[i]),
-                    queued.frame_id,
-                    horizontal=_component(pred, "horizontal", i),
-                    vertical=_component(pred, "vertical", i),
-                )
-                self._send(self._speed_pub.publish, msg)
+            queued_by_end = {q.window.t_end_ns: q for q in batch}
+            for measurement in speeds:
+                queued = queued_by_end[measurement.t_end_ns]
+                self._send(self._speed_pub.publish, speed_measurement_to_msg(measurement, queued.frame_id))
                 self._speeds_published += 1
-                self._last_window_end_ns = queued.window.t_end_ns
+                self._last_window_end_ns = measurement.t_end_ns
                 self._latency.add((time.monotonic_ns() - queued.arrival_ns) / 1e6)
 
     # ------------------------------------------------------------------------------------- diagnostics
@@ -216,6 +212,7 @@ class SpeedNode(Node):
             "windows_dropped_backlog": self._windows_dropped,
             "windows_dropped_time_reset": self._windows_dropped_reset,
             "inference_errors": self._inference_errors,
+            "speeds_non_finite": self._pipeline.counters["speeds_non_finite"],
             **self._latency.summary("inference_latency"),
             **self._model_time.summary("model_time"),
         }

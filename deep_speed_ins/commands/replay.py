@@ -1,0 +1,148 @@
+"""``deep-speed-ins replay``: run the nodes' processing (:mod:`deep_speed_ins.pipeline`) over a bag offline.
+
+Writes ``/speed`` and ``/odom`` (and, with ``--include-inputs``, the input topics) to a new bag, as fast
+as the machine allows and deterministically, reading and writing a chunk at a time
+(:mod:`deep_speed_ins.replay`). Prints a summary (duration, distance, messages in and out, rejections
+by reason, warnings) and optionally writes it as JSON.
+
+Exit status: 0 when the whole bag was replayed; 2 with one error line when the bag cannot be read
+(corrupt, truncated, unknown format, missing topic, wrong message type), also when it was damaged
+part-way: the output then holds what could be read and the summary says where reading stopped;
+130 on Ctrl-C, after closing the output bag properly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from deep_speed_ins.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.commands import positive_float
+from deep_speed_ins.ekf import SpeedMode
+from deep_speed_ins.errors import BagError
+from deep_speed_ins.replay import ReplayOptions, load_parameter_files, options_from_parameters, replay_bag
+
+if TYPE_CHECKING:
+    from deep_speed_ins.commands import Subparsers
+
+__all__ = ["EXIT_DAMAGED", "EXIT_INTERRUPTED", "register", "run"]
+
+EXIT_DAMAGED = 2
+EXIT_INTERRUPTED = 130
+
+
+def register(subparsers: Subparsers) -> None:
+    """Add the ``replay`` parser."""
+    parser = subparsers.add_parser(
+        "replay",
+        help="run the speed and EKF processing over a bag offline and write /speed and /odom",
+        description=(
+            "Replay a rosbag2 bag (mcap or sqlite3) through the same processing as speed_node and ekf_node, "
+            "as fast as possible, and write the speeds and odometry to a new bag. A speed for the window "
+            "ending at t_end reaches the filter right after the IMU sample at t_end."
+        ),
+    )
+    parser.add_argument("input", type=Path, metavar="IN", help="input bag (directory, .mcap or .db3)")
+    parser.add_argument(
+        "--out", required=True, type=Path, metavar="OUT", help="output bag directory to create"
+    )
+    parser.add_argument("--storage", choices=STORAGES, default="mcap", help="output storage (default mcap)")
+    parser.add_argument(
+        "--imu-topic", metavar="T", help="sensor_msgs/Imu topic (default: the only Imu topic)"
+    )
+    parser.add_argument("--accel-topic", metavar="T", help="split input: accelerometer topic")
+    parser.add_argument("--gyro-topic", metavar="T", help="split input: gyroscope topic")
+    parser.add_argument(
+        "--speed-mode",
+        choices=[m.value for m in SpeedMode],
+        default=None,
+        help="cnn (speed model, default), constant (pedestrian pseudo-speed) or none (pure INS)",
+    )
+    parser.add_argument(
+        "--model", type=Path, metavar="PATH", help="speed model file (default: the shipped one)"
+    )
+    parser.add_argument(
+        "--params-file",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="YAML",
+        help="ROS 2 parameters file of the nodes (repeatable; /**, speed_node and ekf_node sections)",
+    )
+    parser.add_argument(
+        "--publish-rate-hz",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="odometry rate; 0 = every IMU grid sample (default: the node's, 0)",
+    )
+    parser.add_argument(
+        "--speed-timeout-s", type=positive_float, default=None, metavar="S", help="cnn fallback timeout"
+    )
+    parser.add_argument("--include-inputs", action="store_true", help="copy the input topics to the output")
+    parser.add_argument(
+        "--chunk-messages",
+        type=int,
+        default=4096,
+        metavar="N",
+        help="messages read and processed at a time; memory grows with it, not with the bag (default 4096)",
+    )
+    parser.add_argument("--summary-json", type=Path, metavar="F", help="also write the summary as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    values = load_parameter_files(list(args.params_file)) if args.params_file else {}
+    overrides: dict[str, object] = {
+        "storage": str(args.storage),
+        "include_inputs": bool(args.include_inputs),
+        "chunk_messages": int(args.chunk_messages),
+        "speed_topic": TOPIC_SPEED,
+        "odom_topic": TOPIC_ODOM,
+    }
+    if args.speed_mode is not None:
+        overrides["speed_mode"] = str(args.speed_mode)
+    for name in ("imu_topic", "accel_topic", "gyro_topic"):
+        if getattr(args, name) is not None:
+            overrides[name] = str(getattr(args, name))
+    if args.model is not None:
+        overrides["model_path"] = Path(args.model)
+    if args.publish_rate_hz is not None:
+        overrides["publish_rate_hz"] = float(args.publish_rate_hz)
+    if args.speed_timeout_s is not None:
+        overrides["speed_timeout_s"] = float(args.speed_timeout_s)
+    options = options_from_parameters(values, **overrides)
+    return run(
+        Path(args.input),
+        Path(args.out),
+        options,
+        summary_json=None if args.summary_json is None else Path(args.summary_json),
+        progress=not bool(args.quiet),
+    )
+
+
+def run(
+    input_path: Path,
+    out: Path,
+    options: ReplayOptions,
+    *,
+    summary_json: Path | None = None,
+    progress: bool = True,
+) -> int:
+    """Replay, print the summary (and write it as JSON); returns the exit status (module docstring)."""
+    summary = replay_bag(input_path, out, options, progress=progress)
+    print(summary.format())
+    if summary_json is not None:
+        summary_json.parent.mkdir(parents=True, exist_ok=True)
+        summary_json.write_text(summary.to_json())
+    if summary.interrupted:
+        print(
+            f"deep-speed-ins: error: interrupted; {out} holds what was replayed until then", file=sys.stderr
+        )
+        return EXIT_INTERRUPTED
+    if summary.damage is not None:
+        raise BagError(f"{summary.damage}; {out} holds what could be read")
+    return 0

@@ -1,0 +1,933 @@
+"""Offline bag replay: the nodes' processing chains (:mod:`deep_speed_ins.pipeline`) over a bag, as fast
+as the machine allows, deterministically and streaming (no rclpy).
+
+:func:`replay_bag` reads the input bag a chunk at a time (:class:`~deep_speed_ins.bag_io.BagStream`),
+decodes the IMU messages of a chunk in one vectorised pass, pushes them as batches into a
+:class:`~deep_speed_ins.pipeline.SpeedPipeline` (``speed_mode`` cnn) and an
+:class:`~deep_speed_ins.pipeline.OdometryPipeline` (each with its own IMU stream, as the two nodes
+have), and writes what they produce before reading on, so memory stays flat however long the bag is:
+
+* ``/speed`` (``geometry_msgs/TwistWithCovarianceStamped``): one message per window end, byte for byte
+  the layout of ``speed_node`` (:mod:`deep_speed_ins.nodes.conversions`), ``frame_id`` = the IMU frame;
+* ``/odom`` (``nav_msgs/Odometry``): the rows of the odometry pipeline, the layout of ``ekf_node``;
+* with ``include_inputs``, every input topic copied unchanged (except input topics named like an output).
+
+Output log times are the header stamps (data time), shifted after each clock reset of a looped bag so
+that they keep increasing (the epochs stay in order for readers). Latency model: the speed of the window
+ending at ``t_end`` reaches the filter right after the IMU grid sample at ``t_end`` (see the pipeline
+module: zero inference latency, which a live run with latency reproduces exactly after each speed's
+arrival).
+
+Input topics: ``imu_topic`` (``sensor_msgs/Imu``), found automatically when the bag has exactly one Imu
+topic; or split ``accel_topic`` (``AccelStamped`` / ``Vector3Stamped``) and ``gyro_topic``
+(``TwistStamped`` / ``Vector3Stamped``), found automatically when the bag has no Imu topic and exactly
+one candidate of each (a ``Vector3Stamped`` topic is a candidate when its name contains ``acc`` /
+``gyr``). Split topics are pushed in slices of at most :data:`SPLIT_SLICE_S` of stamps (gyro then
+accel), below the stream's lag bound, so no grid instant is lost to the order of the two pushes.
+A backward jump of the stamps (a looped bag) splits the pushes there, so every speed is held in its
+own epoch.
+
+Determinism: the same input and options give byte-identical outputs (no wall clock, no threads; one
+torch thread; batches fixed by the chunking).
+
+Damage: a bag that cannot be opened raises :class:`~deep_speed_ins.errors.BagError`; one damaged
+while reading (a corrupt sqlite3 page, a broken mcap chunk) is processed up to the damage and the
+summary says where reading stopped (:attr:`ReplaySummary.damage`). ``KeyboardInterrupt`` ends the loop
+and the output bag is still closed properly (:attr:`ReplaySummary.interrupted`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from deep_speed_ins.bag_io import (
+    MSGTYPE_ACCEL_STAMPED,
+    MSGTYPE_IMU,
+    MSGTYPE_ODOMETRY,
+    MSGTYPE_SPEED,
+    MSGTYPE_TWIST_STAMPED,
+    MSGTYPE_VECTOR3_STAMPED,
+    STORAGES,
+    TOPIC_ODOM,
+    TOPIC_SPEED,
+    BagStream,
+    BagWriter,
+    RawMessage,
+    decode_accel_batch,
+    decode_gyro_batch,
+    decode_imu_batch,
+    encode_odometry_batch,
+    encode_speed_batch,
+    typestore,
+)
+from deep_speed_ins.ekf import EkfConfig, SpeedMeasurement, SpeedMode
+from deep_speed_ins.errors import BagError, ConfigError
+from deep_speed_ins.imu_stream import ImuStreamConfig
+from deep_speed_ins.pipeline import OdometryBatch, OdometryPipeline, SpeedPipeline, SpeedPredictor
+
+__all__ = [
+    "ACCEL_TYPES",
+    "GYRO_TYPES",
+    "NODE_STREAM_DEFAULTS",
+    "SPLIT_SLICE_S",
+    "ImuTopics",
+    "ReplayOptions",
+    "ReplaySummary",
+    "find_imu_topics",
+    "load_parameter_files",
+    "options_from_parameters",
+    "replay_bag",
+]
+
+IntArray = NDArray[np.int64]
+FloatArray = NDArray[np.float64]
+
+_NS_PER_S: Final = 1_000_000_000
+SPLIT_SLICE_S: Final = 0.5
+"""Longest stamp span of one gyro/accel batch pair when the input is split (below the lag bound)."""
+ACCEL_TYPES: Final[tuple[str, ...]] = (MSGTYPE_ACCEL_STAMPED, MSGTYPE_VECTOR3_STAMPED)
+GYRO_TYPES: Final[tuple[str, ...]] = (MSGTYPE_TWIST_STAMPED, MSGTYPE_VECTOR3_STAMPED)
+NODE_STREAM_DEFAULTS: Final = ImuStreamConfig(max_stream_lag_s=1.0)
+"""The stream the nodes run by default (their ``max_stream_lag_s`` override of the core default)."""
+_KIND_IMU, _KIND_ACCEL, _KIND_GYRO = 0, 1, 2
+
+
+def _ekf_for(
+    stream: ImuStreamConfig, speed_mode: str | SpeedMode, base: EkfConfig | None = None
+) -> EkfConfig:
+    """The filter config the nodes derive: rate, window and clone interval from the stream."""
+    return replace(
+        base if base is not None else EkfConfig(),
+        rate_hz=stream.rate_hz,
+        window_s=stream.window_s,
+        clone_interval_s=stream.hop_s,
+        speed_mode=SpeedMode(speed_mode),
+    )
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What :func:`replay_bag` runs; the defaults are the nodes' defaults.
+
+    ``ekf`` None: :class:`~deep_speed_ins.ekf.EkfConfig` defaults with ``speed_mode`` and the rate,
+    window and clone interval of ``stream`` (as ``ekf_node`` derives them). ``model_path`` None: the
+    shipped default model (``speed_mode`` cnn only). ``chunk_messages``: messages read and processed at
+    a time (memory is proportional to it, not to the bag).
+    """
+
+    speed_mode: str = "cnn"
+    model_path: Path | None = None
+    imu_topic: str | None = None
+    accel_topic: str | None = None
+    gyro_topic: str | None = None
+    storage: str = "mcap"
+    include_inputs: bool = False
+    stream: ImuStreamConfig = NODE_STREAM_DEFAULTS
+    ekf: EkfConfig | None = None
+    speed_timeout_s: float = 2.0
+    publish_rate_hz: float = 0.0
+    odom_frame_id: str = "odom"
+    base_frame_id: str = "base_link"
+    device_to_body_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    speed_topic: str = TOPIC_SPEED
+    odom_topic: str = TOPIC_ODOM
+    chunk_messages: int = 4096
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        try:
+            mode = SpeedMode(self.speed_mode)
+        except ValueError as err:
+            choices = ", ".join(m.value for m in SpeedMode)
+            raise ConfigError(f"speed_mode must be one of {choices}, got {self.speed_mode!r}") from err
+        object.__setattr__(self, "speed_mode", mode.value)
+        if self.storage not in STORAGES:
+            raise ConfigError(f"storage must be one of {', '.join(STORAGES)}, got {self.storage!r}")
+        if not isinstance(self.stream, ImuStreamConfig):
+            raise ConfigError(f"stream must be an ImuStreamConfig, got {type(self.stream).__name__}")
+        ekf = _ekf_for(self.stream, mode, self.ekf)
+        if self.ekf is not None and ekf != self.ekf:
+            raise ConfigError(
+                "ekf must have the stream's rate_hz, window_s, clone_interval_s = hop_s and speed_mode "
+                f"{mode.value} (or be None)"
+            )
+        object.__setattr__(self, "ekf", ekf)
+        if self.imu_topic is not None and (self.accel_topic is not None or self.gyro_topic is not None):
+            raise ConfigError("give either imu_topic or accel_topic and gyro_topic, not both")
+        if (self.accel_topic is None) != (self.gyro_topic is None):
+            raise ConfigError("split input needs both accel_topic and gyro_topic")
+        for name in ("odom_frame_id", "base_frame_id", "speed_topic", "odom_topic"):
+            value = getattr(self, name)
+            if not isinstance(value, str) or not value or " " in value:
+                raise ConfigError(f"{name} must be a non-empty name without spaces, got {value!r}")
+        if self.odom_frame_id == self.base_frame_id:
+            raise ConfigError(f"odom_frame_id and base_frame_id must differ, both are {self.odom_frame_id!r}")
+        if self.speed_topic == self.odom_topic:
+            raise ConfigError(f"speed_topic and odom_topic must differ, both are {self.speed_topic!r}")
+        for name in ("chunk_messages", "num_threads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name} must be an int >= 1, got {value!r}")
+        rpy = tuple(float(a) for a in self.device_to_body_rpy_rad)
+        if len(rpy) != 3 or not all(math.isfinite(a) for a in rpy):
+            raise ConfigError(f"device_to_body_rpy_rad must be three finite angles, got {rpy!r}")
+        object.__setattr__(self, "device_to_body_rpy_rad", rpy)
+        # The pipelines validate the rest (timeout, publish rate) with the same messages as the nodes.
+        OdometryPipeline(
+            self.stream,
+            ekf,
+            speed_timeout_s=self.speed_timeout_s,
+            publish_rate_hz=self.publish_rate_hz,
+            device_to_body_rpy_rad=rpy,
+        )
+
+    @property
+    def ekf_config(self) -> EkfConfig:
+        """The filter configuration (never None after construction)."""
+        assert self.ekf is not None
+        return self.ekf
+
+
+# ------------------------------------------------------------------------------------------ parameters
+
+
+def load_parameter_files(
+    paths: Sequence[Path], node_names: Sequence[str] = ("speed_node", "ekf_node")
+) -> dict[str, Any]:
+    """Parameter values from ROS 2 params files (``/**`` and ``node_names`` sections, later files win).
+
+    The files the nodes are started with, so that replay runs with the same settings.
+    """
+    import yaml  # noqa: PLC0415  (only needed with --params-file)
+
+    values: dict[str, Any] = {}
+    for path in paths:
+        try:
+            doc = yaml.safe_load(Path(path).read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f"cannot read parameters file {path}: {' '.join(str(err).split())}") from err
+        if not isinstance(doc, dict):
+            raise ConfigError(f"parameters file {path} is not a mapping of node names")
+        for key, section in doc.items():
+            name = str(key).lstrip("/")
+            if name != "**" and name not in node_names:
+                continue
+            params = section.get("ros__parameters") if isinstance(section, dict) else None
+            if not isinstance(params, dict):
+                raise ConfigError(f"parameters file {path}: section {key!r} has no ros__parameters mapping")
+            values.update(params)
+    return values
+
+
+def options_from_parameters(values: Mapping[str, Any], **overrides: Any) -> ReplayOptions:
+    """:class:`ReplayOptions` from node parameter values (names as in ``nodes/parameters.py``).
+
+    Stream fields (``max_stream_lag_s`` 0 = None), filter fields, ``speed_timeout_s``,
+    ``publish_rate_hz``, ``odom_frame_id``, ``base_frame_id``, ``device_to_body_rpy_rad`` and
+    ``model_path`` are used; other node parameters (topics, queue depths, diagnostics) do not apply
+    offline and are ignored. ``overrides`` are :class:`ReplayOptions` fields and win.
+    """
+    stream_names = {f.name for f in fields(ImuStreamConfig)}
+    ekf_names = {f.name for f in fields(EkfConfig)} - {
+        "rate_hz",
+        "window_s",
+        "clone_interval_s",
+        "speed_mode",
+    }
+    stream_kw = {k: v for k, v in values.items() if k in stream_names}
+    if stream_kw.get("max_stream_lag_s") == 0:
+        stream_kw["max_stream_lag_s"] = None
+    ekf_kw = {k: v for k, v in values.items() if k in ekf_names}
+    try:
+        stream = replace(NODE_STREAM_DEFAULTS, **stream_kw)
+        speed_mode = str(overrides.pop("speed_mode", values.get("speed_mode", "cnn")))
+        ekf = _ekf_for(stream, speed_mode, EkfConfig(**ekf_kw))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"invalid parameters: {' '.join(str(err).split())}") from err
+    kw: dict[str, Any] = {"stream": stream, "ekf": ekf, "speed_mode": speed_mode}
+    for name in ("speed_timeout_s", "publish_rate_hz", "odom_frame_id", "base_frame_id"):
+        if name in values:
+            kw[name] = values[name]
+    if "device_to_body_rpy_rad" in values:
+        kw["device_to_body_rpy_rad"] = tuple(values["device_to_body_rpy_rad"])
+    if values.get("model_path"):
+        kw["model_path"] = Path(str(values["model_path"]))
+    kw.update(overrides)
+    return ReplayOptions(**kw)
+
+
+# -------------------------------------------------------------------------------------------- topics
+
+
+@dataclass(frozen=True)
+class ImuTopics:
+    """The IMU input of a bag: one Imu topic, or split accel and gyro topics (with their types)."""
+
+    imu: str | None = None
+    accel: str | None = None
+    accel_type: str | None = None
+    gyro: str | None = None
+    gyro_type: str | None = None
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The topic names read."""
+        return tuple(t for t in (self.imu, self.accel, self.gyro) if t is not None)
+
+    @property
+    def split(self) -> bool:
+        """Whether the input is split into accel and gyro topics."""
+        return self.imu is None
+
+
+def _listing(types: Mapping[str, str]) -> str:
+    return ", ".join(f"{name} ({kind})" for name, kind in sorted(types.items())) or "none"
+
+
+def find_imu_topics(
+    types: Mapping[str, str],
+    *,
+    imu_topic: str | None = None,
+    accel_topic: str | None = None,
+    gyro_topic: str | None = None,
+) -> ImuTopics:
+    """The IMU topics of a bag with topic -> type ``types`` (module docstring); BagError when unclear."""
+
+    def need(topic: str, allowed: Sequence[str], what: str) -> str:
+        if topic not in types:
+            raise BagError(f"the bag has no topic {topic} (topics: {_listing(types)})")
+        if types[topic] not in allowed:
+            raise BagError(
+                f"topic {topic} holds {types[topic]}, which is not {what} ({' or '.join(allowed)})"
+            )
+        return types[topic]
+
+    if imu_topic is not None:
+        need(imu_topic, (MSGTYPE_IMU,), "an IMU message")
+        return ImuTopics(imu=imu_topic)
+    if accel_topic is not None and gyro_topic is not None:
+        return ImuTopics(
+            accel=accel_topic,
+            accel_type=need(accel_topic, ACCEL_TYPES, "an accelerometer message"),
+            gyro=gyro_topic,
+            gyro_type=need(gyro_topic, GYRO_TYPES, "a gyroscope message"),
+        )
+    imus = sorted(t for t, k in types.items() if k == MSGTYPE_IMU)
+    if len(imus) == 1:
+        return ImuTopics(imu=imus[0])
+    if len(imus) > 1:
+        raise BagError(
+            f"the bag has {len(imus)} sensor_msgs/msg/Imu topics ({', '.join(imus)}); "
+            "name one with --imu-topic"
+        )
+    accels = sorted(
+        t
+        for t, k in types.items()
+        if k == MSGTYPE_ACCEL_STAMPED or (k == MSGTYPE_VECTOR3_STAMPED and "acc" in t.lower())
+    )
+    gyros = sorted(
+        t
+        for t, k in types.items()
+        if k == MSGTYPE_TWIST_STAMPED or (k == MSGTYPE_VECTOR3_STAMPED and "gyr" in t.lower())
+    )
+    if len(accels) == 1 and len(gyros) == 1 and accels[0] != gyros[0]:
+        return ImuTopics(
+            accel=accels[0], accel_type=types[accels[0]], gyro=gyros[0], gyro_type=types[gyros[0]]
+        )
+    raise BagError(
+        f"cannot tell the IMU input of the bag (topics: {_listing(types)}); name it with --imu-topic or "
+        "--accel-topic and --gyro-topic"
+    )
+
+
+# ----------------------------------------------------------------------------------------- summary
+
+
+@dataclass(frozen=True)
+class ReplaySummary:
+    """What a replay did. Times are data time (IMU stamps) unless named ``wall``."""
+
+    input_path: str
+    output_path: str
+    storage: str
+    speed_mode: str
+    imu_topics: tuple[str, ...]
+    duration_s: float
+    wall_s: float
+    distance_m: float
+    final_position_m: tuple[float, float, float] | None
+    messages_in: dict[str, int]
+    messages_out: dict[str, int]
+    rejected: dict[str, int]
+    warnings: tuple[str, ...]
+    counters: dict[str, int]
+    damage: str | None = None
+    interrupted: bool = False
+    events: tuple[str, ...] = field(default=())
+
+    @property
+    def realtime_factor(self) -> float:
+        """Data time per wall time."""
+        return self.duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def complete(self) -> bool:
+        """The whole bag was read and processed."""
+        return self.damage is None and not self.interrupted
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready (the ``--summary-json`` content)."""
+        return {
+            "input": self.input_path,
+            "output": self.output_path,
+            "storage": self.storage,
+            "speed_mode": self.speed_mode,
+            "imu_topics": list(self.imu_topics),
+            "duration_s": round(self.duration_s, 6),
+            "wall_s": round(self.wall_s, 3),
+            "realtime_factor": round(self.realtime_factor, 1)
+            if math.isfinite(self.realtime_factor)
+            else None,
+            "distance_m": round(self.distance_m, 6),
+            "final_position_m": None
+            if self.final_position_m is None
+            else [round(v, 6) for v in self.final_position_m],
+            "messages_in": dict(sorted(self.messages_in.items())),
+            "messages_out": dict(sorted(self.messages_out.items())),
+            "rejected": dict(sorted(self.rejected.items())),
+            "warnings": list(self.warnings),
+            "events": list(self.events),
+            "damage": self.damage,
+            "interrupted": self.interrupted,
+            "complete": self.complete,
+            "counters": dict(sorted(self.counters.items())),
+        }
+
+    def to_json(self) -> str:
+        """:meth:`as_dict` as indented JSON."""
+        return json.dumps(self.as_dict(), indent=2, sort_keys=False) + "\n"
+
+    def format(self) -> str:
+        """A few human-readable lines."""
+        ins = ", ".join(f"{t} {n}" for t, n in sorted(self.messages_in.items())) or "none"
+        outs = ", ".join(f"{t} {n}" for t, n in sorted(self.messages_out.items())) or "none"
+        rejected = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items()) if v) or "none"
+        final = (
+            "n/a"
+            if self.final_position_m is None
+            else "[" + ", ".join(f"{v:.2f}" for v in self.final_position_m) + "] m"
+        )
+        status = (
+            "complete"
+            if self.complete
+            else ("INTERRUPTED" if self.interrupted else "INCOMPLETE (damaged bag)")
+        )
+        lines = [
+            (
+                f"Replayed {self.input_path} -> {self.output_path} ({self.storage}), "
+                f"speed mode {self.speed_mode}, IMU {', '.join(self.imu_topics)}: {status}."
+            ),
+            (
+                f"Data {self.duration_s:.2f} s in {self.wall_s:.2f} s wall "
+                f"({self.realtime_factor:.0f}x real time); distance travelled {self.distance_m:.2f} m, "
+                f"final position {final}."
+            ),
+            f"Messages in: {ins}. Out: {outs}.",
+            f"Rejected: {rejected}.",
+        ]
+        lines.extend(f"Warning: {w}" for w in self.warnings)
+        if self.damage:
+            lines.append(f"Stopped: {self.damage}")
+        return "\n".join(lines)
+
+
+# -------------------------------------------------------------------------------------------- replay
+
+
+class _Collector:
+    """Outputs of one chunk: speeds and odometry rows (arrays), the distance travelled so far."""
+
+    def __init__(self) -> None:
+        self.speeds: list[SpeedMeasurement] = []
+        self.speed_log_offsets: list[int] = []
+        self.odometry: list[OdometryBatch] = []
+        self.odometry_log_offsets: list[int] = []
+        self.log_offset_ns = 0  # added to data time to make output log times: see _Replayer._segments
+        self.distance_m = 0.0
+        self.last_t = -1
+        self.last_p: FloatArray | None = None
+
+    def add_odometry(self, batch: OdometryBatch) -> None:
+        if len(batch) == 0:
+            return
+        self.odometry.append(batch)
+        self.odometry_log_offsets.append(self.log_offset_ns)
+        t = batch.t_ns
+        p = batch.position_m
+        if self.last_p is not None:
+            t = np.concatenate(([self.last_t], t))
+            p = np.vstack((self.last_p, p))
+        steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        same_epoch = np.diff(t) > 0  # a step across a clock reset is not travel
+        self.distance_m += float(np.sum(steps[same_epoch]))
+        self.last_t = int(batch.t_ns[-1])
+        self.last_p = batch.position_m[-1].copy()
+
+
+def _speed_arrays(speeds: Sequence[SpeedMeasurement]) -> dict[str, Any]:
+    n = len(speeds)
+    t = np.fromiter((m.t_end_ns for m in speeds), dtype=np.int64, count=n)
+    s = np.fromiter((m.speed_mps for m in speeds), dtype=np.float64, count=n)
+    v = np.fromiter((m.variance_mps2 for m in speeds), dtype=np.float64, count=n)
+
+    def part(value: str, variance: str) -> tuple[FloatArray, FloatArray] | None:
+        if n == 0 or any(getattr(m, value) is None or getattr(m, variance) is None for m in speeds):
+            return None
+        return (
+            np.fromiter((getattr(m, value) for m in speeds), dtype=np.float64, count=n),
+            np.fromiter((getattr(m, variance) for m in speeds), dtype=np.float64, count=n),
+        )
+
+    return {
+        "t_ns": t,
+        "speed_mps": s,
+        "variance_mps2": v,
+        "horizontal": part("horizontal_mps", "horizontal_variance_mps2"),
+        "vertical": part("vertical_mps", "vertical_variance_mps2"),
+    }
+
+
+def _concat_odometry(batches: Sequence[OdometryBatch]) -> OdometryBatch:
+    if len(batches) == 1:
+        return batches[0]
+    return OdometryBatch(
+        *(np.concatenate([getattr(b, f.name) for b in batches]) for f in fields(OdometryBatch))
+    )
+
+
+class _Replayer:
+    """The replay loop's state (one instance per :func:`replay_bag` call)."""
+
+    def __init__(self, options: ReplayOptions, topics: ImuTopics, predictor: SpeedPredictor | None) -> None:
+        self.options = options
+        self.topics = topics
+        stream = options.stream
+        ekf = options.ekf_config
+        rpy = options.device_to_body_rpy_rad
+        self.odometry = OdometryPipeline(
+            stream,
+            ekf,
+            speed_timeout_s=options.speed_timeout_s,
+            publish_rate_hz=options.publish_rate_hz,
+            device_to_body_rpy_rad=rpy,
+        )
+        self.speed = (
+            None if predictor is None else SpeedPipeline(stream, predictor, device_to_body_rpy_rad=rpy)
+        )
+        self.reset_ns = stream.backward_jump_reset_ns
+        self.slice_ns = round(SPLIT_SLICE_S * _NS_PER_S)
+        self.newest_ns = -1
+        self.epoch_start_ns = -1
+        self.duration_ns = 0
+        self.log_offset_ns = 0
+        self.frame_id = ""
+        self.undecodable: dict[str, int] = {}
+        self.imu_messages = 0
+
+    def _decode(self, chunk: Sequence[RawMessage]) -> tuple[IntArray, IntArray, FloatArray]:
+        """IMU messages of a chunk in log order: kind (m,), header stamp (m,), values (m, 6) (split
+        topics fill columns 0:3). Undecodable messages are dropped and counted per topic."""
+        tp = self.topics
+        names = frozenset(tp.names)
+        groups: dict[str, list[int]] = {}
+        for i, msg in enumerate(chunk):
+            if msg.topic in names:
+                groups.setdefault(msg.topic, []).append(i)
+        m = sum(len(rows) for rows in groups.values())
+        self.imu_messages += m
+        position = np.full(len(chunk), -1, dtype=np.int64)
+        kinds = np.empty(m, dtype=np.int64)
+        stamps = np.empty(m, dtype=np.int64)
+        values = np.zeros((m, 6))
+        order = np.empty(m, dtype=np.int64)  # chunk position of each decoded row, for log order
+        n = 0
+        for topic, rows in groups.items():
+            raws = [chunk[i].data for i in rows]
+            if topic == tp.imu:
+                decoded, kind, width = decode_imu_batch(raws), _KIND_IMU, 6
+            elif topic == tp.accel:
+                assert tp.accel_type is not None
+                decoded, kind, width = decode_accel_batch(raws, tp.accel_type), _KIND_ACCEL, 3
+            else:
+                assert tp.gyro_type is not None
+                decoded, kind, width = decode_gyro_batch(raws, tp.gyro_type), _KIND_GYRO, 3
+            if decoded.undecodable:
+                self.undecodable[topic] = self.undecodable.get(topic, 0) + decoded.undecodable
+            if not self.frame_id and decoded.frame_id:
+                self.frame_id = decoded.frame_id
+            k = decoded.rows.shape[0]
+            kinds[n : n + k] = kind
+            stamps[n : n + k] = decoded.t_ns
+            values[n : n + k, :width] = decoded.values
+            order[n : n + k] = np.asarray(rows, dtype=np.int64)[decoded.rows]
+            n += k
+        position[order[:n]] = np.arange(n)
+        log_order = position[position >= 0]
+        return kinds[log_order], stamps[log_order], values[log_order]
+
+    def _segments(self, stamps: IntArray) -> list[tuple[int, int, int]]:
+        """Index ranges ``(a, b, log_offset_ns)`` of the chunk's IMU messages without a backward clock
+        jump inside. Tracks the data duration (the advance of the newest stamp, summed over epochs) and
+        the output log-time offset: output log time = data time + offset, where each clock reset adds
+        the jump (plus one grid period), so that the output's log times keep increasing over a looped
+        bag and readers see the epochs in order."""
+        m = stamps.shape[0]
+        if m == 0:
+            return []
+        bounds = [0]
+        offsets = [self.log_offset_ns]
+        newest = self.newest_ns
+        period = self.options.stream.period_ns
+        for i, t in enumerate(stamps.tolist()):
+            if newest >= 0 and t < newest - self.reset_ns:
+                self.duration_ns += max(0, newest - self.epoch_start_ns)
+                self.log_offset_ns += newest - t + period
+                self.epoch_start_ns = t
+                newest = t
+                if i > 0:
+                    bounds.append(i)
+                    offsets.append(self.log_offset_ns)
+                else:
+                    offsets[0] = self.log_offset_ns
+            elif newest < 0:
+                self.epoch_start_ns = t
+                newest = t
+            elif t > newest:
+                newest = t
+        self.newest_ns = newest
+        bounds.append(m)
+        return [(a, b, off) for (a, b), off in zip(itertools.pairwise(bounds), offsets, strict=True)]
+
+    def _push(self, kinds: IntArray, stamps: IntArray, values: FloatArray) -> None:
+        pipelines: list[SpeedPipeline | OdometryPipeline] = [self.odometry]
+        if self.speed is not None:
+            pipelines.append(self.speed)
+        if not self.topics.split:
+            for p in pipelines:
+                p.push_imu_batch(stamps, values[:, 0:3], values[:, 3:6])
+            return
+        accel = kinds == _KIND_ACCEL
+        gyro = kinds == _KIND_GYRO
+        for p in pipelines:
+            p.push_gyro_batch(stamps[gyro], values[gyro, 0:3])
+            p.push_accel_batch(stamps[accel], values[accel, 0:3])
+
+    def run_segment(self, kinds: IntArray, stamps: IntArray, values: FloatArray, out: _Collector) -> None:
+        """Push one epoch-consistent run of IMU messages, then process both chains."""
+        if self.topics.split:
+            # Slices of at most SPLIT_SLICE_S of stamps, so that neither stream lags the other.
+            start = 0
+            m = stamps.shape[0]
+            while start < m:
+                base = int(stamps[start])
+                stop = start + 1
+                while stop < m and 0 <= int(stamps[stop]) - base < self.slice_ns:
+                    stop += 1
+                self._run_once(kinds[start:stop], stamps[start:stop], values[start:stop], out)
+                start = stop
+            return
+        self._run_once(kinds, stamps, values, out)
+
+    def _run_once(self, kinds: IntArray, stamps: IntArray, values: FloatArray, out: _Collector) -> None:
+        self._push(kinds, stamps, values)
+        if self.speed is not None:
+            speeds = self.speed.process()
+            for m in speeds:
+                self.odometry.push_speed(m)
+            out.speeds.extend(speeds)
+            out.speed_log_offsets.extend([out.log_offset_ns] * len(speeds))
+        out.add_odometry(self.odometry.process())
+
+    def finish_duration_s(self) -> float:
+        total = self.duration_ns
+        if self.newest_ns >= 0:
+            total += max(0, self.newest_ns - self.epoch_start_ns)
+        return total / _NS_PER_S
+
+
+def _progress_bar(total: int, enabled: bool) -> Any:
+    if not enabled or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm  # noqa: PLC0415  (only for an interactive terminal)
+
+    return tqdm(total=total or None, unit="msg", unit_scale=True, file=sys.stderr, desc="replay", leave=False)
+
+
+def replay_bag(
+    input_path: str | Path,
+    output_path: str | Path,
+    options: ReplayOptions | None = None,
+    *,
+    predictor: SpeedPredictor | None = None,
+    progress: bool = False,
+) -> ReplaySummary:
+    """Replay ``input_path`` through the pipelines into the new bag ``output_path`` (module docstring).
+
+    ``predictor`` replaces the model file (``speed_mode`` cnn). ``progress`` shows a tqdm bar on stderr
+    when it is a terminal. Raises BagError / ConfigError / ModelFileError for what cannot be started
+    (unreadable bag, missing topic, bad model); damage found while reading and Ctrl-C end the replay
+    early with a complete, closed output bag (see :class:`ReplaySummary`).
+    """
+    opts = options if options is not None else ReplayOptions()
+    inp, outp = Path(input_path), Path(output_path)
+    if outp.exists():
+        raise BagError(f"{outp} already exists; not overwriting")
+    wall_start = time.perf_counter()
+    warnings: list[str] = []
+    with BagStream(inp) as probe:
+        types = {t.name: t.msgtype for t in probe.topics}
+    topics = find_imu_topics(
+        types, imu_topic=opts.imu_topic, accel_topic=opts.accel_topic, gyro_topic=opts.gyro_topic
+    )
+    copied: list[str] = []
+    if opts.include_inputs:
+        known = typestore().types
+        for name, kind in sorted(types.items()):
+            if name in (opts.speed_topic, opts.odom_topic):
+                warnings.append(f"input topic {name} not copied: the replay writes its own {name}")
+            elif kind not in known:
+                warnings.append(f"input topic {name} not copied: type {kind} is not a ROS 2 Jazzy type")
+            else:
+                copied.append(name)
+    cnn = opts.speed_mode == SpeedMode.CNN.value
+    if cnn and predictor is None:
+        from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
+        from deep_speed_ins.model_file import default_model_path  # noqa: PLC0415
+
+        predictor = SpeedEstimator.load(
+            opts.model_path if opts.model_path is not None else default_model_path(),
+            num_threads=opts.num_threads,
+            expected_window_s=opts.stream.window_s,
+            expected_rate_hz=opts.stream.rate_hz,
+        )
+    replayer = _Replayer(opts, topics, predictor if cnn else None)
+    messages_in: dict[str, int] = {}
+    messages_out: dict[str, int] = {}
+    final_p: FloatArray | None = None
+    out = _Collector()
+    interrupted = False
+    reading = set(topics.names) | set(copied)
+    with BagStream(inp, topics=reading) as bag, BagWriter(outp, opts.storage) as writer:
+        bar = _progress_bar(bag.message_count, progress)
+        try:
+            for chunk in bag.chunks(opts.chunk_messages):
+                for msg in chunk:
+                    messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
+                kinds, stamps, values = replayer._decode(chunk)
+                out.speeds, out.odometry = [], []
+                out.speed_log_offsets, out.odometry_log_offsets = [], []
+                for a, b, log_offset in replayer._segments(stamps):
+                    out.log_offset_ns = log_offset
+                    replayer.run_segment(kinds[a:b], stamps[a:b], values[a:b], out)
+                batches = _output_batches(opts, replayer.frame_id or "imu_link", out)
+                for topic, _, t, _ in batches:
+                    messages_out[topic] = messages_out.get(topic, 0) + int(np.asarray(t).shape[0])
+                if copied:
+                    inputs = [msg for msg in chunk if msg.topic in copied]
+                    for name in copied:
+                        rows = [msg for msg in inputs if msg.topic == name]
+                        if rows:
+                            batches.append(
+                                (
+                                    name,
+                                    rows[0].msgtype,
+                                    np.array([r.log_ns for r in rows], np.int64),
+                                    [r.data for r in rows],
+                                )
+                            )
+                            messages_out[name] = messages_out.get(name, 0) + len(rows)
+                writer.write_raw(batches)
+                if out.last_p is not None:
+                    final_p = out.last_p
+                if bar is not None:
+                    bar.update(len(chunk))
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if bar is not None:
+                bar.close()
+        damage = bag.damage
+    wall_s = time.perf_counter() - wall_start
+    return _summary(
+        opts=opts,
+        inp=inp,
+        outp=outp,
+        topics=topics,
+        replayer=replayer,
+        out=out,
+        messages_in=messages_in,
+        messages_out=messages_out,
+        warnings=warnings,
+        final_p=final_p,
+        wall_s=wall_s,
+        damage=damage,
+        interrupted=interrupted,
+    )
+
+
+def _output_batches(
+    opts: ReplayOptions, frame_id: str, out: _Collector
+) -> list[tuple[str, str, IntArray, Sequence[bytes | memoryview]]]:
+    batches: list[tuple[str, str, IntArray, Sequence[bytes | memoryview]]] = []
+    if out.speeds:
+        arr = _speed_arrays(out.speeds)
+        raws = encode_speed_batch(
+            arr["t_ns"],
+            arr["speed_mps"],
+            arr["variance_mps2"],
+            frame_id=frame_id,
+            horizontal=arr["horizontal"],
+            vertical=arr["vertical"],
+            node_layout=True,
+        )
+        log_ns = arr["t_ns"] + np.asarray(out.speed_log_offsets, dtype=np.int64)
+        batches.append((opts.speed_topic, MSGTYPE_SPEED, log_ns, raws))
+    if out.odometry:
+        odo = _concat_odometry(out.odometry)
+        raws = encode_odometry_batch(
+            odo.t_ns,
+            odo.position_m,
+            odo.orientation_wxyz,
+            odo.velocity_body_mps,
+            odo.angular_rate_body_rad_s,
+            pose_covariance=odo.pose_covariance,
+            twist_covariance=odo.twist_covariance,
+            frame_id=opts.odom_frame_id,
+            child_frame_id=opts.base_frame_id,
+        )
+        offsets = np.concatenate(
+            [
+                np.full(len(b), off, dtype=np.int64)
+                for b, off in zip(out.odometry, out.odometry_log_offsets, strict=True)
+            ]
+        )
+        batches.append((opts.odom_topic, MSGTYPE_ODOMETRY, odo.t_ns + offsets, raws))
+    return batches
+
+
+_STREAM_REJECTIONS = (
+    "rejected_non_finite",
+    "rejected_malformed",
+    "rejected_out_of_order",
+    "rejected_duplicate",
+)
+_EKF_REJECTIONS = (
+    "rejected_non_finite",
+    "rejected_dt_nonpositive",
+    "zupt_rejected_gate",
+    "constant_speed_rejected_gate",
+    "speed_zupt_rejected_gate",
+    "fix_rejected_gate",
+    "update_ill_conditioned",
+)
+
+
+def _summary(
+    *,
+    opts: ReplayOptions,
+    inp: Path,
+    outp: Path,
+    topics: ImuTopics,
+    replayer: _Replayer,
+    out: _Collector,
+    messages_in: dict[str, int],
+    messages_out: dict[str, int],
+    warnings: list[str],
+    final_p: FloatArray | None,
+    wall_s: float,
+    damage: str | None,
+    interrupted: bool,
+) -> ReplaySummary:
+    odo = replayer.odometry
+    counters = odo.counters
+    if replayer.speed is not None:
+        counters.update({f"speed_pipeline_{k}": v for k, v in replayer.speed.counters.items()})
+    rejected: dict[str, int] = {}
+    for topic, n in sorted(replayer.undecodable.items()):
+        rejected[f"undecodable {topic}"] = n
+    for key in _STREAM_REJECTIONS:
+        rejected[f"imu {key.removeprefix('rejected_').replace('_', ' ')}"] = counters[f"stream_{key}"]
+    for key in _EKF_REJECTIONS:
+        rejected[f"filter {key.replace('_', ' ')}"] = counters.get(f"ekf_{key}", 0)
+    for key, value in counters.items():
+        if (
+            key.startswith("speed_")
+            and not key.startswith("speed_pipeline_")
+            and key
+            not in (
+                "speed_applied",
+                "speed_held_until_imu_reaches_it",
+            )
+        ):
+            reason = key.removeprefix("speed_").replace("_", " ")
+            rejected[f"speed {reason}"] = value
+    rejected["speed dropped stale"] = counters["speeds_dropped_stale"]
+    rejected["speed dropped overflow"] = counters["speeds_dropped_overflow"]
+    rejected = {k: v for k, v in rejected.items() if v}
+    if replayer.imu_messages == 0:
+        warnings.append(f"no IMU messages on {', '.join(topics.names)}")
+    elif counters["ekf_initializations"] == 0:
+        warnings.append(
+            "the filter never initialised (it needs the device still for "
+            f"{opts.ekf_config.init_still_window_s:g} s): no odometry"
+        )
+    if counters["stream_gaps"]:
+        warnings.append(
+            f"{counters['stream_gaps']} gap(s) in the IMU longer than {opts.stream.max_gap_s:g} s "
+            f"({counters['stream_grid_lost']} grid samples lost)"
+        )
+    if counters["time_resets"]:
+        warnings.append(f"{counters['time_resets']} clock reset(s) (stamps jumped back): filter restarted")
+    if counters["fallback_activations"]:
+        warnings.append(
+            f"speeds stopped {counters['fallback_activations']} time(s) for more than "
+            f"{opts.speed_timeout_s:g} s: constant pseudo-speed used "
+            f"({counters['fallback_speeds_applied']} updates)"
+        )
+    if counters["non_finite_resets"]:
+        warnings.append(f"the filter state became non-finite {counters['non_finite_resets']} time(s): reset")
+    if interrupted:
+        warnings.append("interrupted: the output holds what was processed until then")
+    events = tuple(f"{e.t_ns / _NS_PER_S:.3f} s {e.kind}: {e.detail}" for e in odo.pop_events())
+    return ReplaySummary(
+        input_path=str(inp),
+        output_path=str(outp),
+        storage=opts.storage,
+        speed_mode=opts.speed_mode,
+        imu_topics=topics.names,
+        duration_s=replayer.finish_duration_s(),
+        wall_s=wall_s,
+        distance_m=out.distance_m,
+        final_position_m=None
+        if final_p is None
+        else (float(final_p[0]), float(final_p[1]), float(final_p[2])),
+        messages_in=messages_in,
+        messages_out=messages_out,
+        rejected=rejected,
+        warnings=tuple(warnings),
+        counters=counters,
+        damage=damage,
+        interrupted=interrupted,
+        events=events,
+    )
