@@ -115,7 +115,16 @@ def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.Capture
     assert summary.count(TOPIC_IMU) > 5900
     assert summary.count(TOPIC_GROUND_TRUTH) == 6001
     assert summary.duration_s == pytest.approx(60.0, abs=0.01)
-    for word in ("standing", "walking", "stairs", "turn", TOPIC_IMU, TOPIC_GROUND_TRUTH, "Walked", "baseline"):
+    for word in (
+        "standing",
+        "walking",
+        "stairs",
+        "turn",
+        TOPIC_IMU,
+        TOPIC_GROUND_TRUTH,
+        "Walked",
+        "baseline",
+    ):
         assert word in first
     for name in ("odometry.mcap", "baseline_constant.mcap", "demo.png", "summary.json"):
         assert (out_dir / name).exists(), name
