@@ -138,6 +138,11 @@ class EkfConfig:
       to the attitude's and the bias random walks over ``dt``; the state itself is kept.
     * ``gating_probability`` sets the chi-square gate of every update (1.0 disables gating);
       ``gate_zupt`` / ``gate_fix`` switch it off for ZUPTs / position fixes.
+    * ``gate_recovery_count`` (4 = 2 s at the 0.5 s hop; 0 disables) breaks gate-induced divergence:
+      after that many consecutive gated CNN speeds the next one is applied ungated (counted in
+      ``speed_gate_recoveries`` when it would have been gated). ``P`` is not inflated first: a speed
+      observes only ``|dp|``, so scaling the kinematic covariance frees the unobserved velocity
+      directions (tried: fading-memory scaling to the gate made swing-01 diverge, DR 2.5e5 %).
     * ``speed_min_displacement_m``: a speed component whose predicted window displacement is shorter is
       skipped (its Jacobian direction is undefined near zero); ``zupt_speed_threshold_mps``: a window
       speed below it also applies a ZUPT (sigma ``speed_zupt_sigma_mps``) at ``t_end``.
@@ -193,6 +198,7 @@ class EkfConfig:
     speed_min_displacement_m: float = 0.02
     # gating and gaps
     gating_probability: float = 0.9999
+    gate_recovery_count: int = 4
     gap_velocity_sigma_mps: float = 1.0
     gap_attitude_rate_sigma_rad_s: float = 0.2
 
@@ -212,6 +218,12 @@ class EkfConfig:
             if f.name == "max_pending":
                 if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                     raise ConfigError(f"EkfConfig.max_pending must be an int >= 1, got {value!r}")
+                continue
+            if f.name == "gate_recovery_count":
+                if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                    raise ConfigError(
+                        f"EkfConfig.gate_recovery_count must be an int >= 0 (0 disables), got {value!r}"
+                    )
                 continue
             allow_zero = f.name.endswith("_min_m") or f.name == "initial_yaw_rad" or "rw" in f.name
             if f.name == "initial_yaw_rad":
@@ -858,11 +870,12 @@ class InsEkf:
         pi[kn.PI_RECORD] = int(self._record_enabled)
         samples_kept = (cfg.max_speed_delay_ns + 2 * cfg.clone_interval_ns) * cfg.rate_hz / _NS_PER_S
         pi[kn.PI_LOG_CAP] = 2 * math.ceil(samples_kept) + 64
-        pi[kn.PI_OFF_CT] = 6
-        pi[kn.PI_OFF_TC] = 6 + kmax
+        pi[kn.PI_OFF_CT] = kn.IST_SIZE
+        pi[kn.PI_OFF_TC] = kn.IST_SIZE + kmax
         pi[kn.PI_GATE_ZUPT] = int(cfg.gate_zupt)
         pi[kn.PI_GATE_FIX] = int(cfg.gate_fix)
-        self._ist_size = 6 + kmax + kn.TC_COUNT
+        pi[kn.PI_GATE_RECOVERY] = cfg.gate_recovery_count
+        self._ist_size = kn.IST_SIZE + kmax + kn.TC_COUNT
         pf = np.zeros(kn.PF_SIZE)
         pf[kn.PF_G] = cfg.gravity_mps2
         pf[kn.PF_VAR_G] = cfg.gyro_noise_density_rad_s_rthz**2

@@ -47,6 +47,8 @@ __all__ = [
     "FLAG_ZUPT",
     "IST_HAVE_PREV",
     "IST_NCLONE",
+    "IST_SIZE",
+    "IST_SPEED_GATE_RUN",
     "IST_STILL",
     "IST_STILL_COUNT",
     "IST_STILL_IDX",
@@ -80,6 +82,7 @@ __all__ = [
     "PF_ZUPT_VAR",
     "PI_CLONE_NS",
     "PI_GATE_FIX",
+    "PI_GATE_RECOVERY",
     "PI_GATE_ZUPT",
     "PI_KEEP_NS",
     "PI_KMAX",
@@ -129,6 +132,7 @@ __all__ = [
     "TC_SPEED_GATED",
     "TC_SPEED_NEAR_ZERO",
     "TC_SPEED_NO_CLONE",
+    "TC_SPEED_RECOVERIES",
     "TC_SPEED_ZUPTS",
     "TC_SPEED_ZUPT_GATED",
     "TC_STEPS",
@@ -179,7 +183,8 @@ PI_OFF_CT = 18
 PI_OFF_TC = 19
 PI_GATE_ZUPT = 20
 PI_GATE_FIX = 21
-PI_SIZE = 22
+PI_GATE_RECOVERY = 22  # consecutive gated CNN speeds before the next one is forced in (0: never)
+PI_SIZE = 23
 
 MODE_CNN = 0
 MODE_CONSTANT = 1
@@ -212,6 +217,8 @@ IST_HAVE_PREV = 2
 IST_STILL_COUNT = 3
 IST_STILL_IDX = 4
 IST_STILL = 5
+IST_SPEED_GATE_RUN = 6  # consecutive CNN speed updates rejected by the gate (rolled back with the state)
+IST_SIZE = 7
 # clone times at pi[PI_OFF_CT] (kmax entries), timeline counters at pi[PI_OFF_TC] (TC_COUNT entries)
 
 # ---- timeline counters (restored by a rollback, re-counted by the replay) ----
@@ -237,6 +244,7 @@ TC_NAMES: tuple[str, ...] = (
     "variance_floor_hits",
     "variance_ceiling_hits",
     "update_ill_conditioned",
+    "speed_gate_recoveries",
 )
 TC_STEPS = 0
 TC_GAPS = 1
@@ -259,7 +267,8 @@ TC_OFF_GRID = 17
 TC_FLOOR = 18
 TC_CEIL = 19
 TC_UPDATE_ILL = 20
-TC_COUNT = 21
+TC_SPEED_RECOVERIES = 21
+TC_COUNT = 22
 
 # ---- arrival counters (arr; never rolled back) ----
 AC_IMU_IN = 0
@@ -693,6 +702,10 @@ def speed_update(
     ``use`` (3,) which components to apply jointly. A component whose predicted displacement is below
     ``PF_MIN_DISP`` is skipped (no division by ~0). ``out`` (>= 4,) gets the NIS, the dimension and
     the innovations. Returns one of the ``SPEED_*`` codes.
+
+    Gate recovery (``KIND_SPEED`` only): after ``PI_GATE_RECOVERY`` consecutive gated speeds the next
+    one is applied ungated, with ``P`` as it is, and counted in ``TC_SPEED_RECOVERIES``; any applied
+    speed resets the run (``IST_SPEED_GATE_RUN``), which lives in ``ist`` so a rollback restores it.
     """
     tc = pi[PI_OFF_TC]
     js = _find_clone(ist, pi, t_start_ns)
@@ -745,15 +758,25 @@ def speed_update(
     for i in range(3):
         cols[i] = 15 + 3 * js + i
         cols[3 + i] = 15 + 3 * je + i
-    res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, pf[PF_GATE + m], kind, out)
+    gate = pf[PF_GATE + m]
+    recover = kind == KIND_SPEED and 0 < pi[PI_GATE_RECOVERY] <= ist[IST_SPEED_GATE_RUN]
+    if recover:
+        gate = math.inf
+    res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
     out[1] = m
     for a in range(m):
         out[2 + a] = r[a]
     if res == 1:
         ist[tc + (TC_CONST_APPLIED if const else TC_SPEED_APPLIED)] += 1
+        if kind == KIND_SPEED:
+            ist[IST_SPEED_GATE_RUN] = 0
+            if recover and not out[0] <= pf[PF_GATE + m]:  # it would have been gated
+                ist[tc + TC_SPEED_RECOVERIES] += 1
         return SPEED_APPLIED
     if res == 0:
         ist[tc + (TC_CONST_GATED if const else TC_SPEED_GATED)] += 1
+        if kind == KIND_SPEED:
+            ist[IST_SPEED_GATE_RUN] += 1
         return SPEED_GATED
     return SPEED_ILL
 

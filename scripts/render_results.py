@@ -429,10 +429,15 @@ def _discussion(report: dict[str, Any]) -> list[str]:
             "  speed, not the heading: without fixes the heading drifts with the gyro bias (hand-held, the",
             "  standing start is too busy to estimate it) and the yaw is only observable through the first",
             "  metres' alignment. Heading drift alone cannot push the final error above 200 % of the",
-            "  distance (the track would still have the right length), yet "
-            f"{len(over_200)} of {len(seqs)} sequences exceed it"
-            + (f" ({', '.join(over_200)})" if over_200 else "")
-            + ": there the filter lost the speed constraint and diverged.",
+            (
+                "  distance (the track would still have the right length), yet "
+                f"{len(over_200)} of {len(seqs)} sequences exceed it ({', '.join(over_200)}): there the "
+                "filter lost the speed constraint and diverged."
+                if over_200
+                else "  distance (the track would still have the right length); no sequence exceeds it, so "
+                "no run diverged: what remains is heading drift and speed errors on stairs, escalators "
+                "and the elevator."
+            ),
         ]
         if gated:
             rej = sum(g for g, _ in gated)
@@ -440,7 +445,9 @@ def _discussion(report: dict[str, Any]) -> list[str]:
             out.append(
                 f"  The chi-square gate (p = 0.9999) rejected {rej} of {tot} CNN speeds "
                 f"({_f(100.0 * rej / tot if tot else None, '.0f')} %) in these runs: once the state drifts, "
-                "the correct speeds look like outliers and are dropped, so the drift feeds itself."
+                "the correct speeds look like outliers and are dropped, so the drift feeds itself; after "
+                "`gate_recovery_count` consecutive rejections the filter applies the next speed anyway "
+                "(counted as `speed_gate_recoveries`), which is what keeps every run bounded."
             )
         else:
             out.append(

@@ -4,6 +4,7 @@ rollback, input rejection, configuration. Simulator-driven accuracy tests are in
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -667,3 +668,69 @@ def test_config_accepts_mode_strings_and_layout() -> None:
     assert cfg.clone_interval_ns == 500_000_000
     with pytest.raises(ConfigError):
         InsEkf().initialize(T0_NS, [0, 0], [0, 0, 0], [1, 0, 0, 0])
+
+
+def _corrupted_velocity_run(recovery_count: int, delay_ns: int) -> tuple[InsEkf, list[MeasurementResult]]:
+    """Truth: 1 m/s along x, level, no rotation (IMU reads gravity only). The filter starts at 1.6 m/s
+    with a 3 cm/s velocity sigma and an exact, noise-free attitude and bias model, so every true speed
+    (1 m/s, sigma 0.1) is outside its gate (NIS ~33 > 15.1) and stays there without recovery. Every
+    run gets the same speeds, delivered ``delay_ns`` late."""
+    cfg = EkfConfig(
+        zupt_enabled=False,
+        gate_recovery_count=recovery_count,
+        gyro_noise_density_rad_s_rthz=0.0,
+        gyro_bias_rw_rad_s2_rthz=0.0,
+        accel_bias_rw_mps2_s_rthz=0.0,
+    )
+    f = InsEkf(cfg)
+    p0 = np.diag([1e-4] * 3 + [1e-3] * 3 + [1e-12] * 3 + [1e-12] * 3 + [1e-14] * 3)
+    f.initialize(T0_NS, np.zeros(3), [1.6, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], covariance=p0)
+    n = 2400
+    t = T0_NS + (1 + np.arange(n, dtype=np.int64)) * PERIOD_NS
+    g = np.zeros((n, 3))
+    a = np.tile(G, (n, 1))
+    speeds = [m for m in _speeds_for(t, cfg) if m.t_end_ns + 1_300_000_000 <= t[-1]]  # any delay used
+    queue = [(m.t_end_ns + delay_ns, SpeedMeasurement(m.t_start_ns, m.t_end_ns, 1.0, 0.01)) for m in speeds]
+    results: list[MeasurementResult] = []
+    q = 0
+    for i in range(0, n, 25):
+        f.on_imu_batch(t[i : i + 25], g[i : i + 25], a[i : i + 25])
+        while q < len(queue) and queue[q][0] <= f.t_ns:
+            results.append(f.on_speed(queue[q][1]))
+            q += 1
+    return f, results
+
+
+def test_gate_recovery_pulls_a_corrupted_velocity_back() -> None:
+    f_off, r_off = _corrupted_velocity_run(0, 0)
+    assert len(r_off) > 30
+    assert all(r.reason == "rejected_gate" for r in r_off)  # classic gate-induced divergence
+    assert f_off.counters["speed_gate_recoveries"] == 0
+    assert abs(f_off.nominal_state()[3] - 1.6) < 1e-3  # never corrected
+
+    f_on, r_on = _corrupted_velocity_run(4, 0)
+    gate = chi2_quantile(f_on.config.gating_probability, 1)
+    forced = [k for k, r in enumerate(r_on) if r.accepted and r.nis > gate]
+    assert forced[:3] == [4, 9, 14]  # every fifth speed after four rejections is forced in
+    assert all(not r_on[k].accepted for k in range(forced[-1]) if k not in forced)
+    assert f_on.counters["speed_gate_recoveries"] == len(forced)
+    assert 3 <= len(forced) <= 8
+    nis_forced = [r_on[k].nis for k in forced]
+    assert all(b < a for a, b in itertools.pairwise(nis_forced))
+    assert all(r.accepted for r in r_on[forced[-1] :])  # then back inside the gate for good
+    assert abs(f_on.nominal_state()[3] - 1.0) < 0.25  # 0.18 at 24 s, converging (off: 0.6)
+
+    # the rejection run is filter state: late delivery (rollback + replay) gives the on-time result
+    f_late, r_late = _corrupted_velocity_run(4, 1_300_000_000)
+    assert f_late.counters["rollbacks"] > 10
+    assert [r.reason for r in r_late] == [r.reason for r in r_on]
+    assert np.max(np.abs(f_late.augmented_state() - f_on.augmented_state())) <= 1e-6
+    assert np.max(np.abs(f_late.covariance(full=True) - f_on.covariance(full=True))) <= 1e-6
+    timeline = list(kn.TC_NAMES)
+    assert {k: f_on.counters[k] for k in timeline} == {k: f_late.counters[k] for k in timeline}
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "4"])
+def test_gate_recovery_count_is_validated(bad: object) -> None:
+    with pytest.raises(ConfigError, match="gate_recovery_count"):
+        EkfConfig(gate_recovery_count=bad)  # type: ignore[arg-type]

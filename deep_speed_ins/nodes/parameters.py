@@ -332,6 +332,9 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
         "predicted displacement below which a speed component is skipped", 1e-9, 100.0
     ),
     "gating_probability": FieldDoc("chi-square gate probability of every update", 1e-9, 1.0),
+    "gate_recovery_count": FieldDoc(
+        "consecutive gate-rejected CNN speeds before the next is applied ungated (0: never)", 0, 1000
+    ),
     "gap_velocity_sigma_mps": FieldDoc("velocity standard deviation added across a gap", 1e-9, 100.0),
     "gap_attitude_rate_sigma_rad_s": FieldDoc(
         "attitude standard deviation rate added across a gap", 1e-9, 100.0
