@@ -69,3 +69,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         for item in items:
             if "shared_data" in item.keywords:
                 item.add_marker(skip_data)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _warm_filter_kernels(request: pytest.FixtureRequest) -> None:
+    """Compile (or load) the EKF's numba kernels once, here, before any test starts node processes.
+
+    The nodes load the kernels from numba's on-disk cache at start-up. On a fresh clone that cache is
+    empty, and two node processes compiling at once on two cores take longer than the DDS tests wait
+    for their subscribers; one compile here fills the cache for every later process.
+    """
+    if dds_unavailable_reason() is not None:
+        return
+    if not any("dds" in item.keywords for item in request.session.items):
+        return
+    from deep_speed_ins.ekf import EkfConfig
+    from deep_speed_ins.imu_stream import ImuStreamConfig
+    from deep_speed_ins.pipeline import warm_up
+
+    warm_up(ImuStreamConfig(), EkfConfig())
