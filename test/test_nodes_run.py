@@ -89,7 +89,12 @@ def test_run_starts_both_nodes_that_talk_and_stops_cleanly(tmp_path: Path) -> No
     proc.kill()
     assert [stamp_to_ns(m.header.stamp) for m in got_speeds] == ends.tolist(), log
     assert ekf is not None, log  # the EKF received every speed the speed node published
-    assert ekf.number("filter_speed_in") == want  # (an untrained model's speeds may then be gated out)
+    assert ekf.number("speed_messages_in") == want
+    # A speed that reaches the EKF node after the last IMU sample it processed waits for the next IMU
+    # sample to be handed to the filter (the pipeline applies a speed after the sample at its window
+    # end); after the last sample of the stream that can be the final speed, depending on which arrived
+    # first. Every earlier one must be in the filter. (An untrained model's speeds may then be gated.)
+    assert want - 1 <= ekf.number("filter_speed_in") <= want
     assert len(got_odom) > 900
     assert got_odom[-1].header.frame_id == "odom"
     assert rc == 0, log
