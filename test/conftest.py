@@ -10,8 +10,11 @@
 
 from __future__ import annotations
 
+import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -88,3 +91,50 @@ def _warm_filter_kernels(request: pytest.FixtureRequest) -> None:
     from deep_speed_ins.pipeline import warm_up
 
     warm_up(ImuStreamConfig(), EkfConfig())
+
+
+# --- the fault-tolerance suite's record (docs/FAULTS.md) -------------------------------------------
+
+FAULT_REPORT_ENV = "DEEP_SPEED_INS_FAULT_REPORT"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Any:
+    """Keep each phase's report on the item, so a fixture's teardown knows whether its test passed."""
+    outcome = yield
+    report = outcome.get_result()
+    setattr(item, f"_report_{report.when}", report)
+
+
+class FaultRecorder:
+    """What one fault-suite test tried: rows of (group, fault class, cases, expected outcome).
+
+    Rows are written to ``$DEEP_SPEED_INS_FAULT_REPORT`` (JSON lines) when the test ends, with the
+    test's id and whether it passed, so the table in ``docs/FAULTS.md`` (``make faults``) shows what
+    the suite actually checked, never a claim that was not run. Without the variable nothing is written.
+    """
+
+    def __init__(self) -> None:
+        self.rows: list[dict[str, Any]] = []
+
+    def __call__(self, group: str, fault_class: str, cases: int, outcome: str) -> None:
+        if not group or not fault_class or not outcome:
+            raise ValueError("fault_record needs a group, a fault class and an outcome")
+        if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
+            raise ValueError(f"fault_record cases must be a positive int, got {cases!r}")
+        self.rows.append({"group": group, "fault_class": fault_class, "cases": cases, "outcome": outcome})
+
+
+@pytest.fixture
+def fault_record(request: pytest.FixtureRequest) -> Iterator[FaultRecorder]:
+    """Record the fault classes a test exercises: ``fault_record(group, fault_class, cases, outcome)``."""
+    recorder = FaultRecorder()
+    yield recorder
+    path = os.environ.get(FAULT_REPORT_ENV)
+    if not path or not recorder.rows:
+        return
+    report = getattr(request.node, "_report_call", None)
+    status = "passed" if report is not None and report.passed else "failed"
+    with open(path, "a", encoding="utf-8") as out:
+        for row in recorder.rows:
+            out.write(json.dumps({**row, "test": request.node.nodeid, "status": status}) + "\n")
