@@ -31,7 +31,7 @@ import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,6 +43,7 @@ __all__ = [
     "DATA_ENV_VAR",
     "UNKNOWN_MODE",
     "AccelCheck",
+    "RawSequence",
     "SequenceReport",
     "WindowSet",
     "WindowingConfig",
@@ -52,12 +53,15 @@ __all__ = [
     "load_aalto_sequence",
     "load_advio_sequence",
     "load_bag",
+    "load_csv",
     "load_many",
     "load_sequence",
     "load_simulation",
     "mode_intervals",
     "read_labels",
+    "read_raw_sequence",
     "resolve_data_dir",
+    "seconds_to_ns",
     "windows_from_arrays",
 ]
 
@@ -270,11 +274,15 @@ def resolve_data_dir(path: str | os.PathLike[str] | None = None) -> Path:
 # ----------------------------------------------------------------------------------------------- I/O
 
 
-def _seconds_to_ns(t_s: F64) -> I64:
+def seconds_to_ns(t_s: F64) -> I64:
+    """Seconds ``(n,)`` to integer nanoseconds, rounded to the nearest ns."""
     return np.round(t_s * _NS_PER_S).astype(np.int64)
 
 
-def _load_csv(path: Path, min_columns: int) -> F64:
+def load_csv(path: Path, min_columns: int) -> F64:
+    """A numeric CSV ``(rows, columns)``, rows sorted by the first column (time); one-line
+    :class:`DataError` when missing, not numeric, too narrow, or non-finite in its first
+    ``min_columns`` columns."""
     if not path.is_file():
         raise DataError(f"missing file {path}")
     try:
@@ -528,6 +536,122 @@ def windows_from_arrays(
 # ------------------------------------------------------------------------------------------ loaders
 
 
+class RawSequence(NamedTuple):
+    """One recording folder as read from its CSV files, before any resampling.
+
+    Stamps are integer ns on the recording's clock, rows sorted by time; values are as recorded
+    (device frame, rad/s and m/s^2). The ground truth is y up, as both datasets store it:
+    ``truth_position_yup_m`` ``(k, 3)`` and, where the file has them, ``truth_orientation_wxyz``
+    ``(k, 4)`` (None for the Aalto pose rows). ``merged``: gyro and accel share their instants.
+    """
+
+    name: str
+    source: str
+    ground_truth: str
+    merged: bool
+    gyro_t_ns: I64
+    gyro_rad_s: F64
+    accel_t_ns: I64
+    accel_mps2: F64
+    truth_t_ns: I64
+    truth_position_yup_m: F64
+    truth_orientation_wxyz: F64 | None
+    labels: list[tuple[float, float, str]]
+
+
+def read_raw_sequence(
+    folder: str | os.PathLike[str], *, ground_truth: str = "pose", source: str | None = None
+) -> RawSequence:
+    """Read an ADVIO or Aalto sequence folder (module docstring, ``../shared/data/README.md``).
+
+    ``ground_truth`` (ADVIO only; Aalto recordings carry ARKit poses): ``"pose"``
+    (``ground-truth/pose.csv``) or ``"arkit"`` (``iphone/arkit.csv``). ``source``: ``"advio"`` or
+    ``"aalto"`` to read that layout (a missing file is then named), None to tell them apart by
+    their files. Raises :class:`DataError` with one line when a file is missing or malformed.
+    """
+    root = Path(folder)
+    if ground_truth not in ("pose", "arkit"):
+        raise ConfigError(f"ground_truth must be 'pose' or 'arkit', got {ground_truth!r}")
+    if source not in (None, "advio", "aalto"):
+        raise ConfigError(f"source must be 'advio', 'aalto' or None, got {source!r}")
+    labels_path = root / "labels.csv"
+    if source is None:
+        if (root / "iphone" / "accelerometer.csv").is_file():
+            source = "advio"
+        elif (root / "iphone" / "imu-gyro.csv").is_file():
+            source = "aalto"
+        else:
+            raise DataError(f"{root} is neither an ADVIO nor an Aalto sequence folder")
+    if source == "advio":
+        accel = load_csv(root / "iphone" / "accelerometer.csv", 4)
+        gyro = load_csv(root / "iphone" / "gyro.csv", 4)
+        truth_path = (
+            root / "ground-truth" / "pose.csv" if ground_truth == "pose" else root / "iphone" / "arkit.csv"
+        )
+        truth = load_csv(truth_path, 8)
+        t0_s = float(min(accel[0, 0], gyro[0, 0]))
+        t_last_s = float(max(accel[-1, 0], gyro[-1, 0]))
+        return RawSequence(
+            name=root.name,
+            source="advio",
+            ground_truth=ground_truth,
+            merged=False,
+            gyro_t_ns=seconds_to_ns(gyro[:, 0]),
+            gyro_rad_s=gyro[:, 1:4],
+            accel_t_ns=seconds_to_ns(accel[:, 0]),
+            accel_mps2=accel[:, 1:4],
+            truth_t_ns=seconds_to_ns(truth[:, 0]),
+            truth_position_yup_m=truth[:, 1:4],
+            truth_orientation_wxyz=truth[:, 4:8],
+            labels=read_labels(labels_path, t0_s, t_last_s) if labels_path.is_file() else [],
+        )
+    data = load_csv(root / "iphone" / "imu-gyro.csv", 6)
+    imu = data[data[:, 1] == _AALTO_IMU_KIND]
+    pose = data[data[:, 1] == _AALTO_POSE_KIND]
+    if imu.shape[0] < 2 or pose.shape[0] < 2 or data.shape[1] < 8:
+        raise DataError(
+            f"{root}: imu-gyro.csv needs >= 8 columns and IMU (34) and pose (7) rows, "
+            f"got {data.shape[1]} columns, {imu.shape[0]} and {pose.shape[0]} rows"
+        )
+    if not np.all(np.isfinite(imu[:, :8])):
+        raise DataError(f"{root}: imu-gyro.csv: non-finite IMU values")
+    t_ns = seconds_to_ns(imu[:, 0])
+    return RawSequence(
+        name=root.name,
+        source="aalto",
+        ground_truth="arkit",
+        merged=True,
+        gyro_t_ns=t_ns,
+        gyro_rad_s=imu[:, 2:5],
+        accel_t_ns=t_ns,
+        accel_mps2=imu[:, 5:8],
+        truth_t_ns=seconds_to_ns(pose[:, 0]),
+        truth_position_yup_m=pose[:, 3:6],
+        truth_orientation_wxyz=None,
+        labels=(
+            read_labels(labels_path, float(imu[0, 0]), float(imu[-1, 0])) if labels_path.is_file() else []
+        ),
+    )
+
+
+def _windows_of(raw: RawSequence, config: WindowingConfig | None) -> WindowSet:
+    return windows_from_arrays(
+        raw.name,
+        raw.gyro_t_ns,
+        raw.gyro_rad_s,
+        raw.accel_t_ns,
+        raw.accel_mps2,
+        truth_t_ns=raw.truth_t_ns,
+        position_m=raw.truth_position_yup_m,
+        config=config,
+        up_axis=1,
+        labels=raw.labels,
+        merged=raw.merged,
+        source=raw.source,
+        ground_truth=raw.ground_truth,
+    )
+
+
 def load_advio_sequence(
     folder: str | os.PathLike[str],
     *,
@@ -539,34 +663,7 @@ def load_advio_sequence(
     ``ground_truth``: ``"pose"`` (``ground-truth/pose.csv``, the default) or ``"arkit"``
     (``iphone/arkit.csv``; tracking losses screened out). Both have y up.
     """
-    root = Path(folder)
-    if ground_truth not in ("pose", "arkit"):
-        raise ConfigError(f"ground_truth must be 'pose' or 'arkit', got {ground_truth!r}")
-    accel = _load_csv(root / "iphone" / "accelerometer.csv", 4)
-    gyro = _load_csv(root / "iphone" / "gyro.csv", 4)
-    truth_path = (
-        root / "ground-truth" / "pose.csv" if ground_truth == "pose" else root / "iphone" / "arkit.csv"
-    )
-    truth = _load_csv(truth_path, 4)
-    t0_s = float(min(accel[0, 0], gyro[0, 0]))
-    t_last_s = float(max(accel[-1, 0], gyro[-1, 0]))
-    labels_path = root / "labels.csv"
-    labels = read_labels(labels_path, t0_s, t_last_s) if labels_path.is_file() else []
-    return windows_from_arrays(
-        root.name,
-        _seconds_to_ns(gyro[:, 0]),
-        gyro[:, 1:4],
-        _seconds_to_ns(accel[:, 0]),
-        accel[:, 1:4],
-        truth_t_ns=_seconds_to_ns(truth[:, 0]),
-        position_m=truth[:, 1:4],
-        config=config,
-        up_axis=1,
-        labels=labels,
-        merged=False,
-        source="advio",
-        ground_truth=ground_truth,
-    )
+    return _windows_of(read_raw_sequence(folder, ground_truth=ground_truth, source="advio"), config)
 
 
 def load_aalto_sequence(
@@ -577,33 +674,7 @@ def load_aalto_sequence(
     IMU rows are ``t, 34, gx, gy, gz, ax, ay, az, ...`` (aligned gyro/accel); pose rows are
     ``t, 7, frame, x, y, z, ...`` (ARKit, y up, tracking losses screened out).
     """
-    root = Path(folder)
-    data = _load_csv(root / "iphone" / "imu-gyro.csv", 8)
-    imu = data[data[:, 1] == _AALTO_IMU_KIND]
-    pose = data[data[:, 1] == _AALTO_POSE_KIND]
-    if imu.shape[0] < 2 or pose.shape[0] < 2:
-        raise DataError(
-            f"{root}: imu-gyro.csv needs IMU (34) and pose (7) rows, got {imu.shape[0]} and {pose.shape[0]}"
-        )
-    t0_s = float(imu[0, 0])
-    labels_path = root / "labels.csv"
-    labels = read_labels(labels_path, t0_s, float(imu[-1, 0])) if labels_path.is_file() else []
-    t_ns = _seconds_to_ns(imu[:, 0])
-    return windows_from_arrays(
-        root.name,
-        t_ns,
-        imu[:, 2:5],
-        t_ns,
-        imu[:, 5:8],
-        truth_t_ns=_seconds_to_ns(pose[:, 0]),
-        position_m=pose[:, 3:6],
-        config=config,
-        up_axis=1,
-        labels=labels,
-        merged=True,
-        source="aalto",
-        ground_truth="arkit",
-    )
+    return _windows_of(read_raw_sequence(folder, source="aalto"), config)
 
 
 _POSE_TYPES = (

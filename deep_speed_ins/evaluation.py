@@ -105,11 +105,9 @@ from deep_speed_ins import __version__
 from deep_speed_ins.datasets import (
     WindowingConfig,
     WindowSet,
-    _load_csv,
-    _seconds_to_ns,
     concat_window_sets,
     discover_sequences,
-    read_labels,
+    read_raw_sequence,
     windows_from_arrays,
 )
 from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
@@ -158,8 +156,6 @@ EXTRA_PATH_MODES: tuple[str, ...] = ("ins_only", "cnn_no_gate")
 ``cnn_no_gate``: mode ``cnn`` with the filter's chi-square gate off (an ablation)."""
 _NS_PER_S = 1_000_000_000
 _CHUNK_NS = 10 * _NS_PER_S
-_AALTO_IMU_KIND = 34
-_AALTO_POSE_KIND = 7
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -422,60 +418,23 @@ def load_recording(
             source="bag",
             ground_truth=f"bag:{pose_topic}",
         )
-    labels_path = root / "labels.csv"
-    if (root / "iphone" / "accelerometer.csv").is_file():
-        accel = _load_csv(root / "iphone" / "accelerometer.csv", 4)
-        gyro = _load_csv(root / "iphone" / "gyro.csv", 4)
-        truth_file = (
-            root / "iphone" / "arkit.csv"
-            if cfg.ground_truth == "arkit"
-            else root / "ground-truth" / "pose.csv"
-        )
-        truth = _load_csv(truth_file, 4)
-        t0_s = float(min(accel[0, 0], gyro[0, 0]))
-        t_last_s = float(max(accel[-1, 0], gyro[-1, 0]))
-        labels = read_labels(labels_path, t0_s, t_last_s) if labels_path.is_file() else []
-        return recording_from_arrays(
-            root.name,
-            _seconds_to_ns(gyro[:, 0]),
-            gyro[:, 1:4],
-            _seconds_to_ns(accel[:, 0]),
-            accel[:, 1:4],
-            truth_t_ns=_seconds_to_ns(truth[:, 0]),
-            truth_position_m=_y_up_to_enu(truth[:, 1:4]),
-            config=cfg,
-            labels=labels,
-            merged=False,
-            source="advio",
-            ground_truth=cfg.ground_truth,
-        )
-    if (root / "iphone" / "imu-gyro.csv").is_file():
-        data = _load_csv(root / "iphone" / "imu-gyro.csv", 8)
-        imu_rows = data[data[:, 1] == _AALTO_IMU_KIND]
-        pose = data[data[:, 1] == _AALTO_POSE_KIND]
-        if imu_rows.shape[0] < 2 or pose.shape[0] < 2:
-            raise DataError(f"{root}: imu-gyro.csv needs IMU (34) and pose (7) rows")
-        labels = (
-            read_labels(labels_path, float(imu_rows[0, 0]), float(imu_rows[-1, 0]))
-            if labels_path.is_file()
-            else []
-        )
-        t_ns = _seconds_to_ns(imu_rows[:, 0])
-        return recording_from_arrays(
-            root.name,
-            t_ns,
-            imu_rows[:, 2:5],
-            t_ns,
-            imu_rows[:, 5:8],
-            truth_t_ns=_seconds_to_ns(pose[:, 0]),
-            truth_position_m=_y_up_to_enu(pose[:, 3:6]),
-            config=cfg,
-            labels=labels,
-            merged=True,
-            source="aalto",
-            ground_truth="arkit",
-        )
-    raise DataError(f"{root} is neither an ADVIO nor an Aalto sequence folder nor a bag")
+    if not (root / "iphone").is_dir():
+        raise DataError(f"{root} is neither an ADVIO nor an Aalto sequence folder nor a bag")
+    raw = read_raw_sequence(root, ground_truth=cfg.ground_truth)
+    return recording_from_arrays(
+        raw.name,
+        raw.gyro_t_ns,
+        raw.gyro_rad_s,
+        raw.accel_t_ns,
+        raw.accel_mps2,
+        truth_t_ns=raw.truth_t_ns,
+        truth_position_m=_y_up_to_enu(raw.truth_position_yup_m),
+        config=cfg,
+        labels=raw.labels,
+        merged=raw.merged,
+        source=raw.source,
+        ground_truth=raw.ground_truth,
+    )
 
 
 # ------------------------------------------------------------------------------------------ truth

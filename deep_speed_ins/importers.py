@@ -53,7 +53,7 @@ from deep_speed_ins.bag_io import (
     encode_odometry_batch,
     encode_vector_batch,
 )
-from deep_speed_ins.datasets import _load_csv, _seconds_to_ns, check_accel_convention, read_labels
+from deep_speed_ins.datasets import check_accel_convention, read_raw_sequence
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 from deep_speed_ins.geometry import quat_mul, quat_normalize
 from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
@@ -218,18 +218,16 @@ def import_advio(
     _check_out(outp, storage)
     if ground_truth not in ("pose", "arkit"):
         raise ConfigError(f"ground_truth must be 'pose' or 'arkit', got {ground_truth!r}")
-    accel = _load_csv(root / "iphone" / "accelerometer.csv", 4)
-    gyro = _load_csv(root / "iphone" / "gyro.csv", 4)
-    truth_file = (
-        root / "ground-truth" / "pose.csv" if ground_truth == "pose" else root / "iphone" / "arkit.csv"
+    raw = read_raw_sequence(root, ground_truth=ground_truth, source="advio")
+    assert raw.truth_orientation_wxyz is not None
+    t_a, (a,) = _strictly_increasing(raw.accel_t_ns, raw.accel_mps2)
+    t_g, (g,) = _strictly_increasing(raw.gyro_t_ns, raw.gyro_rad_s)
+    t_truth, (p_yup, q_yup) = _strictly_increasing(
+        raw.truth_t_ns, raw.truth_position_yup_m, raw.truth_orientation_wxyz
     )
-    truth = _load_csv(truth_file, 8)
-    t_a, (a,) = _strictly_increasing(_seconds_to_ns(accel[:, 0]), accel[:, 1:4])
-    t_g, (g,) = _strictly_increasing(_seconds_to_ns(gyro[:, 0]), gyro[:, 1:4])
-    t_truth, (p_yup, q_yup) = _strictly_increasing(_seconds_to_ns(truth[:, 0]), truth[:, 1:4], truth[:, 4:8])
     t0_s, t1_s = float(min(t_a[0], t_g[0])) / _NS_PER_S, float(max(t_a[-1], t_g[-1])) / _NS_PER_S
-    labels_path = root / "labels.csv"
-    labels = read_labels(labels_path, t0_s, t1_s) if labels_path.is_file() else []
+    truth_file = Path("ground-truth/pose.csv") if ground_truth == "pose" else Path("iphone/arkit.csv")
+    labels = raw.labels
     check = _accel_report(t_a, a, t_g, g, labels)
     p, q_or_none = y_up_to_z_up(p_yup, q_yup)
     assert q_or_none is not None
@@ -279,7 +277,7 @@ def import_advio(
     return ImportSummary(
         path=outp,
         storage=storage,
-        source=f"advio ({root.name}, ground truth {truth_file.relative_to(root)})",
+        source=f"advio ({root.name}, ground truth {truth_file})",
         imu_layout=layout,
         topics={topic: int(t.shape[0]) for topic, _, t, _ in streams},
         start_s=start_s,
@@ -294,18 +292,11 @@ def import_aalto(folder: str | Path, out: str | Path, *, storage: str = "mcap") 
     """An Aalto recording (``iphone/imu-gyro.csv``) to a bag (module docstring)."""
     root, outp = Path(folder), Path(out)
     _check_out(outp, storage)
-    data = _load_csv(root / "iphone" / "imu-gyro.csv", 6)
-    imu = data[data[:, 1] == _AALTO_IMU_KIND]
-    pose = data[data[:, 1] == _AALTO_POSE_KIND]
-    if imu.shape[0] < 2 or pose.shape[0] < 2 or imu.shape[1] < 8:
-        raise DataError(
-            f"{root}: imu-gyro.csv needs IMU (34) and pose (7) rows, got {imu.shape[0]} and {pose.shape[0]}"
-        )
-    t_i, (w, f) = _strictly_increasing(_seconds_to_ns(imu[:, 0]), imu[:, 2:5], imu[:, 5:8])
-    t_p, (p_yup,) = _strictly_increasing(_seconds_to_ns(pose[:, 0]), pose[:, 3:6])
+    raw = read_raw_sequence(root, source="aalto")
+    t_i, (w, f) = _strictly_increasing(raw.gyro_t_ns, raw.gyro_rad_s, raw.accel_mps2)
+    t_p, (p_yup,) = _strictly_increasing(raw.truth_t_ns, raw.truth_position_yup_m)
     t0_s, t1_s = float(t_i[0]) / _NS_PER_S, float(t_i[-1]) / _NS_PER_S
-    labels_path = root / "labels.csv"
-    labels = read_labels(labels_path, t0_s, t1_s) if labels_path.is_file() else []
+    labels = raw.labels
     check = _accel_report(t_i, f, t_i, w, labels)
     p, _ = y_up_to_z_up(p_yup)
     streams: list[tuple[str, str, IntArray, Any]] = [
