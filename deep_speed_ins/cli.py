@@ -34,6 +34,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "play",
     "import_cmd",
     "evaluate",
+    "fit_simulator",
 )
 """Modules of :mod:`deep_speed_ins.commands`, in the order ``--help`` lists them."""
 

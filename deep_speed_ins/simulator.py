@@ -13,9 +13,14 @@ force are exact derivatives of the ground truth (no finite differences anywhere)
 * The **walker** (a point at the pelvis, no gait) moves at the forward speed along the heading and at
   the vertical rate; its position is integrated with 3-point Gauss-Legendre quadrature per truth
   interval (error far below 1e-9 m; its velocity and acceleration are analytic).
-* The **gait** adds, scaled by the gait intensity, a vertical bounce at the step frequency, a forward
-  surge (speed oscillation) at the step frequency and a lateral sway at half of it, with the step
-  frequency tied to the walking speed (:func:`step_frequency_for_speed`).
+* The **gait** adds, scaled by the gait intensity, a vertical bounce at the step frequency (plus a
+  second harmonic in phase with the heel strike, which gives the impact peaks of real steps), a
+  forward surge (speed oscillation) at the step frequency and a lateral sway at half of it. Walking
+  and stairs have their own step frequency (walking: tied to the walking speed,
+  :func:`step_frequency_for_speed`), bounce, harmonic and surge amplitudes; they change through the
+  same smooth steps, and the gait phase is the exact integral of the step frequency (so every
+  derivative stays analytic). The default gait, speeds and stair geometry are fitted to real
+  handheld recordings (ADVIO, Aalto; ``deep-speed-ins fit-simulator``, docs/SIMULATOR.md).
 * The **holding style** places the device relative to the walker, in the heading frame: ``front``
   (held steady in front, pitched so the screen faces the user, with hand jitter and small gait-coupled
   rotations), ``swing`` (in a hand swinging like a pendulum at half the step frequency on an arm
@@ -108,13 +113,21 @@ _GL_NODES = np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)])
 _GL_WEIGHTS = np.array([5.0 / 9.0, 8.0 / 9.0, 5.0 / 9.0])
 _JITTER_COMPONENTS = 3
 _JITTER_FREQ_RANGE_HZ = (0.1, 1.0)
+_GAIT_VARIABILITY_FREQ_RANGE_HZ = (0.3, 1.5)
 _MAX_JITTER_FRACTION = 0.45
 _NS_PER_S = 1_000_000_000
 
 
+CADENCE_INTERCEPT_HZ = 1.091
+"""Step frequency at zero speed of the walking cadence line (fitted, ``deep-speed-ins fit-simulator``)."""
+CADENCE_SLOPE_HZ_S_PER_M = 0.621
+"""Slope of the walking cadence line, Hz per m/s (fitted, ``deep-speed-ins fit-simulator``)."""
+
+
 def step_frequency_for_speed(speed_mps: float) -> float:
-    """Step frequency (Hz) of a walk at ``speed_mps``: ``0.8 + 0.8 * v``, clipped to [1.6, 2.2] Hz."""
-    return float(np.clip(0.8 + 0.8 * speed_mps, 1.6, 2.2))
+    """Step frequency (Hz) of a walk at ``speed_mps``: the cadence line
+    ``CADENCE_INTERCEPT_HZ + CADENCE_SLOPE_HZ_S_PER_M * v`` fitted to real walks, clipped to [1.6, 2.2] Hz."""
+    return float(np.clip(CADENCE_INTERCEPT_HZ + CADENCE_SLOPE_HZ_S_PER_M * speed_mps, 1.6, 2.2))
 
 
 def _check(name: str, value: float, lo: float, hi: float) -> None:
@@ -172,22 +185,36 @@ class SimConfig:
 
     ``start_time_ns`` defaults to a realistic epoch (a stamp of 0 means "unset" to much ROS code);
     it is a multiple of 10 ms so the truth grid is aligned to absolute time.
+
+    The gait (walking speed, bounce and its ``bounce_harmonic_ratio``, surge, sway, gait rotations)
+    and the ``stair_*`` gait and geometry defaults are fitted to the real recordings
+    (docs/SIMULATOR.md). ``*_harmonic_ratio`` is the vertical *acceleration* amplitude of the second
+    harmonic over that of the fundamental; the surge amplitudes are forward speed amplitudes.
+    ``gait_amplitude_variability`` / ``stair_gait_amplitude_variability`` (relative RMS, walking /
+    stairs) and ``gait_phase_variability_rad`` (RMS) are slow
+    (0.3-1.5 Hz) random wanders of the gait amplitudes and phase: real steps are not all alike.
     """
 
     imu_rate_hz: float = 100.0
     gravity_mps2: float = 9.81
     noise: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
-    walking_speed_mps: float = 1.3
+    walking_speed_mps: float = 1.141
     step_frequency_hz: float | None = None
     holding: str = "auto"
     start_time_ns: int = 1_700_000_000 * _NS_PER_S
-    bounce_amplitude_m: float = 0.025
-    sway_amplitude_m: float = 0.02
-    surge_speed_amplitude_mps: float = 0.12
+    bounce_amplitude_m: float = 0.0114
+    bounce_harmonic_ratio: float = 0.048
+    sway_amplitude_m: float = 0.0152
+    surge_speed_amplitude_mps: float = 0.066
     start_stop_ramp_s: float = 1.5
     turn_duration_s: float = 2.0
-    stair_rise_m: float = 0.16
-    stair_tread_m: float = 0.28
+    stair_rise_m: float = 0.1439
+    stair_tread_m: float = 0.3305
+    stair_step_frequency_hz: float = 1.777
+    stair_bounce_amplitude_m: float = 0.0128
+    stair_bounce_harmonic_ratio: float = 0.048
+    stair_surge_speed_amplitude_mps: float = 0.07
+    stair_gait_rotation_amplitude_rad: float = 0.0492
     stair_ramp_s: float = 0.8
     elevator_speed_mps: float = 1.0
     elevator_ramp_s: float = 2.0
@@ -196,6 +223,10 @@ class SimConfig:
     arm_radius_m: float = 0.6
     hand_jitter_rad: float = math.radians(1.0)
     hand_jitter_m: float = 0.005
+    gait_rotation_amplitude_rad: float = 0.0401
+    gait_amplitude_variability: float = 0.1182
+    stair_gait_amplitude_variability: float = 0.2167
+    gait_phase_variability_rad: float = 0.2566
 
     def __post_init__(self) -> None:
         _check("SimConfig.imu_rate_hz", self.imu_rate_hz, 20.0, 2000.0)
@@ -212,6 +243,7 @@ class SimConfig:
                 f"SimConfig.start_time_ns must be an int in [0, 2**62), got {self.start_time_ns!r}"
             )
         _check("SimConfig.bounce_amplitude_m", self.bounce_amplitude_m, 0.0, 0.1)
+        _check("SimConfig.bounce_harmonic_ratio", self.bounce_harmonic_ratio, 0.0, 1.0)
         _check("SimConfig.sway_amplitude_m", self.sway_amplitude_m, 0.0, 0.1)
         _check("SimConfig.surge_speed_amplitude_mps", self.surge_speed_amplitude_mps, 0.0, 0.5)
         _check("SimConfig.start_stop_ramp_s", self.start_stop_ramp_s, 0.2, 5.0)
@@ -219,6 +251,10 @@ class SimConfig:
         _check("SimConfig.stair_rise_m", self.stair_rise_m, 0.05, 0.25)
         _check("SimConfig.stair_tread_m", self.stair_tread_m, 0.15, 0.5)
         _check("SimConfig.stair_ramp_s", self.stair_ramp_s, 0.2, 3.0)
+        _check("SimConfig.stair_step_frequency_hz", self.stair_step_frequency_hz, 0.8, 3.0)
+        _check("SimConfig.stair_bounce_amplitude_m", self.stair_bounce_amplitude_m, 0.0, 0.1)
+        _check("SimConfig.stair_bounce_harmonic_ratio", self.stair_bounce_harmonic_ratio, 0.0, 1.0)
+        _check("SimConfig.stair_surge_speed_amplitude_mps", self.stair_surge_speed_amplitude_mps, 0.0, 0.5)
         _check("SimConfig.elevator_speed_mps", self.elevator_speed_mps, 0.1, 5.0)
         _check("SimConfig.elevator_ramp_s", self.elevator_ramp_s, 0.5, 5.0)
         _check("SimConfig.front_tilt_rad", self.front_tilt_rad, 0.0, math.radians(80.0))
@@ -226,6 +262,18 @@ class SimConfig:
         _check("SimConfig.arm_radius_m", self.arm_radius_m, 0.2, 1.0)
         _check("SimConfig.hand_jitter_rad", self.hand_jitter_rad, 0.0, math.radians(10.0))
         _check("SimConfig.hand_jitter_m", self.hand_jitter_m, 0.0, 0.05)
+        _check(
+            "SimConfig.gait_rotation_amplitude_rad", self.gait_rotation_amplitude_rad, 0.0, math.radians(15.0)
+        )
+        _check("SimConfig.gait_amplitude_variability", self.gait_amplitude_variability, 0.0, 0.5)
+        _check("SimConfig.stair_gait_amplitude_variability", self.stair_gait_amplitude_variability, 0.0, 0.5)
+        _check("SimConfig.gait_phase_variability_rad", self.gait_phase_variability_rad, 0.0, 1.0)
+        _check(
+            "SimConfig.stair_gait_rotation_amplitude_rad",
+            self.stair_gait_rotation_amplitude_rad,
+            0.0,
+            math.radians(15.0),
+        )
 
     @property
     def step_hz(self) -> float:
@@ -447,6 +495,13 @@ def _smoothstep7(x: FloatArray) -> Sig:
     return s, d1, d2
 
 
+def _smoothstep7_integral(x: float) -> float:
+    """``int_0^x`` of the C3 smooth step for ``x`` in [0, 1] (``x > 1``: ``x - 1/2``)."""
+    if x >= 1.0:
+        return x - 0.5
+    return float(x**5 * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x**3))
+
+
 @dataclass(frozen=True)
 class _Steps:
     """``base + sum_k delta_k S((t - start_k) / duration_k)`` with the C3 smooth step ``S``."""
@@ -482,6 +537,19 @@ class _Steps:
         out_v, out_d1, out_d2 = np.empty(n), np.empty(n), np.empty(n)
         out_v[order], out_d1[order], out_d2[order] = v, d1, d2
         return out_v, out_d1, out_d2
+
+    def integral(self, t_s: FloatArray) -> Sig:
+        """``int_0^t`` of the channel, with the channel and its derivative as the two derivatives."""
+        total = self.base * t_s
+        for start, duration, delta in zip(self.starts_s, self.durations_s, self.deltas, strict=True):
+            x = np.clip((t_s - start) / duration, 0.0, 1.0)
+            x4 = (x * x) ** 2
+            ramp = x4 * x * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x**3)  # int_0^x of the smooth step
+            total = total + delta * (duration * ramp + np.maximum(t_s - (start + duration), 0.0))
+            if start < 0.0:
+                total = total - delta * duration * _smoothstep7_integral(-start / duration)
+        v, d1, _ = self(t_s)
+        return total, v, d1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -644,8 +712,11 @@ class _Kinematics:
     angular_rate_body_rad_s: FloatArray  # (n, 3)
 
 
-def _jitter_params(rng: np.random.Generator, rms: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    lo, hi = _JITTER_FREQ_RANGE_HZ
+def _jitter_params(
+    rng: np.random.Generator, rms: float, band_hz: tuple[float, float] = _JITTER_FREQ_RANGE_HZ
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A sum of three sines with random frequencies in ``band_hz`` and phases, of total RMS ``rms``."""
+    lo, hi = band_hz
     omega = 2.0 * math.pi * rng.uniform(lo, hi, _JITTER_COMPONENTS)
     phase = rng.uniform(0.0, 2.0 * math.pi, _JITTER_COMPONENTS)
     amp = np.full(_JITTER_COMPONENTS, rms * math.sqrt(2.0 / _JITTER_COMPONENTS))
@@ -663,14 +734,40 @@ class _Motion:
             bounds.append(bounds[-1] + s.duration_s)
         self.bounds_s = np.array(bounds)
         self.kinds = [s.kind for s in segs]
-        step_hz = cfg.step_hz
-        self.gait_omega = 2.0 * math.pi * step_hz
+        walk_hz = cfg.step_hz
+        stair_hz = cfg.stair_step_frequency_hz
         rows = [_KIND_TABLE[s.kind] for s in segs]
         if holding == "table" and any(r[1] > 0.0 or r[4] != 0.0 or r[5] != 0.0 for r in rows):
             raise ConfigError("holding 'table' only fits a scenario without motion ('still')")
-        stair_speed = cfg.stair_tread_m * step_hz
-        climb_rate = cfg.stair_rise_m * step_hz
-        self.gait = _channel(bounds, [r[1] for r in rows], cfg.start_stop_ramp_s)
+        stair_speed = cfg.stair_tread_m * stair_hz
+        climb_rate = cfg.stair_rise_m * stair_hz
+        ramp = cfg.start_stop_ramp_s
+        on_stairs = [r[0] == MODE_STAIRS for r in rows]
+        self.gait = _channel(bounds, [r[1] for r in rows], ramp)
+        # Per-mode gait: step frequency (Hz; standing keeps the walking one, the gait is off there),
+        # bounce (m), its second harmonic (m) and surge (m, the speed amplitude over the angular rate).
+        self.step_hz = _channel(bounds, [stair_hz if st else walk_hz for st in on_stairs], cfg.stair_ramp_s)
+        walk_gait = (
+            cfg.bounce_amplitude_m,
+            cfg.bounce_harmonic_ratio,
+            cfg.surge_speed_amplitude_mps,
+            walk_hz,
+        )
+        stair_gait = (
+            cfg.stair_bounce_amplitude_m,
+            cfg.stair_bounce_harmonic_ratio,
+            cfg.stair_surge_speed_amplitude_mps,
+            stair_hz,
+        )
+        gaits = [(stair_gait if st else walk_gait, r[1]) for st, r in zip(on_stairs, rows, strict=True)]
+        self.bounce = _channel(bounds, [lv * gt[0] for gt, lv in gaits], ramp)
+        self.bounce2 = _channel(bounds, [lv * gt[0] * gt[1] / 4.0 for gt, lv in gaits], ramp)
+        self.surge = _channel(bounds, [lv * gt[2] / (2.0 * math.pi * gt[3]) for gt, lv in gaits], ramp)
+        rotations = [
+            cfg.stair_gait_rotation_amplitude_rad if st else cfg.gait_rotation_amplitude_rad
+            for st in on_stairs
+        ]
+        self.rotation = _channel(bounds, [r[1] * a for r, a in zip(rows, rotations, strict=True)], ramp)
         speeds = [cfg.walking_speed_mps if r[2] else stair_speed if r[3] else 0.0 for r in rows]
         self.speed = _channel(bounds, speeds, cfg.start_stop_ramp_s)
         self.climb = _channel(bounds, [r[4] * climb_rate for r in rows], cfg.stair_ramp_s)
@@ -686,6 +783,13 @@ class _Motion:
         self.wave_phases = rng.uniform(0.0, 2.0 * math.pi, 8)
         self.jitter_pos = [_jitter_params(rng, cfg.hand_jitter_m) for _ in range(3)]
         self.jitter_ang = [_jitter_params(rng, cfg.hand_jitter_rad) for _ in range(3)]
+        band = _GAIT_VARIABILITY_FREQ_RANGE_HZ
+        self.amplitude_wander = _jitter_params(rng, 1.0, band)  # unit RMS, scaled per mode
+        variability = [
+            cfg.stair_gait_amplitude_variability if st else cfg.gait_amplitude_variability for st in on_stairs
+        ]
+        self.variability = _channel(bounds, variability, ramp)
+        self.phase_wander = _jitter_params(rng, cfg.gait_phase_variability_rad, band)
 
     def modes(self, t_s: FloatArray) -> IntArray:
         idx = np.clip(np.searchsorted(self.bounds_s, t_s, side="right") - 1, 0, len(self.kinds) - 1)
@@ -718,17 +822,34 @@ class _Motion:
         return out
 
     def _wave(
-        self, g: Sig, t_s: FloatArray, amp: float, harmonic: float, which: int, *, cosine: bool = False
+        self,
+        g: Sig,
+        theta: Sig,
+        amp: float,
+        harmonic: float,
+        which: int,
+        *,
+        cosine: bool = False,
+        phase_harmonic: float = 1.0,
     ) -> Sig:
-        """``g(t) * amp * sin(harmonic * (omega t + phi0) + phase)`` (cosine if asked)."""
-        n = t_s.shape[0]
+        """``g(t) * amp * sin(harmonic * theta(t) + phase_harmonic * phase)`` (cosine if asked), with
+        the gait phase ``theta`` (:meth:`gait_theta`)."""
         arg = (
-            harmonic * (self.gait_omega * t_s + self.gait_phase) + self.wave_phases[which],
-            np.full(n, harmonic * self.gait_omega),
-            np.zeros(n),
+            harmonic * theta[0] + phase_harmonic * self.wave_phases[which],
+            harmonic * theta[1],
+            harmonic * theta[2],
         )
         w = _cos_of(arg) if cosine else _sin_of(arg)
         return _mul(g, _scale(w, amp))
+
+    def gait_theta(self, t_s: FloatArray) -> Sig:
+        """Gait phase ``2 pi int_0^t f_step + phi0`` plus its slow wander (rad), and two derivatives."""
+        phase, f, df = self.step_hz.integral(t_s)
+        two_pi = 2.0 * math.pi
+        return _add(
+            (phase * two_pi + self.gait_phase, f * two_pi, df * two_pi),
+            _sines(t_s, *self.phase_wander),
+        )
 
     def kinematics(self, t_s: FloatArray) -> _Kinematics:
         cfg = self.cfg
@@ -736,27 +857,36 @@ class _Motion:
         g = self.gait(t_s)
         if self.holding == "table":
             g = _const(n, 0.0)
-        surge_amp = cfg.surge_speed_amplitude_mps / self.gait_omega
-        surge = self._wave(g, t_s, -surge_amp, 1.0, 0)
-        sway = self._wave(g, t_s, cfg.sway_amplitude_m, 0.5, 1)
-        bounce = self._wave(g, t_s, cfg.bounce_amplitude_m, 1.0, 0, cosine=True)
+        theta = self.gait_theta(t_s)
+        # Step-to-step variability: a slow relative wander of the bounce and surge amplitudes.
+        wander = _add(_const(n, 1.0), _mul(self.variability(t_s), _sines(t_s, *self.amplitude_wander)))
+        surge = self._wave(_mul(self.surge(t_s), wander), theta, -1.0, 1.0, 0)
+        sway = self._wave(g, theta, cfg.sway_amplitude_m, 0.5, 1)
+        # Second harmonic in phase with the heel strike: the upward acceleration peaks sharpen.
+        bounce = _add(
+            self._wave(_mul(self.bounce(t_s), wander), theta, 1.0, 1.0, 0, cosine=True),
+            self._wave(_mul(self.bounce2(t_s), wander), theta, -1.0, 2.0, 0, cosine=True, phase_harmonic=2.0),
+        )
+        if self.holding == "table":
+            surge = bounce = _const(n, 0.0)
+        rot_amp = self.rotation(t_s)  # gait-coupled rotation amplitude (rad)
         jp = [_sines(t_s, *p) for p in self.jitter_pos]
         ja = [_sines(t_s, *p) for p in self.jitter_ang]
         if self.holding == "front":
             hx = _add(_const(n, 0.35), surge, jp[0])
             hy = _add(sway, jp[1])
             hz = _add(_const(n, 0.35), bounce, jp[2])
-            yaw_h = _add(ja[2], self._wave(g, t_s, math.radians(2.0), 0.5, 2))
-            pitch = _add(_const(n, -cfg.front_tilt_rad), ja[1], self._wave(g, t_s, math.radians(1.5), 1.0, 3))
-            roll = _add(ja[0], self._wave(g, t_s, math.radians(2.0), 0.5, 4))
+            yaw_h = _add(ja[2], self._wave(rot_amp, theta, 1.0, 0.5, 2))
+            pitch = _add(_const(n, -cfg.front_tilt_rad), ja[1], self._wave(rot_amp, theta, 0.75, 1.0, 3))
+            roll = _add(ja[0], self._wave(rot_amp, theta, 1.0, 0.5, 4))
         elif self.holding == "swing":
-            alpha = self._wave(g, t_s, cfg.swing_amplitude_rad, 0.5, 5)
+            alpha = self._wave(g, theta, cfg.swing_amplitude_rad, 0.5, 5)
             arm_x = _scale(_sin_of(alpha), cfg.arm_radius_m)
             arm_z = _scale(_cos_of(alpha), -cfg.arm_radius_m)
             hx = _add(arm_x, surge, _scale(jp[0], 0.5))
             hy = _add(_const(n, -0.2), sway, _scale(jp[1], 0.5))
             hz = _add(_const(n, 0.45), arm_z, bounce, _scale(jp[2], 0.5))
-            yaw_h = _add(ja[2], self._wave(g, t_s, math.radians(4.0), 0.5, 6))
+            yaw_h = _add(ja[2], self._wave(rot_amp, theta, 2.0, 0.5, 6))
             pitch = _add(_const(n, math.radians(-10.0)), _scale(alpha, -1.0), ja[1])
             roll = _add(_const(n, 0.5 * math.pi), ja[0])
         else:  # table

@@ -187,7 +187,9 @@ def test_gait_bounce_sway_and_surge() -> None:
     rel = rec.position_m[steady] - rec.walker_position_m[steady]
     bounce = rel[:, 2]
     half_ptp = 0.5 * float(np.ptp(bounce))
-    assert 0.015 < half_ptp < 0.045  # a few cm (0.025 m configured, plus hand jitter)
+    cfg = rec.config
+    # About a cm (the fitted bounce, its harmonic, the step-to-step wander and hand jitter).
+    assert 0.8 * cfg.bounce_amplitude_m < half_ptp < 2.0 * cfg.bounce_amplitude_m + 2.0 * cfg.hand_jitter_m
     assert _peak_hz(bounce, rec.imu_rate_hz, lo_hz=0.6) == pytest.approx(step_hz, abs=0.05)
     # Lateral sway at half the step frequency, perpendicular to the (straight) walking direction.
     direction = rec.walker_position_m[-1, :2] - rec.walker_position_m[steady.start, :2]
@@ -197,7 +199,7 @@ def test_gait_bounce_sway_and_surge() -> None:
     # Forward speed oscillates at the step frequency around the walking speed.
     forward = rec.velocity_mps[steady, :2] @ direction
     assert forward.mean() == pytest.approx(rec.config.walking_speed_mps, abs=0.02)
-    assert 0.05 < forward.std() < 0.3
+    assert forward.std() == pytest.approx(cfg.surge_speed_amplitude_mps / math.sqrt(2.0), rel=0.25)
     assert _peak_hz(forward, rec.imu_rate_hz, lo_hz=0.6) == pytest.approx(step_hz, abs=0.05)
 
 
@@ -244,7 +246,7 @@ def test_stops_are_standing_still() -> None:
 def test_stairs_climb_the_expected_height() -> None:
     cfg = SimConfig(noise=ImuNoiseConfig.noiseless())
     rec = simulate("stairs", 60.0, seed=11, config=cfg)
-    rate = cfg.stair_rise_m * cfg.step_hz
+    rate = cfg.stair_rise_m * cfg.stair_step_frequency_hz
     assert 0.2 <= rate <= 0.35
     flights = [s for s in rec.segments if s.kind.startswith("stairs") and s.end_ns < rec.truth_t_ns[-1]]
     assert len(flights) >= 3
@@ -351,3 +353,39 @@ def test_other_rates_and_ten_minutes_are_fast() -> None:
     elapsed = time.perf_counter() - start
     assert long.truth_t_ns.shape[0] == 60_001
     assert elapsed < 3.0
+
+
+def test_stairs_have_their_own_gait_and_the_truth_stays_exact() -> None:
+    from deep_speed_ins.gait_stats import frame_windows, window_statistics
+
+    cfg = SimConfig(
+        imu_rate_hz=400.0,  # finite differences of the truth: truncation error ~h^4
+        noise=ImuNoiseConfig.noiseless(),
+        stair_step_frequency_hz=1.5,
+        stair_bounce_amplitude_m=0.03,
+        stair_bounce_harmonic_ratio=0.2,
+        stair_gait_amplitude_variability=0.3,
+        gait_phase_variability_rad=0.3,
+    )
+    rec = simulate("stairs", 45.0, seed=16, config=cfg)
+    h = 1.0 / rec.imu_rate_hz
+    # Exact derivative chain through the frequency changes, the wander and the harmonic.
+    assert np.abs(_derivative5(rec.position_m, h) - rec.velocity_mps[2:-2]).max() < 2e-5
+    assert np.abs(_derivative5(rec.velocity_mps, h) - rec.acceleration_nav_mps2[2:-2]).max() < 1e-3
+    q = rec.orientation_wxyz
+    flips = np.concatenate([[1.0], np.where(np.sum(q[1:] * q[:-1], axis=1) >= 0.0, 1.0, -1.0)])
+    qc = q * np.cumprod(flips)[:, None]
+    omega_num = 2.0 * quat_mul(quat_conj(qc[2:-2]), _derivative5(qc, h))[:, 1:]
+    assert np.abs(omega_num - rec.angular_rate_body_rad_s[2:-2]).max() < 3e-5
+    # Each mode steps at its own frequency (fitted gait otherwise).
+    rec = simulate("stairs", 45.0, seed=16, config=SimConfig(stair_step_frequency_hz=1.5))
+    w, _, modes = frame_windows(rec.gyro_rad_s, rec.accel_mps2, rec.mode[rec.imu_truth_index], 200, 50)
+    stats = window_statistics(w, rec.imu_rate_hz)
+    stairs_hz = np.median(stats.step_frequency_hz[modes == MODE_STAIRS])
+    walking_hz = np.median(stats.step_frequency_hz[modes == 1])
+    assert stairs_hz == pytest.approx(1.5, abs=0.05)
+    assert walking_hz == pytest.approx(rec.config.step_hz, abs=0.05)
+    with pytest.raises(ConfigError, match="stair_step_frequency_hz"):
+        SimConfig(stair_step_frequency_hz=5.0)
+    with pytest.raises(ConfigError, match="gait_amplitude_variability"):
+        SimConfig(gait_amplitude_variability=-0.1)
