@@ -13,3 +13,8 @@
     gyro_msg_type: twist_stamped    # split 'gyro': twist_stamped | vector3_stamped
     accel_units: mps2               # mps2 | g
     device_to_body_rpy_rad: [0.0, 0.0, 0.0]  # fixed device-to-body rotation (roll, pitch, yaw)
+    imu_queue_depth: 2000           # IMU subscription depth (20 s at 100 Hz); overflow is counted in imu_missing
+    # Sensor clip levels: a reading with a component at or beyond one is dropped like a missing
+    # sample and counted (rejected_saturated). Defaults just below +-16 g and +-2000 deg/s.
+    accel_saturation_mps2: 156.0
+    gyro_saturation_rad_s: 34.8

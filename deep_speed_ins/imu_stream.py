@@ -20,6 +20,14 @@ Inputs and validation
       is not an integer in ``[0, 2**62]`` (``bool`` is not an integer; a float stamp is accepted only when
       its value is integral and at most ``2**53``, where floats still count single nanoseconds, so a
       float Unix-time stamp in ns is rejected rather than silently rounded).
+    * ``rejected_saturated``: every component finite, but one at or beyond the sensor's clip level,
+      ``|gyro| >= gyro_saturation_rad_s`` or ``|accel| >= accel_saturation_mps2`` (after the g-to-m/s^2
+      conversion). A clipped reading is wrong by an unknown amount, so it is dropped like a missing
+      sample: the grid interpolates across it when its neighbours are at most ``max_gap_s`` apart, and
+      a longer saturated run is a gap. Non-finite takes precedence (a NaN is never "saturated"); the
+      stamp of a saturated sample is not judged (it neither advances the stream nor resets it). The
+      defaults sit just below +-16 g and +-2000 deg/s, the widest ranges phone IMUs are set to; set them
+      to the clip level of a narrower sensor (a +-8 g accelerometer clips at 78.45 m/s^2).
     * ``rejected_duplicate``: the stamp equals the last accepted stamp of that stream.
     * ``rejected_out_of_order``: the stamp is earlier than the last accepted stamp of that stream, by at
       most ``backward_jump_reset_s``.
@@ -116,6 +124,7 @@ _MIN_BUFFER: Final = 256
 _OK: Final = 0
 _NON_FINITE: Final = 1
 _MALFORMED: Final = 2
+_SATURATED: Final = 3
 
 COUNTER_NAMES: Final[tuple[str, ...]] = (
     "gyro_in",
@@ -123,6 +132,7 @@ COUNTER_NAMES: Final[tuple[str, ...]] = (
     "accepted_gyro",
     "accepted_accel",
     "rejected_non_finite",
+    "rejected_saturated",
     "rejected_malformed",
     "rejected_out_of_order",
     "rejected_duplicate",
@@ -171,7 +181,9 @@ class ImuStreamConfig:
     """Grid, window and robustness settings of :class:`ImuStream` (validated on construction).
 
     Derived integer properties: ``period_ns``, ``window_samples``, ``window_ns``, ``hop_samples``,
-    ``hop_ns``, ``max_gap_ns``, ``backward_jump_reset_ns``, ``max_stream_lag_ns``.
+    ``hop_ns``, ``max_gap_ns``, ``backward_jump_reset_ns``, ``max_stream_lag_ns``. The saturation limits
+    (``accel_saturation_mps2`` in m/s^2 whatever ``accel_units`` is, ``gyro_saturation_rad_s``) are the
+    clip levels of the sensor: a sample with a component at or beyond one is ``rejected_saturated``.
     """
 
     rate_hz: float = 100.0
@@ -182,6 +194,8 @@ class ImuStreamConfig:
     standard_gravity_mps2: float = 9.80665
     backward_jump_reset_s: float = 1.0
     max_stream_lag_s: float | None = None
+    accel_saturation_mps2: float = 156.0
+    gyro_saturation_rad_s: float = 34.8
 
     def __post_init__(self) -> None:
         rate = _positive_real("rate_hz", self.rate_hz)
@@ -207,6 +221,8 @@ class ImuStreamConfig:
             raise ConfigError(f"ImuStreamConfig.accel_units must be 'mps2' or 'g', got {self.accel_units!r}")
         _positive_real("standard_gravity_mps2", self.standard_gravity_mps2)
         _positive_real("backward_jump_reset_s", self.backward_jump_reset_s)
+        _positive_real("accel_saturation_mps2", self.accel_saturation_mps2)
+        _positive_real("gyro_saturation_rad_s", self.gyro_saturation_rad_s)
         if self.max_stream_lag_s is not None:
             lag_s = _positive_real("max_stream_lag_s", self.max_stream_lag_s)
             if lag_s < max_gap_s:
@@ -459,6 +475,8 @@ class ImuStream:
         self._reset_ns = cfg.backward_jump_reset_ns
         self._lag_ns = cfg.max_stream_lag_ns
         self._accel_scale = float(cfg.standard_gravity_mps2) if cfg.accel_units == "g" else 1.0
+        self._accel_sat = float(cfg.accel_saturation_mps2)
+        self._gyro_sat = float(cfg.gyro_saturation_rad_s)
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
         self._gyro = _InputBuffer()
         self._accel = _InputBuffer()
@@ -524,22 +542,19 @@ class ImuStream:
         n = stamps.shape[0]
         gyro = _vector_array(gyro_rad_s, n, "gyro_rad_s")
         acc = _vector_array(accel, n, "accel") * self._accel_scale
-        finite = ok & np.isfinite(gyro).all(axis=1) & np.isfinite(acc).all(axis=1)
-        self._ingest("imu", stamps, gyro, acc, np.where(finite, _OK, _NON_FINITE).astype(np.int8))
+        self._ingest("imu", stamps, gyro, acc, self._codes(ok, gyro, acc))
 
     def push_gyro_batch(self, t_ns: ArrayLike, gyro_rad_s: ArrayLike) -> None:
         """Offer ``(n,)`` stamps with ``(n, 3)`` gyro; same result as ``n`` calls of ``push_gyro``."""
         stamps, ok = _stamp_array(t_ns)
         gyro = _vector_array(gyro_rad_s, stamps.shape[0], "gyro_rad_s")
-        finite = ok & np.isfinite(gyro).all(axis=1)
-        self._ingest("gyro", stamps, gyro, None, np.where(finite, _OK, _NON_FINITE).astype(np.int8))
+        self._ingest("gyro", stamps, gyro, None, self._codes(ok, gyro, None))
 
     def push_accel_batch(self, t_ns: ArrayLike, accel: ArrayLike) -> None:
         """Offer ``(n,)`` stamps with ``(n, 3)`` accel; same result as ``n`` calls of ``push_accel``."""
         stamps, ok = _stamp_array(t_ns)
         acc = _vector_array(accel, stamps.shape[0], "accel") * self._accel_scale
-        finite = ok & np.isfinite(acc).all(axis=1)
-        self._ingest("accel", stamps, None, acc, np.where(finite, _OK, _NON_FINITE).astype(np.int8))
+        self._ingest("accel", stamps, None, acc, self._codes(ok, None, acc))
 
     # ---------------------------------------------------------------------------------------------- output
 
@@ -574,16 +589,30 @@ class ImuStream:
 
     def _push_one(self, kind: str, t_ns: object, gyro: FloatArray | None, acc: FloatArray | None) -> None:
         stamp = _scalar_stamp(t_ns)
-        finite = stamp is not None
-        finite = finite and (gyro is None or bool(np.isfinite(gyro).all()))
-        finite = finite and (acc is None or bool(np.isfinite(acc).all()))
+        gyro_rows = None if gyro is None else gyro.reshape(1, 3)
+        acc_rows = None if acc is None else acc.reshape(1, 3)
+        ok = np.array([stamp is not None])
         self._ingest(
             kind,
             np.array([stamp if stamp is not None else 0], dtype=np.int64),
-            None if gyro is None else gyro.reshape(1, 3),
-            None if acc is None else acc.reshape(1, 3),
-            np.array([_OK if finite else _NON_FINITE], dtype=np.int8),
+            gyro_rows,
+            acc_rows,
+            self._codes(ok, gyro_rows, acc_rows),
         )
+
+    def _codes(
+        self, stamp_ok: NDArray[np.bool_], gyro: FloatArray | None, acc: FloatArray | None
+    ) -> CodeArray:
+        """Per-offer validity ``(n,)``: non-finite (values or stamp) before saturated before OK."""
+        finite = stamp_ok.copy()
+        saturated = np.zeros(finite.shape[0], dtype=bool)
+        for rows, limit in ((gyro, self._gyro_sat), (acc, self._accel_sat)):
+            if rows is None:
+                continue
+            finite &= np.isfinite(rows).all(axis=1)
+            with np.errstate(invalid="ignore"):
+                saturated |= (np.abs(rows) >= limit).any(axis=1)
+        return np.where(finite, np.where(saturated, _SATURATED, _OK), _NON_FINITE).astype(np.int8)
 
     def _last_accepted_ns(self, kind: str) -> int:
         if kind == "gyro":
@@ -608,6 +637,7 @@ class ImuStream:
         if kind != "gyro":
             c["accel_in"] += n
         c["rejected_non_finite"] += int(np.count_nonzero(code == _NON_FINITE))
+        c["rejected_saturated"] += int(np.count_nonzero(code == _SATURATED))
         c["rejected_malformed"] += int(np.count_nonzero(code == _MALFORMED))
         if n == 1:  # the live path: the same rules as below, without the array machinery
             if code[0] != _OK:

@@ -22,7 +22,13 @@ from deep_speed_ins.imu_stream import (
 
 T0_NS = 1_700_000_000_123_456_789  # a realistic Unix-time stamp: grid arithmetic must stay exact in int64
 PERIOD_NS = 10_000_000
-REJECTIONS = ("rejected_non_finite", "rejected_malformed", "rejected_out_of_order", "rejected_duplicate")
+REJECTIONS = (
+    "rejected_non_finite",
+    "rejected_saturated",
+    "rejected_malformed",
+    "rejected_out_of_order",
+    "rejected_duplicate",
+)
 
 
 def jittered_stamps(
@@ -75,6 +81,8 @@ def test_config_defaults_and_derived_integers() -> None:
     assert cfg.max_gap_ns == 100_000_000
     assert cfg.backward_jump_reset_ns == 1_000_000_000
     assert cfg.max_stream_lag_ns is None
+    assert 150.0 < cfg.accel_saturation_mps2 < 16 * 9.80665  # just below +-16 g
+    assert 34.0 < cfg.gyro_saturation_rad_s < np.radians(2000.0)  # just below +-2000 deg/s
     fast = ImuStreamConfig(rate_hz=2000.0, window_s=1.0, hop_s=0.25, max_stream_lag_s=0.5)
     assert (fast.period_ns, fast.window_samples, fast.hop_ns) == (500_000, 2000, 250_000_000)
     assert fast.max_stream_lag_ns == 500_000_000
@@ -102,6 +110,8 @@ def test_config_defaults_and_derived_integers() -> None:
         ({"backward_jump_reset_s": float("nan")}, "backward_jump_reset_s"),
         ({"max_stream_lag_s": 0.05}, "max_stream_lag_s"),
         ({"max_stream_lag_s": -1.0}, "max_stream_lag_s"),
+        ({"accel_saturation_mps2": 0.0}, "accel_saturation_mps2"),
+        ({"gyro_saturation_rad_s": float("inf")}, "gyro_saturation_rad_s"),
     ],
 )
 def test_config_rejects_invalid_values_with_one_line(kwargs: dict[str, Any], fragment: str) -> None:
@@ -304,6 +314,71 @@ def test_counters_match_injected_faults_exactly() -> None:
     # Rejected samples leave no trace in the output.
     assert samples_equal(stream.pop_samples(), clean.pop_samples())
     assert windows_equal(stream.pop_windows(), clean.pop_windows())
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_saturated_samples_are_rejected_like_missing_ones(batch: bool) -> None:
+    """A component at or beyond the clip level (either sign, gyro or accel, after the g conversion)
+    rejects the sample, counted once in rejected_saturated; NaN takes precedence; the stamp of a
+    saturated sample is not judged; the output is that of the stream without those samples."""
+    cfg = ImuStreamConfig(accel_units="g")
+    rng = np.random.default_rng(12)
+    n = 400
+    t = jittered_stamps(100.0, n / 100.0, rng)
+    gyro = rng.normal(size=(n, 3))
+    accel = rng.normal(size=(n, 3)) * 0.5
+    accel[:, 2] += 1.0
+    limit_g = cfg.accel_saturation_mps2 / cfg.standard_gravity_mps2
+    sat = np.zeros(n, dtype=bool)
+    for k, i in enumerate(range(20, n - 20, 37)):
+        if k % 3 == 0:
+            gyro[i, k % 3] = (-1.0) ** k * cfg.gyro_saturation_rad_s
+        elif k % 3 == 1:
+            accel[i, k % 3] = (-1.0) ** k * 16.0  # a 16 g clip: at or beyond the limit after conversion
+        else:
+            gyro[i, 0] = 1e3
+        sat[i] = True
+    accel[15, 1] = 0.999 * limit_g  # just below: accepted
+    nan_and_sat = 50  # both NaN and saturated: counted as non-finite
+    gyro[nan_and_sat, 0], gyro[nan_and_sat, 1] = np.nan, 1e3
+    stamps = t.copy()
+    late = int(np.flatnonzero(sat)[1])
+    stamps[late] = int(t[late - 1]) - 5_000_000  # saturated and out of order: counted saturated only
+    stream, clean = ImuStream(cfg), ImuStream(cfg)
+    keep = ~sat
+    keep[nan_and_sat] = False
+    if batch:
+        stream.push_imu_batch(stamps, gyro, accel)
+        clean.push_imu_batch(stamps[keep], gyro[keep], accel[keep])
+    else:
+        for i in range(n):
+            stream.push_imu(int(stamps[i]), gyro[i], accel[i])
+        for j in np.flatnonzero(keep).tolist():
+            clean.push_imu(int(stamps[j]), gyro[j], accel[j])
+    c = stream.counters
+    assert c["rejected_saturated"] == int(sat.sum())
+    assert c["rejected_non_finite"] == 1
+    assert c["rejected_out_of_order"] == c["rejected_duplicate"] == 0
+    assert c["accepted_gyro"] == n - int(sat.sum()) - 1
+    assert c["gyro_in"] == c["accepted_gyro"] + sum(c[k] for k in REJECTIONS)
+    assert c["gaps"] == 0  # single rejected samples are interpolated across
+    assert samples_equal(stream.pop_samples(), clean.pop_samples())
+    assert windows_equal(stream.pop_windows(), clean.pop_windows())
+
+
+def test_a_saturated_run_longer_than_max_gap_is_a_gap() -> None:
+    stream = ImuStream()
+    t = T0_NS + PERIOD_NS * np.arange(300, dtype=np.int64)
+    accel = np.tile([0.0, 0.0, 9.81], (300, 1))
+    accel[100:120, 0] = 200.0  # 0.2 s clipped (a knock on the phone)
+    stream.push_gyro_batch(t, np.zeros((300, 3)))
+    stream.push_accel_batch(t, accel)
+    c = stream.counters
+    assert c["rejected_saturated"] == 20
+    assert c["gaps"] == 1
+    assert c["grid_lost"] == 21  # the grid instants strictly between t[99] and t[120] (stamps off the grid)
+    out = stream.pop_samples()
+    assert not bool(np.any((out.t_ns >= t[100]) & (out.t_ns <= t[119])))
 
 
 def test_split_stream_counters_are_per_stream() -> None:

@@ -171,14 +171,17 @@ def speed_measurement_to_msg(measurement: SpeedMeasurement, frame_id: str) -> Tw
 
 
 def _known(value: float, variance: float) -> bool:
-    return math.isfinite(value) and math.isfinite(variance) and variance >= 0.0
+    """False only for the "not provided" marker, value NaN with a negative variance (-1)."""
+    return not (math.isnan(value) and variance < 0.0)
 
 
 def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) -> SpeedMeasurement:
     """A speed message -> :class:`~deep_speed_ins.ekf.SpeedMeasurement` for ``(t_end - window_ns, t_end]``.
 
-    A component whose value is not finite or whose variance is negative (the "unknown" marker, -1) is
-    None in the measurement. The total speed is passed through as is; the filter validates it.
+    A component carrying the "not provided" marker (value NaN, variance negative: -1) is None in the
+    measurement. Everything else, the total speed included, is passed through as is and validated by
+    the filter, so a corrupted component (a NaN or Inf value or variance, a negative variance beside a
+    value) rejects the whole measurement and is counted, never silently taken for "not provided".
     """
     t_end_ns = stamp_to_ns(msg.header.stamp)
     lin = msg.twist.twist.linear

@@ -156,9 +156,16 @@ class InputConfig:
             2.0 * math.pi,
         ),
     )
+    # 20 s at 100 Hz: an INS must not lose samples, so a node starved by a busy machine catches up
+    # instead (200, 2 s, overflowed at 100 Hz under load: 27 of 6000 lost in test_faults_load.py).
     imu_queue_depth: int = field(
-        default=200,
-        metadata=_doc("subscription queue depth of the IMU topics (SensorDataQoS, best effort)", 1, 10000),
+        default=2000,
+        metadata=_doc(
+            "subscription queue depth of the IMU topics (SensorDataQoS, best effort); messages it "
+            "overflows are counted in the diagnostics as imu_missing",
+            1,
+            10000,
+        ),
     )
     no_input_timeout_s: float = field(
         default=1.0,
@@ -277,6 +284,18 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
         "a stamp this far behind the last one is a clock reset (looped bag): buffers and filter are reset",
         0.001,
         3600.0,
+    ),
+    "accel_saturation_mps2": FieldDoc(
+        "accelerometer clip level in m/s^2 (any accel_units): a sample with a component at or beyond it "
+        "is rejected as saturated; default just below 16 g",
+        1.0,
+        1.0e4,
+    ),
+    "gyro_saturation_rad_s": FieldDoc(
+        "gyroscope clip level: a sample with a component at or beyond it is rejected as saturated; "
+        "default just below 2000 deg/s",
+        0.1,
+        1.0e3,
     ),
     "max_stream_lag_s": FieldDoc(
         "split topics: how far one stream may lag the other before grid samples are given up; 0: unbounded",
