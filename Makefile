@@ -10,13 +10,14 @@ REQS    := requirements/ros.txt requirements/base.txt requirements/dev.txt
 NS      := scripts/loopback_ns.sh
 PIP_FLAGS ?= -q --disable-pip-version-check
 
-.PHONY: help venv test lint typecheck pytest demo bench results clean
+.PHONY: help venv test lint typecheck pytest demo bench results faults clean
 
 help:
 	@echo "make demo   - simulate a walk, run the package on it, write demo-out/"
 	@echo "make test   - lint, type-check and run the whole test suite (DDS tests in a loopback-only netns)"
 	@echo "make bench  - run every benchmark and write bench-out/bench.json"
 	@echo "make results - leave-sequences-out evaluation on ../shared/data, regenerates docs/RESULTS.md"
+	@echo "make faults - run the fault-tolerance suite (pytest -m faults), regenerates docs/FAULTS.md"
 
 $(STAMP): $(REQS) setup.py
 	@test -x $(PY) || $(PYTHON3) -m venv $(VENV)
@@ -46,6 +47,15 @@ bench: $(STAMP)
 
 results: $(STAMP)
 	PYTHON=$(PY) scripts/make_results.sh
+
+# The table is rendered even when tests fail (they show as FAILED); the target then fails too.
+FAULTS_DIR := build/faults
+faults: $(STAMP)
+	@mkdir -p $(FAULTS_DIR) && rm -f $(FAULTS_DIR)/faults.jsonl $(FAULTS_DIR)/junit.xml
+	$(NS) env DEEP_SPEED_INS_FAULT_REPORT=$(CURDIR)/$(FAULTS_DIR)/faults.jsonl $(PY) -m pytest -q -m faults \
+	  --junitxml=$(FAULTS_DIR)/junit.xml test; status=$$?; \
+	$(PY) scripts/render_faults.py $(FAULTS_DIR)/faults.jsonl --junit $(FAULTS_DIR)/junit.xml \
+	  --out docs/FAULTS.md --command "make faults" || status=1; exit $$status
 
 clean:
 	rm -rf build install log demo-out bench-out .mypy_cache .ruff_cache .pytest_cache

@@ -216,8 +216,8 @@ def load_model(
     """Load, verify and build the network stored at ``path``.
 
     Refuses (``ModelFileError``, one line) a missing or non-safetensors file, missing metadata, a hash
-    mismatch, a window length or rate other than the expected ones, and weights whose names or shapes
-    do not fit the architecture.
+    mismatch, non-finite weights, a window length or rate other than the expected ones, and weights whose
+    names or shapes do not fit the architecture.
     """
     p = Path(path)
     blob = _read_bytes(p)
@@ -234,6 +234,9 @@ def load_model(
     digest = weights_sha256(tensors)
     if digest != metadata["weights_sha256"]:
         raise ModelFileError(f"{p}: weights hash mismatch (file is corrupt or was modified)")
+    non_finite = sorted(k for k, t in tensors.items() if t.is_floating_point() and not t.isfinite().all())
+    if non_finite:
+        raise ModelFileError(f"{p}: weights are not finite (NaN or Inf in {', '.join(non_finite)})")
     arch = metadata["architecture"]
     if not isinstance(arch, dict) or "name" not in arch:
         raise ModelFileError(f"{p}: architecture metadata is malformed")
