@@ -53,6 +53,26 @@ class NodesRun:
     logs: dict[str, str]
     exits: dict[str, int]
 
+    def accounting(self) -> str:
+        """Where messages went, stage by stage: play's /imu, each node's intake (received, inferred
+        missing, DDS-reported lost), the EKF's odometry published, and the recorder's."""
+        played = next((line for line in self.logs.get("play", "").splitlines() if "Played" in line), "?")
+        parts = [f"play: {played.strip()}"]
+        for node in ("speed_node", "ekf_node"):
+            v = self.statuses.get(f"/{node}: IMU input", {})
+            parts.append(
+                f"{node}: messages_in {v.get('messages_in')}, imu_missing {v.get('imu_missing')}, "
+                f"dds_messages_lost {v.get('dds_messages_lost')}, rejected {v.get('rejected_total')}, "
+                f"gaps {v.get('gaps')}"
+            )
+        f = self.statuses.get("/ekf_node: filter", {})
+        parts.append(
+            f"ekf_node: odom_published {f.get('odom_published')}, initializations "
+            f"{f.get('filter_initializations')}; recorder: {self.live_odom.t_ns.shape[0]} odometry of "
+            f"{int(self.offline.counters['odometry_out'])} offline, {self.live_speed.t_ns.shape[0]} speeds"
+        )
+        return "; ".join(parts)
+
 
 def _odometry_arrays(msgs: list) -> OdometryArrays:  # type: ignore[type-arg]
     n = len(msgs)
@@ -101,10 +121,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> NodesRun:
     for attempt in range(2, LIVE_ATTEMPTS + 1):
         if result.live_odom.t_ns.shape[0] == int(result.offline.counters["odometry_out"]):
             break
-        print(
-            f"live run lost odometry ({result.live_odom.t_ns.shape[0]} of "
-            f"{int(result.offline.counters['odometry_out'])}); attempt {attempt}"
-        )
+        print(f"live run lost odometry ({result.accounting()}); attempt {attempt}")
         result = _run_once(tmp_path_factory)
     return result
 
@@ -184,8 +201,10 @@ def _run_once(tmp_path_factory: pytest.TempPathFactory) -> NodesRun:
             "--clock",
             "100",
         ]
-        # --delay: the nodes must also match play's publisher before its first best-effort sample.
-        player = NodeProcess([*cmd, "--wait-for-subscribers", "20", "--delay", "2.0"], tmp / "play.log")
+        # Both nodes must match play's /imu publisher (/ground_truth/odom has no subscriber: not played,
+        # it made play wait its whole timeout), and --delay: they must also accept its first samples.
+        wait = ["--topics", "/imu", "--wait-for-subscribers", "20", "--subscribers", "2", "--delay", "2.0"]
+        player = NodeProcess([*cmd, *wait], tmp / "play.log")
         assert player.wait(BAG_S / RATE + 60.0) == 0, player.log()
         last = int(offline.counters["odometry_out"])
         wait_until(lambda: len(odom) >= last and len(speed) >= offline.messages_out["/speed"], 30.0)
@@ -208,6 +227,7 @@ def _run_once(tmp_path_factory: pytest.TempPathFactory) -> NodesRun:
             player.kill()
     exits = {name: node.stop()[0] for name, node in nodes.items()}
     logs = {name: node.log() for name, node in nodes.items()}
+    logs["play"] = "" if player is None else player.log()
     for node in nodes.values():
         node.kill()
     return NodesRun(
@@ -227,8 +247,9 @@ def _run_once(tmp_path_factory: pytest.TempPathFactory) -> NodesRun:
 
 @pytest.mark.dds
 def test_live_odometry_is_complete_monotonic_and_finite(run: NodesRun) -> None:
+    print(run.accounting())
     live, offline = run.live_odom, run.offline_odom
-    assert live.t_ns.shape[0] == offline.t_ns.shape[0] > 2800
+    assert live.t_ns.shape[0] == offline.t_ns.shape[0] > 2800, run.accounting()
     np.testing.assert_array_equal(live.t_ns, offline.t_ns)  # one row per grid sample after the initialisation
     assert np.all(np.diff(live.t_ns) == 10_000_000)
     assert (live.frame_id, live.child_frame_id) == ("odom", "base_link")

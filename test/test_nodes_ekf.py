@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -378,11 +379,18 @@ def test_bad_imu_and_speed_data_are_counted_exactly(ekf_run: EkfRun) -> None:
 
 
 @pytest.mark.dds
-def test_sigint_and_sigterm_exit_zero_within_two_seconds(ekf_run: EkfRun) -> None:
+@pytest.mark.faults
+def test_sigint_and_sigterm_exit_zero_within_two_seconds(ekf_run: EkfRun, fault_record: Any) -> None:
     for key, (rc, seconds) in ekf_run.exits.items():
         assert rc == 0, ekf_run.logs[key]
         assert seconds < 2.0, f"{key} took {seconds:.2f} s"
         assert "Traceback" not in ekf_run.logs[key]
+    fault_record(
+        "signals",
+        "SIGINT / SIGTERM to ekf_node after its input stopped (imu: SIGINT, split topics: SIGTERM)",
+        len(ekf_run.exits),
+        "exit status 0 within 2 s, no traceback (while processing: test_faults_signals.py)",
+    )
 
 
 # ------------------------------------------------------------------ fallback, sim time, loop, gap

@@ -15,6 +15,7 @@ import signal
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -337,11 +338,18 @@ def test_diagnostics_report_inference_and_warn_when_input_stops(speed_run: Speed
 
 
 @pytest.mark.dds
-def test_sigint_and_sigterm_exit_zero_within_two_seconds(speed_run: SpeedRun) -> None:
+@pytest.mark.faults
+def test_sigint_and_sigterm_exit_zero_within_two_seconds(speed_run: SpeedRun, fault_record: Any) -> None:
     for key, (rc, seconds) in speed_run.exits.items():
         assert rc == 0, speed_run.logs[key]
         assert seconds < 2.0, f"{key} took {seconds:.2f} s to exit"
         assert "Traceback" not in speed_run.logs[key]
+    fault_record(
+        "signals",
+        "SIGINT / SIGTERM to speed_node after its input stopped (two SIGINT, one SIGTERM)",
+        len(speed_run.exits),
+        "exit status 0 within 2 s, no traceback (while processing: test_faults_signals.py)",
+    )
 
 
 @pytest.mark.dds

@@ -301,7 +301,8 @@ def _live_run(walk_bag: Path, out_bag: Path, logs: Path, expected: tuple[int, in
         play = [sys.executable, "-m", "deep_speed_ins.cli", "play", str(walk_bag), "--rate", str(LIVE_RATE)]
         # --delay: the nodes must also match play's publisher before its first best-effort sample
         # (discovery on a loaded machine can take a second or two).
-        play += ["--clock", "100", "--wait-for-subscribers", "30", "--delay", "3.0", "--topics", "/imu"]
+        play += ["--clock", "100", "--wait-for-subscribers", "30", "--subscribers", "2", "--delay", "3.0"]
+        play += ["--topics", "/imu"]
         start = time.monotonic()
         with (logs / "play.log").open("w") as play_log:
             player = subprocess.run(

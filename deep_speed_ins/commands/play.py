@@ -2,11 +2,17 @@
 
 Messages are published as the bag's serialised CDR bytes (``Publisher.publish`` takes ``bytes`` in
 Jazzy, so nothing is deserialised), in log-time order, paced by the log times divided by ``--rate``
-(behind schedule they go out at once; nothing is dropped). ``--clock`` also publishes
+(behind schedule, after the player was starved on a busy machine, they catch up at no more than
+``MAX_MESSAGES_PER_S``; nothing is dropped). A burst at full speed loses samples on the way to
+best-effort subscribers even with deep queues: measured on loopback, 5000 IMU messages back to back
+into two best-effort subscribers (depth 10000, another process) lost 293 and 117 (Fast DDS reported
+them as ``message_lost``), the same paced at 10 000/s none. ``--clock`` also publishes
 ``rosgraph_msgs/Clock`` on ``/clock`` at the given wall rate with the current playback time, for nodes
 running with ``use_sim_time``. ``--loop`` plays the bag again and again (its stamps jump back each time:
 the nodes reset). Publishers are reliable with a deep queue (compatible with best-effort subscribers);
-``--wait-for-subscribers`` waits (up to that many seconds) until every topic has a subscriber and
+``--wait-for-subscribers`` waits (up to that many seconds) until every topic has ``--subscribers``
+subscribers (default 1; name the topics that have any with ``--topics``: a topic nobody subscribes
+makes it wait the whole timeout, and with two nodes on ``/imu`` one subscriber is not enough) and
 ``--delay`` then waits a little longer (a best-effort subscriber may miss the first samples after it
 is discovered).
 
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -34,7 +41,7 @@ from deep_speed_ins.errors import BagError
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
 
-__all__ = ["CLOCK_TOPIC", "DEFAULT_CLOCK_HZ", "message_class", "register", "run"]
+__all__ = ["CLOCK_TOPIC", "DEFAULT_CLOCK_HZ", "MAX_MESSAGES_PER_S", "message_class", "register", "run"]
 
 CLOCK_TOPIC = "/clock"
 DEFAULT_CLOCK_HZ = 40.0
@@ -43,6 +50,9 @@ _CHUNK = 256
 _NS_PER_S = 1_000_000_000
 _SLEEP_MAX_S = 0.05
 _LINGER_S = 1.0
+MAX_MESSAGES_PER_S = 10_000.0
+"""Fastest publishing rate, all topics together (catching up, or a high ``--rate``)."""
+_MIN_SPACING_S = 1.0 / MAX_MESSAGES_PER_S
 
 
 def register(subparsers: Subparsers) -> None:
@@ -76,6 +86,13 @@ def register(subparsers: Subparsers) -> None:
         help="before playing, wait up to S seconds until every topic has a subscriber (default 0)",
     )
     parser.add_argument(
+        "--subscribers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with --wait-for-subscribers: the subscribers every topic must have (default 1)",
+    )
+    parser.add_argument(
         "--delay",
         type=float,
         default=0.0,
@@ -94,6 +111,7 @@ def _main(args: argparse.Namespace) -> int:
         clock_hz=None if args.clock is None else float(args.clock),
         topics=None if args.topics is None else [str(t) for t in args.topics],
         wait_for_subscribers_s=max(0.0, float(args.wait_for_subscribers)),
+        subscribers=max(1, int(args.subscribers)),
         delay_s=max(0.0, float(args.delay)),
         quiet=bool(args.quiet),
     )
@@ -147,6 +165,7 @@ def run(
     clock_hz: float | None = None,
     topics: Sequence[str] | None = None,
     wait_for_subscribers_s: float = 0.0,
+    subscribers: int = 1,
     delay_s: float = 0.0,
     quiet: bool = False,
 ) -> int:
@@ -169,7 +188,7 @@ def run(
             for name, kind in chosen.items()
         }
         clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if clock_hz is not None else None
-        _wait_for_subscribers(node, pubs, wait_for_subscribers_s)
+        _wait_for_subscribers(pubs, wait_for_subscribers_s, subscribers)
         time.sleep(delay_s)  # discovery done, let new subscribers settle (best effort drops early samples)
         while True:
             passes += 1
@@ -210,9 +229,13 @@ def _linger(pubs: dict[str, Any]) -> None:
     time.sleep(_LINGER_S / 2)
 
 
-def _wait_for_subscribers(node: Any, pubs: dict[str, Any], timeout_s: float) -> None:
+def _wait_for_subscribers(pubs: dict[str, Any], timeout_s: float, subscribers: int) -> None:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and any(p.get_subscription_count() == 0 for p in pubs.values()):
+
+    def missing() -> bool:
+        return any(p.get_subscription_count() < subscribers for p in pubs.values())
+
+    while time.monotonic() < deadline and missing():
         time.sleep(0.02)
 
 
@@ -233,13 +256,15 @@ def _play_once(
         t0_bag: int | None = None
         t0_wall = time.monotonic()
         next_clock = t0_wall
+        last_sent = -math.inf
         for chunk in stream.chunks(_CHUNK):
             for msg in chunk:
                 if t0_bag is None:
                     t0_bag = msg.log_ns
                     t0_wall = time.monotonic()
                     next_clock = t0_wall
-                target = t0_wall + (msg.log_ns - t0_bag) / _NS_PER_S / rate
+                # Never a burst: behind schedule, at most MAX_MESSAGES_PER_S (see the module docstring).
+                target = max(t0_wall + (msg.log_ns - t0_bag) / _NS_PER_S / rate, last_sent + _MIN_SPACING_S)
                 while True:
                     now = time.monotonic()
                     if clock_pub is not None and now >= next_clock:
@@ -255,6 +280,7 @@ def _play_once(
                     wake = target if clock_pub is None else min(target, next_clock)
                     time.sleep(min(max(0.0, wake - now), _SLEEP_MAX_S))
                 pubs[msg.topic].publish(bytes(msg.data))
+                last_sent = time.monotonic()
                 published[msg.topic] += 1
         if stream.damage is not None:
             raise BagError(stream.damage)

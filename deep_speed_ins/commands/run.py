@@ -116,11 +116,12 @@ def run(
     Bad parameters or model files raise ConfigError / ModelFileError (one line, via the CLI).
     """
     import rclpy  # noqa: PLC0415  (the other commands must not need rclpy)
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor  # noqa: PLC0415
+    from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
     from rclpy.parameter import Parameter  # noqa: PLC0415
     from rclpy.utilities import try_shutdown  # noqa: PLC0415
 
     from deep_speed_ins.nodes.ekf_node import EkfNode  # noqa: PLC0415
+    from deep_speed_ins.nodes.node_main import spin_nodes  # noqa: PLC0415
     from deep_speed_ins.nodes.speed_node import SpeedNode  # noqa: PLC0415
 
     files = [*default_params_files(), *params_files]
@@ -141,20 +142,18 @@ def run(
 
     rclpy.init(args=argv)
     nodes: list[rclpy.node.Node] = []
-    executor = None
     try:
         nodes.append(SpeedNode(parameter_overrides=speed_overrides))
         nodes.append(EkfNode(parameter_overrides=ekf_overrides))
-        executor = MultiThreadedExecutor(num_threads=num_threads)
-        for node in nodes:
-            executor.add_node(node)
-        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
         for node in nodes:
             node.destroy_node()  # type: ignore[no-untyped-call]
         try_shutdown()
+        return 0
+    except BaseException:
+        for node in nodes:
+            node.destroy_node()  # type: ignore[no-untyped-call]
+        try_shutdown()
+        raise
+    spin_nodes(nodes, num_threads=num_threads)
     return 0

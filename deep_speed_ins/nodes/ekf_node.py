@@ -29,24 +29,17 @@ after the sample at that end, one received later is applied by the filter's roll
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
 
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.clock import Clock
-from rclpy.clock_type import ClockType
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.utilities import try_shutdown
 
 from deep_speed_ins.ekf import SpeedMode
-from deep_speed_ins.errors import ConfigError, DeepSpeedInsError
+from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.nodes.conversions import (
     estimate_to_odometry,
     estimate_to_transform,
@@ -57,17 +50,13 @@ from deep_speed_ins.nodes.diagnostics import (
     LEVEL_OK,
     LEVEL_WARN,
     LatencyStats,
-    make_array,
-    make_status,
 )
 from deep_speed_ins.nodes.imu_input import ImuInput
+from deep_speed_ins.nodes.node_main import EXIT_CONFIG_ERROR, run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import EKF_NODE_SPECS, declare_and_read, ekf_node_parameters
 from deep_speed_ins.pipeline import OdometryPipeline, warm_up
 
 __all__ = ["EXIT_CONFIG_ERROR", "EkfNode", "main"]
-
-EXIT_CONFIG_ERROR = 2
-"""Exit status of a node that refused to start (bad parameter, tf2_ros missing for publish_tf)."""
 
 _REPORTED_FILTER_COUNTERS = (
     "zupts",
@@ -130,9 +119,7 @@ class EkfNode(Node):
         self._latency = LatencyStats()
 
         filter_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
-        diagnostics_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         self._odom_pub = self.create_publisher(Odometry, "odom", 50)
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._input = ImuInput(
             self,
             params.inputs,
@@ -145,13 +132,8 @@ class EkfNode(Node):
             self.create_subscription(
                 TwistWithCovarianceStamped, "speed", self._on_speed, 50, callback_group=filter_group
             )
-        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(
-            params.inputs.diagnostics_period_s,
-            self._publish_diagnostics,
-            callback_group=diagnostics_group,
-            clock=self._steady,
-        )
+        period_s = params.inputs.diagnostics_period_s
+        start_diagnostics(self, self._input, "filter", self._filter_status, period_s)
         self._log.info(
             f"speed_mode {self._mode.value}, odom {params.node.odom_frame_id} -> {params.node.base_frame_id} "
             f"on {self.resolve_topic_name('odom')}, tf {'on' if self._tf is not None else 'off'}"
@@ -160,12 +142,7 @@ class EkfNode(Node):
     # ------------------------------------------------------------------------------------------ filter
 
     def _send(self, publish: Callable[[Any], None], msg: Any) -> None:
-        """``publish(msg)``, unless the context is going down (SIGTERM races a callback): then drop it."""
-        try:
-            publish(msg)
-        except Exception:
-            if self.context.ok():
-                raise
+        send(self, publish, msg)
 
     def _log_events(self) -> None:
         """Log what the pipeline reported (fallback on/off, non-finite resets; clock resets are logged by
@@ -228,6 +205,7 @@ class EkfNode(Node):
             "speed_message_errors": self._speed_errors,
             "speeds_waiting_for_imu": held,
             "speeds_dropped_stale": counters["speeds_dropped_stale"],
+            "speeds_rejected_duplicate": counters["speeds_rejected_duplicate"],
             "odom_published": self._odom_published,
             "time_resets": counters["time_resets"],
             "non_finite_resets": non_finite_resets,
@@ -256,39 +234,10 @@ class EkfNode(Node):
             )
         return LEVEL_OK, values, f"tracking ({self._mode.value} speed)"
 
-    def _publish_diagnostics(self) -> None:
-        base = self.get_fully_qualified_name()
-        hardware_id = self._input.frame_id or "imu"
-        level, values, message = self._filter_status()
-        statuses = [
-            self._input.diagnostic(f"{base}: IMU input", hardware_id),
-            make_status(f"{base}: filter", hardware_id, level, message, values),
-        ]
-        self._send(self._diag_pub.publish, make_array(self.get_clock().now().to_msg(), statuses))
-
 
 def main(args: list[str] | None = None) -> None:
     """Entry point (``ros2 run deep_speed_ins ekf_node``, ``python -m deep_speed_ins.nodes.ekf_node``)."""
-    rclpy.init(args=args)
-    try:
-        node = EkfNode()
-    except (DeepSpeedInsError, OSError) as err:
-        print(f"ekf_node: error: {' '.join(str(err).split())}", file=sys.stderr)
-        try_shutdown()
-        raise SystemExit(EXIT_CONFIG_ERROR) from None
-    except KeyboardInterrupt:
-        try_shutdown()
-        return
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()  # type: ignore[no-untyped-call]
-        try_shutdown()
+    run_node(EkfNode, "ekf_node", num_threads=2, args=args)
 
 
 if __name__ == "__main__":

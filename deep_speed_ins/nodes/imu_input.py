@@ -12,20 +12,36 @@ clock reset (a looped bag) calls ``on_time_reset`` first.
 
 Bad data never raises here: the stream counts it (``rejected_*``), and :meth:`ImuInput.status` reports
 it with the message counts, gaps, input rate and time resets.
+
+Lost messages. A best-effort subscription whose queue (``imu_queue_depth``) overflows while the node is
+busy drops the oldest messages silently, and the middleware does not say so: Fast DDS (rmw_fastrtps 8.4,
+Jazzy) raises the ``message_lost`` QoS event only for sequence-number gaps on the wire (a best-effort
+sample the transport lost), never for a sample it received and then overwrote in the reader's history
+(measured: a depth-10 reader behind a 2000-message burst received 303, lost 1697, ``message_lost``
+total 0). Both are reported:
+
+* ``dds_messages_lost``: the ``message_lost`` event's total, per subscription (transport losses only);
+* ``imu_missing`` (and ``imu_missing_<topic>``): messages inferred missing from the header stamps by
+  :class:`MissingCounter`, whatever lost them (queue overflow, transport, or the sensor itself: a
+  recording with dropouts counts them too). This is the counter that accounts for queue overflow.
 """
 
 from __future__ import annotations
 
+import bisect
+import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Protocol
+from functools import partial
+from typing import Any, Protocol
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import AccelStamped, TwistStamped, Vector3Stamped
 from numpy.typing import NDArray
 from rclpy.callback_groups import CallbackGroup
+from rclpy.event_handler import QoSMessageLostInfo, SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu
@@ -35,12 +51,13 @@ from deep_speed_ins.nodes.conversions import accel_msg_to_arrays, gyro_msg_to_ar
 from deep_speed_ins.nodes.diagnostics import LEVEL_OK, LEVEL_WARN, RateMeter, make_status
 from deep_speed_ins.nodes.parameters import InputConfig
 
-__all__ = ["STREAM_REJECTION_COUNTERS", "ImuInput", "ImuSink", "sensor_qos"]
+__all__ = ["STREAM_REJECTION_COUNTERS", "ImuInput", "ImuSink", "MissingCounter", "sensor_qos"]
 
 FloatArray = NDArray[np.float64]
 
 STREAM_REJECTION_COUNTERS: tuple[str, ...] = (
     "rejected_non_finite",
+    "rejected_saturated",
     "rejected_malformed",
     "rejected_out_of_order",
     "rejected_duplicate",
@@ -48,6 +65,138 @@ STREAM_REJECTION_COUNTERS: tuple[str, ...] = (
 """Stream counters of rejected samples, one per reason."""
 
 _WARN_REJECTED_FRACTION = 0.1
+_WARN_MISSING_FRACTION = 0.1
+
+
+class MissingCounter:
+    """Messages missing from one topic, inferred from its header stamps (integer ns).
+
+    The input period is estimated robustly from the last ``window`` positive stamp intervals: their
+    10th percentile gives the first estimate, and the period is the mean of the single-period intervals
+    (below 1.5 x the estimate, then below 1.5 x their mean), refreshed every 16 intervals against the
+    current period. So it follows the sensor's actual rate, 20 Hz to 2 kHz, without configuration; gaps
+    do not move it, and the mean of consecutive intervals averages the stamp jitter away. A faster rate
+    is taken as soon as a tenth of the window is faster; a slower one only after ``adopt_slower_after``
+    intervals without a single-period one (a sensor that halves its rate looks exactly like one that
+    loses every other message, as behind a one-message queue on a busy machine).
+
+    An interval ``d`` longer than ``1.5 x period`` counts ``round(d / period) - 1`` missing messages: a
+    2 ms interval at 1 kHz is one missing message. The first ``min_intervals`` intervals are judged as
+    soon as the first estimate exists (it needs single-period intervals among them), so a loss right at
+    the start is counted too.
+
+    Limits (by construction, stamps are all it sees): messages lost before the first one received, or
+    after the last one received, are not counted until a later message arrives; an interval longer than
+    ``max_gap_ns`` is a pause of the sensor or publisher (counted in :attr:`pauses`), not lost messages;
+    stamp jitter above a quarter period can miscount, and a gap of ``k`` periods is counted exactly only
+    while ``k`` times the relative error of the period estimate stays below 0.5 (with +-5 % jitter and
+    5 % of the messages lost the estimate is within 0.2 %); after the sensor changes its rate, up to
+    ``window / 2`` intervals (a faster rate) or ``adopt_slower_after`` intervals (a slower one) are
+    judged against the old period. Duplicate and out-of-order stamps (counted by the stream) are
+    ignored; :meth:`restart` after a clock reset.
+    """
+
+    def __init__(
+        self,
+        *,
+        window: int = 256,
+        min_intervals: int = 8,
+        max_gap_ns: int = 5_000_000_000,
+        adopt_slower_after: int = 4096,
+    ) -> None:
+        if not 1 <= min_intervals <= window:
+            raise ValueError("need 1 <= min_intervals <= window")
+        if max_gap_ns <= 0 or adopt_slower_after < 1:
+            raise ValueError("max_gap_ns and adopt_slower_after must be positive")
+        self._intervals = [0] * window
+        self._size = 0
+        self._next = 0
+        self._min_intervals = min_intervals
+        self._max_gap_ns = max_gap_ns
+        self._pending: list[int] = []
+        self._since_estimate = 0
+        self._slower_refreshes = 0
+        self._adopt_slower_after = adopt_slower_after
+        self._last_ns: int | None = None
+        self.period_ns: float | None = None
+        """The current input period estimate (ns), None until ``min_intervals`` intervals were seen."""
+        self.missing = 0
+        """Messages inferred missing so far."""
+        self.pauses = 0
+        """Intervals longer than ``max_gap_ns`` (not counted as missing)."""
+
+    def restart(self, t_ns: int) -> None:
+        """A clock reset: ``t_ns`` is the first stamp of the new epoch (the period estimate is kept)."""
+        self._last_ns = t_ns
+
+    def offer(self, t_ns: int) -> None:
+        """One received message's header stamp."""
+        last = self._last_ns
+        if last is None:
+            self._last_ns = t_ns
+            return
+        d = t_ns - last
+        if d <= 0:
+            return  # duplicate or out of order: the newest stamp stays the reference
+        self._last_ns = t_ns
+        if d > self._max_gap_ns:
+            self.pauses += 1
+            return
+        self._intervals[self._next] = d
+        self._next = (self._next + 1) % len(self._intervals)
+        self._size = min(self._size + 1, len(self._intervals))
+        if self.period_ns is None:
+            self._pending.append(d)
+            if self._size < self._min_intervals:
+                return
+            self._estimate()
+            for waiting in self._pending:
+                self._count(waiting)
+            self._pending = []
+            return
+        self._since_estimate += 1
+        if self._since_estimate >= 16:  # the estimate moves slowly: refresh it every 16 intervals
+            self._estimate()
+        self._count(d)
+
+    @staticmethod
+    def _single_mean(intervals: list[int], anchor: float) -> float:
+        """Mean of the sorted ``intervals`` below 1.5 x ``anchor``, refined once more the same way."""
+        period = anchor
+        for _ in range(2):
+            singles = intervals[: bisect.bisect_left(intervals, 1.5 * period)]
+            if not singles:
+                return period
+            period = sum(singles) / len(singles)
+        return period
+
+    def _estimate(self) -> None:
+        intervals = sorted(self._intervals[: self._size])
+        low = float(intervals[len(intervals) // 10])
+        current = self.period_ns
+        self._since_estimate = 0
+        if current is None or low < current / 1.5:  # the first estimate, or a faster sensor rate
+            self.period_ns = self._single_mean(intervals, low)
+            self._slower_refreshes = 0
+            return
+        # Refine from the intervals that are single periods of the current estimate. When most messages
+        # are lost (a one-message queue behind a busy node) the low percentile may be two periods, and
+        # a sensor that halves its rate looks exactly like one losing every other message: keep the
+        # period while any single-period interval is left in the window, and take a slower one only
+        # after ``adopt_slower_after`` intervals without one.
+        if intervals[0] < 1.5 * current:
+            self.period_ns = self._single_mean(intervals, current)
+            self._slower_refreshes = 0
+            return
+        self._slower_refreshes += 16
+        if self._slower_refreshes >= self._adopt_slower_after:
+            self.period_ns = self._single_mean(intervals, low)
+            self._slower_refreshes = 0
+
+    def _count(self, d: int) -> None:
+        period = self.period_ns
+        if period is not None and d > 1.5 * period:
+            self.missing += round(d / period) - 1
 
 
 class ImuSink(Protocol):
@@ -103,6 +252,8 @@ class ImuInput:
         self._rate = RateMeter()
         self._prev_rejected = 0
         self._prev_offers = 0
+        self._prev_missing = 0
+        self._prev_messages = 0
         self.frame_id = ""
         self.messages_in = 0
         self.messages_by_topic: dict[str, int] = {}
@@ -110,63 +261,75 @@ class ImuInput:
         qos = sensor_qos(inputs.imu_queue_depth)
         if inputs.input_mode == "imu":
             self.topics: tuple[str, ...] = ("imu",)
-            self.messages_by_topic = {"imu": 0}
-            node.create_subscription(Imu, "imu", self._on_imu, qos, callback_group=callback_group)
+            subscriptions: list[tuple[str, Any, Callable[[Any], None]]] = [("imu", Imu, self._on_imu)]
         else:
             self.topics = ("accel", "gyro")
-            self.messages_by_topic = {"accel": 0, "gyro": 0}
             accel_type = AccelStamped if inputs.accel_msg_type == "accel_stamped" else Vector3Stamped
             gyro_type = TwistStamped if inputs.gyro_msg_type == "twist_stamped" else Vector3Stamped
-            node.create_subscription(accel_type, "accel", self._on_accel, qos, callback_group=callback_group)
-            node.create_subscription(gyro_type, "gyro", self._on_gyro, qos, callback_group=callback_group)
+            subscriptions = [("accel", accel_type, self._on_accel), ("gyro", gyro_type, self._on_gyro)]
+        self.messages_by_topic = dict.fromkeys(self.topics, 0)
+        self._missing = {topic: MissingCounter() for topic in self.topics}
+        self._dds_lost = dict.fromkeys(self.topics, 0)
+        for topic, msg_type, callback in subscriptions:
+            events = SubscriptionEventCallbacks(message_lost=partial(self._on_message_lost, topic))
+            node.create_subscription(
+                msg_type, topic, callback, qos, callback_group=callback_group, event_callbacks=events
+            )
 
     @property
     def stream(self) -> ImuStream:
         """The stream core (read it under :attr:`lock`)."""
         return self._stream
 
-    def _arrived(self, topic: str, frame_id: str) -> int:
+    def _on_message_lost(self, topic: str, info: QoSMessageLostInfo) -> None:
+        self._dds_lost[topic] = int(info.total_count)
+
+    def _arrived(self, topic: str, frame_id: str, t_ns: int) -> int:
         now = time.monotonic_ns()
         self.messages_in += 1
         self.messages_by_topic[topic] += 1
+        self._missing[topic].offer(t_ns)
         self.last_arrival_ns = now
         if frame_id:
             self.frame_id = frame_id
         return now
 
-    def _after_push(self, arrival_ns: int) -> None:
+    def _after_push(self, arrival_ns: int, t_ns: int) -> None:
         resets = self._stream.counters["time_resets"]
         if resets != self._time_resets:
             self._time_resets = resets
+            for counter in self._missing.values():
+                counter.restart(t_ns)  # the other topic's next stamp starts its new epoch too
             self._on_time_reset()
         self._on_output(arrival_ns)
 
     def _on_imu(self, msg: Imu) -> None:
         t_ns, gyro, accel = imu_msg_to_arrays(msg)
         with self.lock:
-            arrival = self._arrived("imu", msg.header.frame_id)
+            arrival = self._arrived("imu", msg.header.frame_id, t_ns)
             self._sink.push_imu(t_ns, gyro, accel)
-            self._after_push(arrival)
+            self._after_push(arrival, t_ns)
 
     def _on_accel(self, msg: AccelStamped | Vector3Stamped) -> None:
         t_ns, accel = accel_msg_to_arrays(msg)
         with self.lock:
-            arrival = self._arrived("accel", msg.header.frame_id)
+            arrival = self._arrived("accel", msg.header.frame_id, t_ns)
             self._sink.push_accel(t_ns, accel)
-            self._after_push(arrival)
+            self._after_push(arrival, t_ns)
 
     def _on_gyro(self, msg: TwistStamped | Vector3Stamped) -> None:
         t_ns, gyro = gyro_msg_to_arrays(msg)
         with self.lock:
-            arrival = self._arrived("gyro", msg.header.frame_id)
+            arrival = self._arrived("gyro", msg.header.frame_id, t_ns)
             self._sink.push_gyro(t_ns, gyro)
-            self._after_push(arrival)
+            self._after_push(arrival, t_ns)
 
     def status(self, now_ns: int | None = None) -> tuple[int, dict[str, object], str]:
         """``(level, values, message)`` of the input for the diagnostics (call about once a period).
 
-        WARN when no message arrived for ``no_input_timeout_s`` (or none ever), or when more than 10 %
-        of the offers since the last call were rejected.
+        WARN when no message arrived for ``no_input_timeout_s`` (or none ever), when more than 10 %
+        of the offers since the last call were rejected, or when more than 10 % of the messages due since
+        the last call are missing (``imu_missing``).
         """
         now = time.monotonic_ns() if now_ns is None else now_ns
         with self.lock:
@@ -174,10 +337,16 @@ class ImuInput:
             messages = self.messages_in
             by_topic = dict(self.messages_by_topic)
             last = self.last_arrival_ns
+            missing_by_topic = {topic: c.missing for topic, c in self._missing.items()}
+            pauses = sum(c.pauses for c in self._missing.values())
+            periods = [c.period_ns for c in self._missing.values() if c.period_ns is not None]
         rejected = sum(counters[k] for k in STREAM_REJECTION_COUNTERS)
         offers = counters["gyro_in"] + counters["accel_in"] if len(self.topics) == 2 else counters["gyro_in"]
         prev_rejected, prev_offers = self._prev_rejected, self._prev_offers
         self._prev_rejected, self._prev_offers = rejected, offers
+        prev_missing, prev_messages = self._prev_missing, self._prev_messages
+        self._prev_missing = sum(missing_by_topic.values())
+        self._prev_messages = messages
         values: dict[str, object] = {
             "topics": ", ".join(self._node.resolve_topic_name(t) for t in self.topics),
             "messages_in": messages,
@@ -187,6 +356,13 @@ class ImuInput:
         }
         for topic, count in by_topic.items():
             values[f"messages_in_{topic}"] = count
+        missing = sum(missing_by_topic.values())
+        values["imu_missing"] = missing
+        for topic, count in missing_by_topic.items():
+            values[f"imu_missing_{topic}"] = count
+        values["imu_pauses"] = pauses
+        values["input_period_ms"] = max(periods) / 1e6 if periods else math.nan
+        values["dds_messages_lost"] = sum(self._dds_lost.values())
         for key in (*STREAM_REJECTION_COUNTERS, "gaps", "grid_lost", "grid_lost_to_lag", "time_resets"):
             values[key] = counters[key]
         values["grid_samples_out"] = counters["samples_out"]
@@ -204,6 +380,13 @@ class ImuInput:
                 LEVEL_WARN,
                 values,
                 f"{rejected - prev_rejected} of {new_offers} IMU samples rejected",
+            )
+        new_missing = missing - prev_missing
+        if new_missing > _WARN_MISSING_FRACTION * (new_missing + messages - prev_messages):
+            return (
+                LEVEL_WARN,
+                values,
+                f"{new_missing} IMU messages missing (stamp gaps; queue overflow or lost on the way)",
             )
         return LEVEL_OK, values, "IMU input OK"
 

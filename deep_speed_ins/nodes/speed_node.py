@@ -23,7 +23,6 @@ output that is not finite is not published (counted as ``speeds_non_finite``).
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections import deque
@@ -31,17 +30,10 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistWithCovarianceStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.clock import Clock
-from rclpy.clock_type import ClockType
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.utilities import try_shutdown
 
-from deep_speed_ins.errors import DeepSpeedInsError
 from deep_speed_ins.imu_stream import ImuWindow
 from deep_speed_ins.inference import SpeedEstimator
 from deep_speed_ins.model_file import default_model_path
@@ -51,17 +43,13 @@ from deep_speed_ins.nodes.diagnostics import (
     LEVEL_OK,
     LEVEL_WARN,
     LatencyStats,
-    make_array,
-    make_status,
 )
 from deep_speed_ins.nodes.imu_input import ImuInput
+from deep_speed_ins.nodes.node_main import EXIT_CONFIG_ERROR, run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
 from deep_speed_ins.pipeline import SpeedPipeline
 
 __all__ = ["EXIT_CONFIG_ERROR", "SpeedNode", "main"]
-
-EXIT_CONFIG_ERROR = 2
-"""Exit status of a node that refused to start (bad parameter, bad or mismatching model)."""
 
 
 class _Queued:
@@ -115,9 +103,7 @@ class SpeedNode(Node):
 
         intake_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         inference_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
-        diagnostics_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         self._speed_pub = self.create_publisher(TwistWithCovarianceStamped, "speed", 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._wake = self.create_guard_condition(self._run_inference, callback_group=inference_group)
         self._input = ImuInput(
             self,
@@ -127,13 +113,8 @@ class SpeedNode(Node):
             on_output=self._on_stream_output,
             on_time_reset=self._on_time_reset,
         )
-        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(
-            params.inputs.diagnostics_period_s,
-            self._publish_diagnostics,
-            callback_group=diagnostics_group,
-            clock=self._steady,
-        )
+        period_s = params.inputs.diagnostics_period_s
+        start_diagnostics(self, self._input, "speed inference", self._inference_status, period_s)
         components = "yes" if self._estimator.provides_components else "no"
         self._log.info(
             f"model {model_path} ({self._estimator.architecture}, window {stream_cfg.window_s:g} s at "
@@ -144,12 +125,7 @@ class SpeedNode(Node):
     # ------------------------------------------------------------------------------------------ intake
 
     def _send(self, publish: Callable[[Any], None], msg: Any) -> None:
-        """``publish(msg)``, unless the context is going down (SIGTERM races a callback): then drop it."""
-        try:
-            publish(msg)
-        except Exception:
-            if self.context.ok():
-                raise
+        send(self, publish, msg)
 
     def _on_stream_output(self, arrival_ns: int) -> None:
         """Queue the windows the last IMU message completed (called under the input lock)."""
@@ -229,39 +205,10 @@ class SpeedNode(Node):
             return LEVEL_WARN, values, f"inference behind, {dropped} window(s) dropped"
         return LEVEL_OK, values, f"{self._speeds_published} speeds published"
 
-    def _publish_diagnostics(self) -> None:
-        base = self.get_fully_qualified_name()
-        hardware_id = self._input.frame_id or "imu"
-        level, values, message = self._inference_status()
-        statuses = [
-            self._input.diagnostic(f"{base}: IMU input", hardware_id),
-            make_status(f"{base}: speed inference", hardware_id, level, message, values),
-        ]
-        self._send(self._diag_pub.publish, make_array(self.get_clock().now().to_msg(), statuses))
-
 
 def main(args: list[str] | None = None) -> None:
     """Entry point (``ros2 run deep_speed_ins speed_node``, ``python -m deep_speed_ins.nodes.speed_node``)."""
-    rclpy.init(args=args)
-    try:
-        node = SpeedNode()
-    except (DeepSpeedInsError, OSError) as err:
-        print(f"speed_node: error: {' '.join(str(err).split())}", file=sys.stderr)
-        try_shutdown()
-        raise SystemExit(EXIT_CONFIG_ERROR) from None
-    except KeyboardInterrupt:
-        try_shutdown()
-        return
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()  # type: ignore[no-untyped-call]
-        try_shutdown()
+    run_node(SpeedNode, "speed_node", num_threads=3, args=args)
 
 
 if __name__ == "__main__":
