@@ -8,8 +8,9 @@ Messages use the ROS 2 Jazzy type store:
   ``child_frame_id`` (REP-105/nav_msgs convention).
 * ``geometry_msgs/msg/TwistWithCovarianceStamped`` (:func:`speed_message`) carries a window speed:
   ``linear.x`` = speed with variance ``covariance[0]``; ``linear.y`` / ``linear.z`` = its horizontal /
-  vertical parts with ``covariance[7]`` / ``[14]``. A component that is not provided (and the angular
-  part) is NaN with variance -1, so it cannot be mistaken for a measurement.
+  vertical parts with ``covariance[7]`` / ``[14]``. A component that is not provided is NaN with
+  variance -1, so it cannot be mistaken for a measurement; the angular part and every other covariance
+  entry are 0 (the layout ``speed_node`` publishes, as the README documents).
 
 Data time is the **header stamp** (integer nanoseconds); the writers also use it as the message log
 time. Readers return messages in log-time order. Every failure to open, write or parse a bag (missing
@@ -19,8 +20,11 @@ one-line message.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
+import io
+import itertools
 import math
 import shutil
 import sqlite3
@@ -35,6 +39,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2.enums import CompressionMode
+from rosbags.rosbag2.storage_mcap import McapReader, McapWriter
+from rosbags.rosbag2.storage_mcap import decompress as mcap_decompress
+from rosbags.rosbag2.storage_mcap import msgsrc as mcap_msgsrc
+from rosbags.rosbag2.storage_mcap import write_record as mcap_write_record
+from rosbags.rosbag2.storage_mcap import write_string as mcap_write_string
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -60,6 +70,7 @@ __all__ = [
     "DecodedVectors",
     "ImuArrays",
     "OdometryArrays",
+    "RawBatch",
     "RawMessage",
     "SpeedArrays",
     "TopicSummary",
@@ -111,6 +122,7 @@ _READ_ERRORS = (
     AssertionError,
     EOFError,
     struct.error,
+    OverflowError,  # rosbags seeking by a garbage record length in a damaged mcap chunk
 )
 
 FloatArray = NDArray[np.float64]
@@ -303,7 +315,8 @@ def speed_message(
     horizontal: tuple[float, float] | None = None,
     vertical: tuple[float, float] | None = None,
 ) -> Message:
-    """A ``geometry_msgs/msg/TwistWithCovarianceStamped`` holding a window speed (module docstring).
+    """A ``geometry_msgs/msg/TwistWithCovarianceStamped`` holding a window speed (module docstring), the
+    layout ``speed_node`` publishes.
 
     ``horizontal`` / ``vertical`` are ``(speed_mps, variance_mps2)`` or None (NaN, variance -1).
     """
@@ -312,17 +325,10 @@ def speed_message(
     hx, hv = horizontal if horizontal is not None else (nan, _UNKNOWN_VARIANCE)
     vx, vv = vertical if vertical is not None else (nan, _UNKNOWN_VARIANCE)
     cov = np.zeros(36)
-    cov[[0, 7, 14, 21, 28, 35]] = [
-        variance_mps2,
-        hv,
-        vv,
-        _UNKNOWN_VARIANCE,
-        _UNKNOWN_VARIANCE,
-        _UNKNOWN_VARIANCE,
-    ]
+    cov[[0, 7, 14]] = [variance_mps2, hv, vv]
     twist = ts["geometry_msgs/msg/Twist"](
         linear=_vector3(np.array([speed_mps, hx, vx], dtype=np.float64)),
-        angular=_vector3(np.full(3, nan)),
+        angular=_vector3(np.zeros(3)),
     )
     return ts[MSGTYPE_SPEED](
         header=_header(t_ns, frame_id),
@@ -394,75 +400,6 @@ def _matrices(name: str, what: str, cov: ArrayLike | None, n: int) -> FloatArray
     return np.asarray(full.reshape(n, 36), dtype=np.float64)
 
 
-def _imu_items(
-    t_ns: ArrayLike,
-    gyro_rad_s: ArrayLike,
-    accel_mps2: ArrayLike,
-    *,
-    frame_id: str,
-    gyro_variance: ArrayLike | None,
-    accel_variance: ArrayLike | None,
-    orientation_wxyz: ArrayLike | None,
-) -> Iterator[tuple[int, Message]]:
-    t = _stamps("write_imu", t_ns)
-    n = t.shape[0]
-    gyro = _rows("write_imu", "gyro_rad_s", gyro_rad_s, n, 3)
-    accel = _rows("write_imu", "accel_mps2", accel_mps2, n, 3)
-    q = None if orientation_wxyz is None else _rows("write_imu", "orientation_wxyz", orientation_wxyz, n, 4)
-    gyro_cov = _diag_variances("write_imu", "gyro_variance", gyro_variance, n)
-    accel_cov = _diag_variances("write_imu", "accel_variance", accel_variance, n)
-    for i in range(n):
-        yield (
-            int(t[i]),
-            imu_message(
-                int(t[i]),
-                gyro[i],
-                accel[i],
-                frame_id=frame_id,
-                gyro_covariance=None if gyro_cov is None else gyro_cov[i],
-                accel_covariance=None if accel_cov is None else accel_cov[i],
-                orientation_wxyz=None if q is None else q[i],
-            ),
-        )
-
-
-def _odometry_items(
-    t_ns: ArrayLike,
-    position_m: ArrayLike,
-    orientation_wxyz: ArrayLike,
-    velocity_body_mps: ArrayLike,
-    angular_rate_body_rad_s: ArrayLike,
-    *,
-    pose_covariance: ArrayLike | None,
-    twist_covariance: ArrayLike | None,
-    frame_id: str,
-    child_frame_id: str,
-) -> Iterator[tuple[int, Message]]:
-    t = _stamps("write_odometry", t_ns)
-    n = t.shape[0]
-    p = _rows("write_odometry", "position_m", position_m, n, 3)
-    q = _rows("write_odometry", "orientation_wxyz", orientation_wxyz, n, 4)
-    v = _rows("write_odometry", "velocity_body_mps", velocity_body_mps, n, 3)
-    w = _rows("write_odometry", "angular_rate_body_rad_s", angular_rate_body_rad_s, n, 3)
-    pose_cov = _matrices("write_odometry", "pose_covariance", pose_covariance, n)
-    twist_cov = _matrices("write_odometry", "twist_covariance", twist_covariance, n)
-    for i in range(n):
-        yield (
-            int(t[i]),
-            odometry_message(
-                int(t[i]),
-                p[i],
-                q[i],
-                v[i],
-                w[i],
-                pose_covariance=None if pose_cov is None else pose_cov[i],
-                twist_covariance=None if twist_cov is None else twist_cov[i],
-                frame_id=frame_id,
-                child_frame_id=child_frame_id,
-            ),
-        )
-
-
 def _component(
     name: str, what: str, value: tuple[ArrayLike, ArrayLike] | None, n: int
 ) -> tuple[FloatArray, FloatArray] | None:
@@ -475,37 +412,6 @@ def _component(
     if speed.shape != (n,) or var.shape != (n,):
         raise BagError(f"{name}: {what} speeds and variances must have shape ({n},)")
     return speed, var
-
-
-def _speed_items(
-    t_ns: ArrayLike,
-    speed_mps: ArrayLike,
-    variance_mps2: ArrayLike,
-    *,
-    frame_id: str,
-    horizontal: tuple[ArrayLike, ArrayLike] | None,
-    vertical: tuple[ArrayLike, ArrayLike] | None,
-) -> Iterator[tuple[int, Message]]:
-    t = _stamps("write_speed", t_ns)
-    n = t.shape[0]
-    speed = np.asarray(speed_mps, dtype=np.float64)
-    var = np.asarray(variance_mps2, dtype=np.float64)
-    if speed.shape != (n,) or var.shape != (n,):
-        raise BagError(f"write_speed: speed_mps and variance_mps2 must have shape ({n},)")
-    hor = _component("write_speed", "horizontal", horizontal, n)
-    ver = _component("write_speed", "vertical", vertical, n)
-    for i in range(n):
-        yield (
-            int(t[i]),
-            speed_message(
-                int(t[i]),
-                float(speed[i]),
-                float(var[i]),
-                frame_id=frame_id,
-                horizontal=None if hor is None else (float(hor[0][i]), float(hor[1][i])),
-                vertical=None if ver is None else (float(ver[0][i]), float(ver[1][i])),
-            ),
-        )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -581,15 +487,6 @@ class BagWriter:
         self._connections[topic] = (msgtype, conn)
         return conn
 
-    def _write(self, topic: str, msgtype: str, items: Iterator[tuple[int, Message]]) -> None:
-        conn = self._connection(topic, msgtype)
-        store = typestore()
-        try:
-            for t_ns, msg in items:
-                self._writer.write(conn, t_ns, store.serialize_cdr(msg, msgtype))
-        except (WriterError, OSError) as err:
-            raise BagError(f"cannot write {topic} to {self.path}: {err}") from err
-
     def write_imu(
         self,
         topic: str,
@@ -604,8 +501,9 @@ class BagWriter:
     ) -> None:
         """``sensor_msgs/Imu`` messages: t_ns (n,), gyro (n, 3), accel (n, 3), orientation (n, 4) or None;
         variances a scalar, (3,) or (n, 3) (diagonal covariance), None = zeros (unknown)."""
-        items = _imu_items(
-            t_ns,
+        t = _stamps("write_imu", t_ns)
+        raws = encode_imu_batch(
+            t,
             gyro_rad_s,
             accel_mps2,
             frame_id=frame_id,
@@ -613,7 +511,7 @@ class BagWriter:
             accel_variance=accel_variance,
             orientation_wxyz=orientation_wxyz,
         )
-        self._write(topic, MSGTYPE_IMU, items)
+        self.write_raw([(topic, MSGTYPE_IMU, t, raws)])
 
     def write_odometry(  # noqa: PLR0917  (the six arrays of an Odometry message)
         self,
@@ -631,8 +529,9 @@ class BagWriter:
     ) -> None:
         """``nav_msgs/Odometry`` messages: t_ns (n,), position (n, 3), orientation (n, 4), body-frame twist
         (n, 3) + (n, 3); covariances (6, 6) for all or (n, 6, 6), None = zeros."""
-        items = _odometry_items(
-            t_ns,
+        t = _stamps("write_odometry", t_ns)
+        raws = encode_odometry_batch(
+            t,
             position_m,
             orientation_wxyz,
             velocity_body_mps,
@@ -642,7 +541,7 @@ class BagWriter:
             frame_id=frame_id,
             child_frame_id=child_frame_id,
         )
-        self._write(topic, MSGTYPE_ODOMETRY, items)
+        self.write_raw([(topic, MSGTYPE_ODOMETRY, t, raws)])
 
     def write_speed(
         self,
@@ -655,12 +554,13 @@ class BagWriter:
         horizontal: tuple[ArrayLike, ArrayLike] | None = None,
         vertical: tuple[ArrayLike, ArrayLike] | None = None,
     ) -> None:
-        """Speed messages (:func:`speed_message`): t_ns, speed, variance (n,); ``horizontal`` /
+        """Speed messages (:func:`speed_message` layout): t_ns, speed, variance (n,); ``horizontal`` /
         ``vertical`` = ``(speed (n,), variance (n,))`` or None (NaN, variance -1)."""
-        items = _speed_items(
-            t_ns, speed_mps, variance_mps2, frame_id=frame_id, horizontal=horizontal, vertical=vertical
+        t = _stamps("write_speed", t_ns)
+        raws = encode_speed_batch(
+            t, speed_mps, variance_mps2, frame_id=frame_id, horizontal=horizontal, vertical=vertical
         )
-        self._write(topic, MSGTYPE_SPEED, items)
+        self.write_raw([(topic, MSGTYPE_SPEED, t, raws)])
 
     def write_raw(self, batches: Sequence[tuple[str, str, ArrayLike, Sequence[bytes | memoryview]]]) -> None:
         """Write already serialised CDR messages: ``(topic, msgtype, t_ns (n,), raws (n,))`` batches,
@@ -679,8 +579,16 @@ class BagWriter:
         kind = np.concatenate([np.full(t.shape[0], k, dtype=np.int64) for k, t in enumerate(stamps)])
         index = np.concatenate([np.arange(t.shape[0], dtype=np.int64) for t in stamps])
         order = np.argsort(all_t, kind="stable")
-        write = self._writer.write
+        storage = self._writer.storage
         try:
+            if isinstance(storage, McapWriter) and self._writer.compression_mode == CompressionMode.NONE:
+                ids = np.array([c.id for c in conns], dtype=np.int64)[kind[order]]
+                data = [
+                    batches[k][3][i] for k, i in zip(kind[order].tolist(), index[order].tolist(), strict=True)
+                ]
+                _mcap_write_sorted(self._writer, storage, ids, all_t[order], data)
+                return
+            write = self._writer.write
             rows = zip(all_t[order].tolist(), kind[order].tolist(), index[order].tolist(), strict=True)
             for t_ns, k, i in rows:
                 write(conns[k], t_ns, batches[k][3][i])
@@ -706,6 +614,105 @@ class BagWriter:
             raise BagError(f"cannot write to {self.path}: {err}") from err
 
 
+_MCAP_MESSAGE_HEADER = np.dtype(
+    [("op", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log", "<u8"), ("pub", "<u8")]
+)  # packed: the opcode and record length, then the Message record's fixed fields (31 bytes)
+_MCAP_CHUNK_BYTES = 2**20  # rosbags closes a chunk once it holds more than this
+
+
+def _mcap_write_sorted(
+    writer: Writer, storage: McapWriter, channel_ids: IntArray, t_ns: IntArray, raws: list[Any]
+) -> None:
+    """Append Message records (sorted by log time) to rosbags' mcap storage in one pass per chunk:
+    byte for byte what ``writer.write`` does message by message (record layout, chunk boundaries,
+    chunk index, statistics, the metadata's counts and time span; no message compression), without
+    its per-message Python."""
+    m = len(raws)
+    if m == 0:
+        return
+    lengths = np.fromiter((len(r) for r in raws), dtype=np.int64, count=m)
+    size = _MCAP_MESSAGE_HEADER.itemsize
+    record = size + lengths
+    head = np.zeros(m, dtype=_MCAP_MESSAGE_HEADER)
+    head["op"] = 0x05
+    head["length"] = size - 9 + lengths
+    head["channel"] = channel_ids
+    head["log"] = t_ns
+    head["pub"] = t_ns
+    headers = memoryview(head.tobytes())
+    start = 0
+    while start < m:
+        chunk = storage.chunk
+        pos0 = chunk.bio.tell()
+        ends = pos0 + np.cumsum(record[start:])
+        over = np.flatnonzero(ends > _MCAP_CHUNK_BYTES)
+        stop = start + int(over[0]) + 1 if over.shape[0] else m
+        offsets = np.concatenate(([pos0], ends[: stop - start - 1])).tolist()
+        parts: list[Any] = []
+        for i in range(start, stop):
+            parts.append(headers[size * i : size * (i + 1)])
+            parts.append(raws[i])
+        chunk.bio.write(b"".join(parts))
+        seg_t = t_ns[start:stop]
+        t_min, t_max = int(seg_t.min()), int(seg_t.max())
+        chunk.message_start_time = min(chunk.message_start_time, t_min)
+        chunk.message_end_time = max(chunk.message_end_time, t_max)
+        storage.message_start_time = min(storage.message_start_time, t_min)
+        storage.message_end_time = max(storage.message_end_time, t_max)
+        writer.min_timestamp = min(writer.min_timestamp, t_min)
+        writer.max_timestamp = max(writer.max_timestamp, t_max)
+        seg_ids = channel_ids[start:stop]
+        stamps = seg_t.tolist()
+        for cid in dict.fromkeys(seg_ids.tolist()):  # first-appearance order, as the index is written
+            rows = np.flatnonzero(seg_ids == cid).tolist()
+            chunk.msgs[cid].extend((stamps[r], offsets[r]) for r in rows)
+            storage.channel_stats[cid] += len(rows)
+            writer.counts[cid] += len(rows)
+        if over.shape[0]:
+            _mcap_close_chunk(storage)
+        start = stop
+
+
+def _mcap_close_chunk(storage: McapWriter) -> None:
+    """``storage.close_chunk()`` (rosbags 0.11, uncompressed chunks) byte for byte, with the message
+    index entries written by numpy instead of two ``write_uint64`` calls per message."""
+    chunk = storage.chunk
+    rec = io.BytesIO()
+    rec.write(struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, chunk.bio.tell(), 0))
+    compressed = storage.compressor(chunk.bio.getvalue())
+    mcap_write_string(rec, storage.compression)
+    rec.write(struct.pack("<Q", len(compressed)))
+    rec.write(compressed)
+    chunk_start = storage.bio.tell()
+    mcap_write_record(storage.bio, 0x06, rec)
+    chunk_end = storage.bio.tell()
+    offsets: list[tuple[int, int]] = []
+    for cid, msgs in chunk.msgs.items():
+        offsets.append((cid, storage.bio.tell()))
+        rec = io.BytesIO()
+        rec.write(struct.pack("<HI", cid, len(msgs) * 16))
+        rec.write(np.array(msgs, dtype="<u8").reshape(-1).tobytes())
+        mcap_write_record(storage.bio, 0x07, rec)
+    rec = io.BytesIO()
+    rec.write(
+        struct.pack(
+            "<QQQQI",
+            chunk.message_start_time,
+            chunk.message_end_time,
+            chunk_start,
+            chunk_end - chunk_start,
+            len(offsets) * 10,
+        )
+    )
+    for cid, offset in offsets:
+        rec.write(struct.pack("<HQ", cid, offset))
+    rec.write(struct.pack("<Q", storage.bio.tell() - chunk_end))
+    mcap_write_string(rec, storage.compression)
+    rec.write(struct.pack("<QQ", len(compressed), chunk.bio.tell()))
+    storage.chunks.append(rec)
+    storage.chunk = type(chunk)(2**63 - 1, 0, io.BytesIO(), collections.defaultdict(list))
+
+
 def write_recording(
     path: str | Path,
     recording: SimRecording,
@@ -729,29 +736,30 @@ def write_recording(
     sel = slice(None, None, ground_truth_every)
     q = rec.orientation_wxyz[sel]
     velocity_body = quat_rotate(quat_conj(q), rec.velocity_mps[sel])
-    imu = _imu_items(
+    imu = encode_imu_batch(
         rec.imu_t_ns,
         rec.gyro_rad_s,
         rec.accel_mps2,
         frame_id="imu_link",
         gyro_variance=gyro_var,
         accel_variance=accel_var,
-        orientation_wxyz=None,
     )
-    truth = _odometry_items(
-        rec.truth_t_ns[sel],
+    truth_t = _stamps("write_recording", rec.truth_t_ns[sel])
+    truth = encode_odometry_batch(
+        truth_t,
         rec.position_m[sel],
         q,
         velocity_body,
         rec.angular_rate_body_rad_s[sel],
-        pose_covariance=None,
-        twist_covariance=None,
         frame_id="odom",
         child_frame_id="imu_link",
     )
     with BagWriter(path, storage) as writer:
-        writer.write_interleaved(
-            [(TOPIC_IMU, MSGTYPE_IMU, imu), (TOPIC_GROUND_TRUTH, MSGTYPE_ODOMETRY, truth)]
+        writer.write_raw(
+            [
+                (TOPIC_IMU, MSGTYPE_IMU, _stamps("write_recording", rec.imu_t_ns), imu),
+                (TOPIC_GROUND_TRUTH, MSGTYPE_ODOMETRY, truth_t, truth),
+            ]
         )
     return summarize_bag(path)
 
@@ -922,18 +930,31 @@ def _db3_file(path: Path) -> Path | None:
     return None
 
 
+def _lone_mcap_file(path: Path) -> Path | None:
+    """The only ``.mcap`` file of the bag folder ``path`` (None when there are none or several)."""
+    if not path.is_dir():
+        return None
+    files = sorted(path.glob("*.mcap"))
+    return files[0] if len(files) == 1 and files[0].is_file() else None
+
+
 class BagStream:
     """Reads a bag's messages in log-time order, ``max_messages`` at a time; a context manager.
 
     Memory stays bounded whatever the bag's length: rosbags reads mcap chunk by chunk and sqlite3
-    through a cursor, and :meth:`chunks` yields lists of at most ``max_messages`` :class:`RawMessage`.
+    through a cursor, and :meth:`chunks` yields lists of at most ``max_messages`` :class:`RawMessage`;
+    :meth:`batches` yields the same as :class:`RawBatch` columns (an indexed mcap bag read through its
+    message indexes, no per-message Python: the replay's input path).
 
     ``topics`` (names) restricts reading; None reads everything. Damage is handled so that what can be
     read is read:
 
     * a bag that cannot be opened at all raises :class:`BagError` (one line);
-    * a sqlite3 bag that rosbags refuses (damaged pages, lost ``metadata.yaml``) is opened directly with
-      ``sqlite3`` (read-only, immutable) and read row by row (``salvaged`` is True);
+    * a sqlite3 bag that rosbags refuses (damaged pages, a truncated file, lost ``metadata.yaml``) is
+      opened directly with ``sqlite3`` (read-only, immutable) and read row by row in row order
+      (``salvaged`` is True);
+    * an mcap bag folder whose ``metadata.yaml`` is lost or unreadable is read from its only ``.mcap``
+      file (``salvaged`` is True);
     * an error while reading (either storage) ends the iteration: :attr:`damage` then says where it
       stopped (messages read, last log time, the error) instead of raising.
     """
@@ -951,15 +972,13 @@ class BagStream:
         self._reader: Reader | None = None
         self._db: sqlite3.Connection | None = None
         self._db_topics: dict[int, tuple[str, str]] = {}
+        reader: Reader | None = None
         try:
             reader = Reader(self.path)
             reader.open()
         except _stream_errors() as err:
-            db3 = _db3_file(self.path)
-            if db3 is None:
-                raise BagError(f"cannot open bag {self.path}: {_one_line(err)}") from err
-            self._open_salvage(db3, err)
-        else:
+            reader = self._open_refused(err)
+        if reader is not None:
             self._reader = reader
             try:
                 self.topics = tuple(
@@ -973,15 +992,50 @@ class BagStream:
                 self.close()
                 raise BagError(f"cannot read bag {self.path}: {_one_line(err)}") from err
 
+    def _open_refused(self, first_error: BaseException) -> Reader | None:
+        """Salvage a bag rosbags refused: a sqlite3 file directly (returns None), or the folder's only
+        ``.mcap`` file without its ``metadata.yaml`` (returns its reader); BagError when neither opens."""
+        db3 = _db3_file(self.path)
+        if db3 is not None:
+            self._open_salvage(db3, first_error)
+            return None
+        mcap = _lone_mcap_file(self.path)
+        if mcap is None:
+            raise BagError(f"cannot open bag {self.path}: {_one_line(first_error)}") from first_error
+        try:
+            reader = Reader(mcap)
+            reader.open()
+        except _stream_errors() as err:
+            first, second = _one_line(first_error), _one_line(err)
+            why = first if second == first else f"{first} (mcap: {second})"
+            raise BagError(f"cannot open bag {self.path}: {why}") from err
+        self.storage = "mcap"
+        self.salvaged = True
+        return reader
+
     def _open_salvage(self, db3: Path, first_error: BaseException) -> None:
         """Open a sqlite3 bag that rosbags refused, with the stdlib driver; topics must be readable."""
         try:
             db = sqlite3.connect(f"file:{db3}?mode=ro&immutable=1", uri=True)
+            # A truncated file's header claims more pages than the file has, which sqlite treats as
+            # corrupt unless the schema is writable; the connection is read-only and immutable, so this
+            # only lets the pages that exist be read.
+            db.execute("PRAGMA writable_schema=ON")
             rows = db.execute("SELECT id, name, type FROM topics ORDER BY id").fetchall()
+            db.execute("SELECT topic_id, timestamp, data FROM messages LIMIT 0").fetchall()
         except sqlite3.Error as err:
             raise BagError(
                 f"cannot open bag {self.path}: {_one_line(first_error)} (sqlite3: {_one_line(err)})"
             ) from err
+        if not rows or not all(
+            isinstance(i, int) and isinstance(name, str) and name and isinstance(kind, str) and kind
+            for i, name, kind in rows
+        ):
+            db.close()
+            raise BagError(
+                f"cannot open bag {self.path}: {_one_line(first_error)} "
+                "(sqlite3: the topics table is empty or damaged)"
+            )
         self._db = db
         self.storage = "sqlite3"
         self.salvaged = True
@@ -1033,6 +1087,11 @@ class BagStream:
         conns = [c for c in self._reader.connections if self._wanted is None or c.topic in self._wanted]
         if not conns:
             return
+        fast = _mcap_fast_source(self._reader, self._wanted)
+        if fast is not None:
+            for batch in fast:
+                yield from batch.messages()
+            return
         for conn, t_ns, raw in self._reader.messages(connections=conns):
             yield RawMessage(conn.topic, conn.msgtype, int(t_ns), raw)
 
@@ -1042,15 +1101,48 @@ class BagStream:
         if not ids:
             return
         marks = ",".join("?" for _ in ids)
-        base = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks})"
-        try:
-            cursor = self._db.execute(base + " ORDER BY timestamp", ids)
-        except sqlite3.Error:
-            cursor = self._db.execute(base + " ORDER BY id", ids)  # a damaged timestamp index
+        # Row order (insertion order, which recorders keep in log-time order): a table scan stops at the
+        # first unreadable page, while the timestamp index of a damaged file may itself be damaged.
+        query = f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) ORDER BY id"
+        cursor = self._db.execute(query, ids)
         topics = self._db_topics
         for topic_id, t_ns, raw in cursor:
             name, msgtype = topics[int(topic_id)]
             yield RawMessage(name, msgtype, int(t_ns), raw)
+
+    def batches(self, max_messages: int = 4096) -> Iterator[RawBatch]:
+        """:meth:`chunks` in columns: :class:`RawBatch` es of at most ``max_messages`` messages, the same
+        messages in the same order, stopping early on damage the same way. An indexed single-file mcap
+        bag is read through its message indexes without per-message Python (one mcap chunk, about
+        1 MiB, in memory at a time); other bags are :meth:`chunks` converted."""
+        if max_messages < 1:
+            raise BagError(f"max_messages must be >= 1, got {max_messages}")
+        fast = None
+        if self._reader is not None and self._db is None:
+            conns = [c for c in self._reader.connections if self._wanted is None or c.topic in self._wanted]
+            fast = _mcap_fast_source(self._reader, self._wanted) if conns else iter(())
+        if fast is None:
+            for chunk in self.chunks(max_messages):
+                yield RawBatch.of(chunk)
+            return
+        errors = _stream_errors()
+        while True:
+            try:
+                batch = next(fast)
+            except StopIteration:
+                break
+            except errors as err:
+                where = f"log time {self.last_log_ns} ns" if self.last_log_ns >= 0 else "the first message"
+                self.damage = (
+                    f"bag {self.path} is damaged: reading stopped after {self.messages_read} messages "
+                    f"(at {where}): {_one_line(err)}"
+                )
+                break
+            for a in range(0, len(batch), max_messages):
+                part = batch.part(a, min(len(batch), a + max_messages))
+                self.messages_read += len(part)
+                self.last_log_ns = int(part.log_ns[-1])
+                yield part
 
     def chunks(self, max_messages: int = 4096) -> Iterator[list[RawMessage]]:
         """Lists of at most ``max_messages`` messages, in log-time order; stops early on damage."""
@@ -1079,6 +1171,218 @@ class BagStream:
                 chunk = []
         if chunk:
             yield chunk
+
+
+@dataclass(frozen=True, eq=False)
+class RawBatch:
+    """Serialised messages in columns (what :meth:`BagStream.batches` yields), in log-time order.
+
+    Message ``i``: topic ``topics[topic_code[i]]`` of type ``msgtypes[topic_code[i]]``, log time
+    ``log_ns[i]``, CDR bytes ``buffer[start[i]:end[i]]``; arrays (m,).
+    """
+
+    topics: tuple[str, ...]
+    msgtypes: tuple[str, ...]
+    topic_code: IntArray
+    log_ns: IntArray
+    buffer: NDArray[np.uint8]
+    start: IntArray
+    end: IntArray
+
+    def __len__(self) -> int:
+        return int(self.log_ns.shape[0])
+
+    @classmethod
+    def of(cls, messages: Sequence[RawMessage]) -> RawBatch:
+        """The columns of a list of :class:`RawMessage` (one copy of their bytes). A payload that is not
+        bytes (a damaged sqlite3 bag can hold text) becomes empty: no message type decodes from it."""
+        names = {(m.topic, m.msgtype): None for m in messages}
+        codes = {key: k for k, key in enumerate(names)}
+        datas = [m.data if isinstance(m.data, (bytes, bytearray, memoryview)) else b"" for m in messages]
+        lengths = np.fromiter((len(d) for d in datas), dtype=np.int64, count=len(messages))
+        end = np.cumsum(lengths)
+        return cls(
+            tuple(t for t, _ in names),
+            tuple(k for _, k in names),
+            np.fromiter((codes[(m.topic, m.msgtype)] for m in messages), np.int64, len(messages)),
+            np.fromiter((m.log_ns for m in messages), np.int64, len(messages)),
+            np.frombuffer(b"".join(datas), dtype=np.uint8),
+            end - lengths,
+            end,
+        )
+
+    def part(self, a: int, b: int) -> RawBatch:
+        """Messages ``a..b-1`` (views, no copy)."""
+        return RawBatch(
+            self.topics,
+            self.msgtypes,
+            self.topic_code[a:b],
+            self.log_ns[a:b],
+            self.buffer,
+            self.start[a:b],
+            self.end[a:b],
+        )
+
+    def rows_of(self, topic: str) -> IntArray:
+        """Indices of the messages of ``topic`` (m_topic,)."""
+        codes = [k for k, name in enumerate(self.topics) if name == topic]
+        return np.flatnonzero(np.isin(self.topic_code, codes)).astype(np.int64)
+
+    def counts(self) -> dict[str, int]:
+        """Messages per topic."""
+        per_code = np.bincount(self.topic_code, minlength=len(self.topics))
+        out: dict[str, int] = {}
+        for name, n in zip(self.topics, per_code.tolist(), strict=True):
+            if n:
+                out[name] = out.get(name, 0) + int(n)
+        return out
+
+    def raws(self, rows: IntArray) -> list[memoryview]:
+        """The CDR bytes of messages ``rows`` (views into :attr:`buffer`)."""
+        view = self.buffer.data
+        return [view[a:b] for a, b in zip(self.start[rows].tolist(), self.end[rows].tolist(), strict=True)]
+
+    def matrix(self, rows: IntArray) -> NDArray[np.uint8] | None:
+        """Messages ``rows`` as one (k, width) array when they all have the same length, else None."""
+        if rows.shape[0] == 0:
+            return None
+        start = self.start[rows]
+        lengths = self.end[rows] - start
+        width = int(lengths[0])
+        if not np.all(lengths == width):
+            return None
+        step = np.diff(start)
+        if step.shape[0] and np.all(step == step[0]) and step[0] >= width:
+            # Evenly spaced (one topic's records in a chunk): a strided view, no copy.
+            base = self.buffer[int(start[0]) :]
+            return np.lib.stride_tricks.as_strided(
+                base, shape=(rows.shape[0], width), strides=(int(step[0]), 1), writeable=False
+            )
+        return np.frombuffer(b"".join(self.raws(rows)), dtype=np.uint8).reshape(rows.shape[0], width)
+
+    def messages(self) -> list[RawMessage]:
+        """Every message as a :class:`RawMessage` (views into :attr:`buffer`)."""
+        view = self.buffer.data
+        return [
+            RawMessage(self.topics[c], self.msgtypes[c], t, view[a:b])
+            for c, t, a, b in zip(
+                self.topic_code.tolist(),
+                self.log_ns.tolist(),
+                self.start.tolist(),
+                self.end.tolist(),
+                strict=True,
+            )
+        ]
+
+
+def _mcap_fast_source(reader: Reader, wanted: frozenset[str] | None) -> Iterator[RawBatch] | None:
+    """The messages of a single-file, indexed mcap bag, one :class:`RawBatch` per mcap chunk, found
+    through the chunks' message indexes with numpy: what ``reader.messages`` yields (same order: by log
+    time, chunk records in file order on ties), without its per-message Python. None when the bag is
+    not of that kind (several files, per-message compression, no chunk index, chunks overlapping in
+    time): use ``reader``."""
+    storage: Any = reader.storage
+    storages = getattr(storage, "storages", [storage])
+    if len(storages) != 1 or not isinstance(storages[0], McapReader) or reader.compression_mode == "message":
+        return None
+    mcap = storages[0]
+    chunks = sorted(mcap.chunks, key=lambda c: c.chunk_start_offset)
+    if not chunks or mcap.bio is None:
+        return None
+    if any(a.message_end_time > b.message_start_time for a, b in itertools.pairwise(chunks)):
+        return None  # rosbags merges overlapping chunks by time; keep its order by using it
+    channels = {c.id: (c.topic, c.msgtype) for c in mcap.connections if wanted is None or c.topic in wanted}
+    return _mcap_batches(mcap, chunks, channels)
+
+
+def _mcap_batches(
+    mcap: McapReader, chunks: list[Any], channels: dict[int, tuple[str, str]]
+) -> Iterator[RawBatch]:
+    bio = mcap.bio
+    assert bio is not None
+    ids_all = sorted(channels)
+    topics = tuple(channels[c][0] for c in ids_all)
+    msgtypes = tuple(channels[c][1] for c in ids_all)
+    code_of = {c: k for k, c in enumerate(ids_all)}
+    for chunk in chunks:
+        ids = [
+            cid for cid in chunk.message_index_offsets if cid in channels and chunk.channel_count.get(cid, 0)
+        ]
+        if not ids:
+            continue
+        bio.seek(chunk.chunk_start_offset + 9 + 24)
+        (crc,) = struct.unpack("<I", bio.read(4))
+        bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+        raw = mcap_decompress(
+            bio.read(chunk.compressed_size), chunk.compression, chunk.uncompressed_size, crc
+        )
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        found = _indexed_records(bio, chunk, ids, buf)
+        if found is None:  # an index that does not fit the records: rosbags' own record scan
+            channel_map: Any = {cid: cid for cid in ids}
+            scanned: list[Any] = [
+                m for m in mcap_msgsrc(chunk, channel_map, -(2**63), 2**63, bio) if m.connection is not None
+            ]
+            lengths = np.array([len(m.data) for m in scanned], dtype=np.int64)
+            end = np.cumsum(lengths)
+            yield RawBatch(
+                topics,
+                msgtypes,
+                np.array([code_of[m.connection] for m in scanned], dtype=np.int64),
+                np.array([m.timestamp for m in scanned], dtype=np.int64),
+                np.frombuffer(b"".join(m.data for m in scanned), dtype=np.uint8),
+                end - lengths,
+                end,
+            )
+            continue
+        t, off, cid_of, end = found
+        codes = np.array([code_of[c] for c in ids_all], dtype=np.int64)
+        lookup = np.full(max(ids_all) + 1, -1, dtype=np.int64)
+        lookup[np.array(ids_all, dtype=np.int64)] = codes
+        yield RawBatch(topics, msgtypes, lookup[cid_of], t, buf, off + 31, end)
+
+
+def _indexed_records(
+    bio: Any, chunk: Any, ids: list[int], buf: NDArray[np.uint8]
+) -> tuple[IntArray, IntArray, IntArray, IntArray] | None:
+    """Log times, record offsets, channels and data ends (m,) of the chunk's messages of ``ids`` from
+    its message indexes, sorted as rosbags sorts them; None when an index does not match the records."""
+    stamps, offsets, owners = [], [], []
+    for cid in ids:
+        bio.seek(chunk.message_index_offsets[cid])
+        head = bio.read(15)
+        if len(head) != 15:
+            return None
+        op, _, index_cid, entries = struct.unpack("<BQHI", head)
+        if op != 0x07 or index_cid != cid or entries % 16:
+            return None
+        body = bio.read(entries)
+        if len(body) != entries:
+            return None
+        pairs = np.frombuffer(body, dtype="<u8").reshape(-1, 2).astype(np.int64)
+        stamps.append(pairs[:, 0])
+        offsets.append(pairs[:, 1])
+        owners.append(np.full(pairs.shape[0], cid, dtype=np.int64))
+    t = np.concatenate(stamps)
+    off = np.concatenate(offsets)
+    cid_of = np.concatenate(owners)
+    if t.shape[0] != sum(chunk.channel_count.get(c, 0) for c in ids):
+        return None
+    order = np.lexsort((off, t))
+    t, off, cid_of = t[order], off[order], cid_of[order]
+    size = buf.shape[0]
+    if off.shape[0] and (off.min() < 0 or off.max() + 31 > size):
+        return None
+    rec = buf[off[:, None] + np.arange(31)]
+    length = np.ascontiguousarray(rec[:, 1:9]).view("<u8").reshape(-1).astype(np.int64)
+    rec_cid = np.ascontiguousarray(rec[:, 9:11]).view("<u2").reshape(-1).astype(np.int64)
+    rec_t = np.ascontiguousarray(rec[:, 15:23]).view("<u8").reshape(-1).astype(np.int64)
+    end = off + 9 + length
+    if not (np.all(rec[:, 0] == 0x05) and np.array_equal(rec_cid, cid_of) and np.array_equal(rec_t, t)):
+        return None
+    if end.shape[0] and (length.min() < 22 or end.max() > size):
+        return None
+    return t, off, cid_of, end
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1139,25 +1443,35 @@ def _encode_rows(t_ns: IntArray, strings: Sequence[str], doubles: FloatArray) ->
         raise BagError("encode: stamps must be non-negative and below 2**31 s")
     prefix, off = _strings_layout(strings)
     width = 4 + off + 8 * k
-    rows = np.zeros((n, width), dtype=np.uint8)
+    rows = np.empty((n, width), dtype=np.uint8)  # every byte is written below
     rows[:, 0:4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
     sec, nanosec = np.divmod(t_ns, _NS_PER_S)
     rows[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(n, 4)
     rows[:, 8:12] = nanosec.astype("<u4").view(np.uint8).reshape(n, 4)
     rows[:, 12 : 4 + off] = np.frombuffer(prefix, dtype=np.uint8)
     rows[:, 4 + off :] = np.ascontiguousarray(doubles, dtype="<f8").view(np.uint8).reshape(n, 8 * k)
-    view = memoryview(rows.tobytes())
+    view = rows.reshape(-1).data  # no copy: the views keep ``rows`` alive
     return [view[i * width : (i + 1) * width] for i in range(n)]
 
 
-def _decode_rows(raws: Sequence[bytes | memoryview], n_strings: int, n_doubles: int) -> DecodedVectors | None:
+Raws = Sequence[bytes | memoryview] | NDArray[np.uint8]
+"""Serialised messages: a sequence of byte strings, or a (n, width) uint8 array of equal-length ones."""
+
+
+def _raw_list(raws: Raws) -> Sequence[bytes | memoryview]:
+    return [bytes(r) for r in raws] if isinstance(raws, np.ndarray) else raws
+
+
+def _decode_rows(raws: Raws, n_strings: int, n_doubles: int) -> DecodedVectors | None:
     """Vectorised decode of a uniform batch; None when the batch is not uniform (use the fallback)."""
     n = len(raws)
     if n == 0:
         return DecodedVectors(np.zeros(0, np.int64), np.zeros((0, n_doubles)), "", np.zeros(0, np.int64), 0)
     first = bytes(raws[0])
     width = len(first)
-    if first[:4] != _CDR_LE or any(len(r) != width for r in raws):
+    if first[:4] != _CDR_LE:
+        return None
+    if not isinstance(raws, np.ndarray) and any(len(r) != width for r in raws):
         return None
     strings: list[str] = []
     off = 8
@@ -1173,7 +1487,11 @@ def _decode_rows(raws: Sequence[bytes | memoryview], n_strings: int, n_doubles: 
     off += -off % 8
     if width != 4 + off + 8 * n_doubles:
         return None
-    rows = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(n, width)
+    rows = (
+        raws
+        if isinstance(raws, np.ndarray)
+        else np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(n, width)
+    )
     if not np.array_equal(rows[:, 0:4], np.broadcast_to(rows[0, 0:4], (n, 4))):
         return None
     # Every row must have the first row's string lengths, or its doubles would sit elsewhere.
@@ -1221,23 +1539,21 @@ def _xyz_of(v: Message) -> tuple[float, float, float]:
     return (float(v.x), float(v.y), float(v.z))
 
 
-def decode_imu_batch(raws: Sequence[bytes | memoryview]) -> DecodedVectors:
+def decode_imu_batch(raws: Raws) -> DecodedVectors:
     """``sensor_msgs/Imu`` CDR messages -> values (n, 6) ``[gx, gy, gz, ax, ay, az]`` (header stamps)."""
     fast = _decode_rows(raws, 1, _IMU_DOUBLES)
     if fast is not None:
         v = fast.values
         return fast._replace(values=np.ascontiguousarray(np.hstack((v[:, 13:16], v[:, 25:28]))))
     return _decode_fallback(
-        raws,
+        _raw_list(raws),
         MSGTYPE_IMU,
         lambda m: (*_xyz_of(m.angular_velocity), *_xyz_of(m.linear_acceleration)),
         6,
     )
 
 
-def _vector_batch(
-    raws: Sequence[bytes | memoryview], msgtype: str, slices: dict[str, slice], what: str
-) -> DecodedVectors:
+def _vector_batch(raws: Raws, msgtype: str, slices: dict[str, slice], what: str) -> DecodedVectors:
     if msgtype not in slices:
         raise BagError(f"cannot read a {what} from {msgtype}; expected one of {', '.join(sorted(slices))}")
     part = slices[msgtype]
@@ -1252,15 +1568,15 @@ def _vector_batch(
             return _xyz_of(m.twist.angular)
         return _xyz_of(m.vector)
 
-    return _decode_fallback(raws, msgtype, extract, 3)
+    return _decode_fallback(_raw_list(raws), msgtype, extract, 3)
 
 
-def decode_accel_batch(raws: Sequence[bytes | memoryview], msgtype: str) -> DecodedVectors:
+def decode_accel_batch(raws: Raws, msgtype: str) -> DecodedVectors:
     """Accelerometer messages (``AccelStamped``: ``accel.linear``; ``Vector3Stamped``) -> values (n, 3)."""
     return _vector_batch(raws, msgtype, _ACCEL_SLICE, "accelerometer")
 
 
-def decode_gyro_batch(raws: Sequence[bytes | memoryview], msgtype: str) -> DecodedVectors:
+def decode_gyro_batch(raws: Raws, msgtype: str) -> DecodedVectors:
     """Gyroscope messages (``TwistStamped``: ``twist.angular``; ``Vector3Stamped``) -> values (n, 3)."""
     return _vector_batch(raws, msgtype, _GYRO_SLICE, "gyroscope")
 
@@ -1292,15 +1608,21 @@ def encode_imu_batch(
     frame_id: str = "imu_link",
     gyro_variance: ArrayLike | None = None,
     accel_variance: ArrayLike | None = None,
+    orientation_wxyz: ArrayLike | None = None,
 ) -> list[memoryview]:
-    """``sensor_msgs/Imu`` CDR messages (the layout of :func:`imu_message` without an orientation:
-    identity quaternion, ``orientation_covariance[0] = -1``); gyro/accel (n, 3), variances a scalar, (3,)
-    or (n, 3) on the covariance diagonals (None: zeros, unknown)."""
+    """``sensor_msgs/Imu`` CDR messages, the layout of :func:`imu_message`: gyro/accel (n, 3), variances
+    a scalar, (3,) or (n, 3) on the covariance diagonals (None: zeros, unknown); ``orientation_wxyz``
+    (n, 4) or None (identity quaternion, ``orientation_covariance[0] = -1``: no estimate)."""
     t = _stamps("encode_imu_batch", t_ns)
     n = t.shape[0]
     doubles = np.zeros((n, _IMU_DOUBLES))
-    doubles[:, 3] = 1.0  # w of the identity quaternion (CDR order x y z w)
-    doubles[:, 4] = _UNKNOWN_VARIANCE
+    if orientation_wxyz is None:
+        doubles[:, 3] = 1.0  # w of the identity quaternion (CDR order x y z w)
+        doubles[:, 4] = _UNKNOWN_VARIANCE
+    else:
+        q = _rows("encode_imu_batch", "orientation_wxyz", orientation_wxyz, n, 4)
+        doubles[:, 0:3] = q[:, 1:4]
+        doubles[:, 3] = q[:, 0]
     doubles[:, 13:16] = _rows("encode_imu_batch", "gyro_rad_s", gyro_rad_s, n, 3)
     doubles[:, 25:28] = _rows("encode_imu_batch", "accel_mps2", accel_mps2, n, 3)
     for variance, start in ((gyro_variance, 16), (accel_variance, 28)):
@@ -1348,13 +1670,10 @@ def encode_speed_batch(
     frame_id: str = "imu_link",
     horizontal: tuple[ArrayLike, ArrayLike] | None = None,
     vertical: tuple[ArrayLike, ArrayLike] | None = None,
-    node_layout: bool = False,
 ) -> list[memoryview]:
-    """Speed CDR messages, the layout of :func:`speed_message` (NaN, variance -1 where not provided).
-
-    ``node_layout``: the angular part and its variances 0 instead of NaN / -1, as ``speed_node``
-    publishes them (:mod:`deep_speed_ins.nodes.conversions`); the linear part is the same.
-    """
+    """Speed CDR messages, the layout of :func:`speed_message` and of ``speed_node``
+    (:mod:`deep_speed_ins.nodes.conversions`): a part not provided is NaN with variance -1, the
+    angular part and every other covariance entry 0."""
     t = _stamps("encode_speed_batch", t_ns)
     n = t.shape[0]
     speed = np.asarray(speed_mps, dtype=np.float64)
@@ -1366,9 +1685,6 @@ def encode_speed_batch(
     doubles[:, 1:3] = math.nan
     doubles[:, 6] = var
     doubles[:, 6 + np.array([7, 14])] = _UNKNOWN_VARIANCE
-    if not node_layout:
-        doubles[:, 3:6] = math.nan
-        doubles[:, 6 + np.array([21, 28, 35])] = _UNKNOWN_VARIANCE
     for part, column, cov_index in ((horizontal, 1, 7), (vertical, 2, 14)):
         comp = _component("encode_speed_batch", "component", part, n)
         if comp is not None:

@@ -11,7 +11,8 @@ they are at most ``window_s + max_speed_delay_s`` old.
 
 Inputs, all fed the same way by the ROS node, the replay tool and the evaluation:
 
-* :meth:`InsEkf.on_imu` / :meth:`InsEkf.on_imu_batch`: samples on the absolute-time grid. Each step is
+* :meth:`InsEkf.on_imu` / :meth:`InsEkf.on_imu_batch` / :meth:`InsEkf.on_imu_batch_states` (the batch
+  that also returns every sample's state and covariance): samples on the absolute-time grid. Each step is
   the midpoint mechanization of :func:`deep_speed_ins.strapdown.strapdown_step` on the means of two
   consecutive bias-corrected samples, with process noise from the IMU noise densities and bias random
   walks. ``dt <= 0`` is rejected and counted; ``dt > max_dt_s`` is a gap: nothing is integrated, the
@@ -1242,12 +1243,65 @@ class InsEkf:
             self._run(t64, u, i, status=status, live=True, seq_base=-1)
         return np.asarray(status > 0)
 
+    def on_imu_batch_states(
+        self, t_ns: IntArray, gyro_rad_s: FloatArray, accel_mps2: FloatArray
+    ) -> tuple[NDArray[np.bool_], FloatArray, FloatArray]:
+        """:meth:`on_imu_batch` that also returns, for every sample, what :meth:`nominal_state` (16,)
+        and :meth:`covariance` (15, 15) would return right after the per-sample :meth:`on_imu` call:
+        ``used`` (n,), ``states`` (n, 16) and ``covariances`` (n, 15, 15), the rows of samples not used
+        or before initialisation left NaN. Bit-identical to n calls of :meth:`on_imu` (the odometry
+        pipeline's batch path, :mod:`deep_speed_ins.pipeline`)."""
+        t = np.asarray(t_ns)
+        if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
+            raise ConfigError(f"t_ns must be a 1-D integer array, got {t.dtype} {t.shape}")
+        n = t.shape[0]
+        g = np.asarray(gyro_rad_s, dtype=np.float64)
+        a = np.asarray(accel_mps2, dtype=np.float64)
+        if g.shape != (n, 3) or a.shape != (n, 3):
+            raise ConfigError(f"gyro and accel must have shape ({n}, 3), got {g.shape} and {a.shape}")
+        t64 = np.ascontiguousarray(t, dtype=np.int64)
+        u = np.empty((n, 6))
+        u[:, :3] = g
+        u[:, 3:] = a
+        status = np.zeros(n, dtype=np.int64)
+        out_x = np.empty((n, _NOMINAL))  # the kernel fills the rows of used samples; NaN below
+        out_p = np.empty((n, _CORE, _CORE))
+        filled = np.zeros(n, dtype=np.bool_)
+        i = 0
+        while i < n and not self._initialized:
+            status[i] = 1 if self._pre_init(int(t64[i]), u[i, :3], u[i, 3:]) else -1
+            if self._initialized:
+                out_x[i] = self._fs[:_NOMINAL]
+                out_p[i] = self._cov()[:_CORE, :_CORE]
+                filled[i] = True
+            i += 1
+        if i < n:
+            self._run(t64, u, i, status=status, live=True, seq_base=-1, out_x=out_x, out_p=out_p)
+            filled[i:] = status[i:] > 0
+        out_x[~filled] = np.nan
+        out_p[~filled] = np.nan
+        return np.asarray(status > 0), out_x, out_p
+
     def _run(
-        self, t: IntArray, u: FloatArray, start: int, *, status: IntArray, live: bool, seq_base: int
+        self,
+        t: IntArray,
+        u: FloatArray,
+        start: int,
+        *,
+        status: IntArray,
+        live: bool,
+        seq_base: int,
+        out_x: FloatArray | None = None,
+        out_p: FloatArray | None = None,
     ) -> None:
         """Feed samples ``start..`` through the kernel, stopping where Python has work (snapshot,
-        held measurements, recording). ``seq_base``: log sequence of sample 0 when replaying."""
+        held measurements, recording). ``seq_base``: log sequence of sample 0 when replaying.
+        ``out_x`` (n, 16) / ``out_p`` (n, 15, 15): per-sample states and core covariances, stored
+        after Python's work on a stopping sample (see :meth:`on_imu_batch_states`)."""
         n = t.shape[0]
+        save = out_x is not None and out_p is not None
+        ox = out_x if out_x is not None else np.zeros((0, _NOMINAL))
+        op = out_p if out_p is not None else np.zeros((0, _CORE, _CORE))
         i = start
         step_stop = self._record is not None
         while i < n:
@@ -1258,7 +1312,7 @@ class InsEkf:
             else:
                 stop_t = _INT64_MAX
             i_next = int(
-                kn.imu_run(
+                kn.imu_run_states(
                     self._fs,
                     self._ist,
                     self._arr,
@@ -1272,12 +1326,17 @@ class InsEkf:
                     self._log_t,
                     self._log_u,
                     live,
+                    ox,
+                    op,
                 )
             )
             st = int(status[i_next - 1])
             if st > 0:
                 seq = int(self._arr[kn.AC_LOG_SEQ]) - 1 if live else seq_base + i_next - 1
                 self._after_sample(st, seq, live)
+                if save:
+                    ox[i_next - 1] = self._fs[:_NOMINAL]
+                    op[i_next - 1] = self._cov()[:_CORE, :_CORE]
             i = i_next
 
     def _after_sample(self, st: int, seq: int, live: bool) -> None:

@@ -145,6 +145,7 @@ __all__ = [
     "fix_update",
     "imu_one",
     "imu_run",
+    "imu_run_states",
     "speed_update",
     "update_sparse",
     "zupt_update",
@@ -368,6 +369,12 @@ def _rotmat(w: float, x: float, y: float, z: float, out: FloatArray) -> None:
 @_jit
 def _right_jacobian(px: float, py: float, pz: float, out: FloatArray) -> None:
     """Right Jacobian of SO(3): ``exp(phi + d) ~ exp(phi) exp(Jr(phi) d)``."""
+    _right_jacobian_into(px, py, pz, out, np.empty((3, 3)))
+
+
+@_jit
+def _right_jacobian_into(px: float, py: float, pz: float, out: FloatArray, k: FloatArray) -> None:
+    """:func:`_right_jacobian` with the scratch ``k`` (3, 3) given (no allocation)."""
     t2 = px * px + py * py + pz * pz
     t = math.sqrt(t2)
     if t < _JR_SERIES_RAD:
@@ -377,7 +384,6 @@ def _right_jacobian(px: float, py: float, pz: float, out: FloatArray) -> None:
         a = (1.0 - math.cos(t)) / t2
         b = (t - math.sin(t)) / (t2 * t)
     # K = [phi]x, K^2 = phi phi^T - t2 I
-    k = np.empty((3, 3))
     k[0, 0] = 0.0
     k[0, 1] = -pz
     k[0, 2] = py
@@ -392,6 +398,22 @@ def _right_jacobian(px: float, py: float, pz: float, out: FloatArray) -> None:
         for j in range(3):
             k2 = p[i] * p[j] - (t2 if i == j else 0.0)
             out[i, j] = (1.0 if i == j else 0.0) - a * k[i, j] + b * k2
+
+
+@_jit
+def _mm3_into(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
+    """``out = a @ b`` for (3, 3) matrices (``out`` must not alias ``a`` or ``b``)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+
+
+@_jit
+def _scaled_into(m: FloatArray, c: float, out: FloatArray) -> None:
+    """``out = c * m`` for a (3, 3) matrix."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = c * m[i, j]
 
 
 @_jit
@@ -412,6 +434,20 @@ def _scaled(m: FloatArray, c: float) -> FloatArray:
         for j in range(3):
             out[i, j] = c * m[i, j]
     return out
+
+
+@_jit
+def _skew_into(v: FloatArray, out: FloatArray) -> None:
+    """``out = [v]x`` (3, 3)."""
+    out[0, 0] = 0.0
+    out[0, 1] = -v[2]
+    out[0, 2] = v[1]
+    out[1, 0] = v[2]
+    out[1, 1] = 0.0
+    out[1, 2] = -v[0]
+    out[2, 0] = -v[1]
+    out[2, 1] = v[0]
+    out[2, 2] = 0.0
 
 
 @_jit
@@ -682,6 +718,178 @@ def _find_clone(ist: IntArray, pi: IntArray, t_ns: int) -> int:
 
 
 @_jit
+def _speed_rows(
+    d: FloatArray,
+    z: FloatArray,
+    var: FloatArray,
+    use: IntArray,
+    win: float,
+    min_disp: float,
+    Hs: FloatArray,
+    r: FloatArray,
+    R: FloatArray,
+) -> tuple[int, bool]:
+    """Linearise the used speed components at the clone displacement ``d`` (3,): rows of ``Hs`` (3, 6)
+    over ``[start clone, end clone]``, innovations ``r = z - h`` (3,), variances on ``R``'s diagonal.
+    Returns the row count and whether a component was skipped as shorter than ``min_disp``."""
+    m = 0
+    near = False
+    for comp in range(3):
+        if use[comp] == 0:
+            continue
+        if comp == 0:
+            rho = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            lo, hi = 0, 3
+        elif comp == 1:
+            rho = math.sqrt(d[0] * d[0] + d[1] * d[1])
+            lo, hi = 0, 2
+        else:
+            rho = abs(d[2])
+            lo, hi = 2, 3
+        if not rho >= min_disp:
+            near = True
+            continue
+        for i in range(6):
+            Hs[m, i] = 0.0
+        for i in range(lo, hi):
+            g = d[i] / (rho * win)
+            Hs[m, i] = -g
+            Hs[m, 3 + i] = g
+        r[m] = z[comp] - rho / win
+        R[m, m] = var[comp]
+        m += 1
+    return m, near
+
+
+SPEED_MAX_RELINEARISATIONS = 10
+SPEED_RELINEARISATION_TOL = 0.01  # of the measurement standard deviation
+
+
+@_jit
+def _speed_iterate(
+    P: FloatArray,
+    cols: IntArray,
+    d0: FloatArray,
+    z: FloatArray,
+    var: FloatArray,
+    use: IntArray,
+    win: float,
+    min_disp: float,
+    Hs: FloatArray,
+    r: FloatArray,
+    R: FloatArray,
+    m: int,
+    gate: float,
+    Hi: FloatArray,
+    ri: FloatArray,
+    nis_prior: FloatArray,
+) -> int:
+    """Iterated (Gauss-Newton) linearisation point of a speed update (IEKF, Bell and Cathey 1993).
+
+    The speed is the norm of the clone displacement. When the displacement's transverse uncertainty
+    is not small against its length (a turn after a straight stretch, whose cross-track velocity the
+    speeds cannot observe), the first-order step overshoots: the speed predicted at the updated state
+    is far from the linear prediction. The iteration ``delta_{i+1} = K_i (z - h(x_i) + H_i delta_i)``
+    relinearises at each iterate until the linear prediction of the next one agrees with ``h`` to
+    ``SPEED_RELINEARISATION_TOL`` measurement standard deviations. Only the clone block ``P_cc`` of
+    ``P`` enters, as ``h`` depends on the two clones only.
+
+    ``Hs``, ``r`` (the first linearisation from :func:`_speed_rows`), ``R``, ``m``: as in
+    :func:`speed_update`; ``gate``: the prior innovation's NIS (written to ``nis_prior`` (1,)) above
+    it stops here. Returns the number of relinearisations (0: the plain EKF update is the answer);
+    when > 0, ``Hi`` (3, 6) and ``ri`` (3,) are the Jacobian and innovation ``z - h(x_i) + H_i delta_i``
+    that :func:`update_sparse` applies to give exactly the iterate.
+    """
+    Pcc = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            Pcc[a, b] = P[cols[a], cols[b]]
+    Hc = np.zeros((3, 6))
+    rc = np.zeros(3)
+    for a in range(m):
+        rc[a] = r[a]
+        for j in range(6):
+            Hc[a, j] = Hs[a, j]
+    delta = np.zeros(6)
+    Hn = np.zeros((3, 6))
+    rn = np.zeros(3)
+    Rn = np.zeros((3, 3))
+    d = np.empty(3)
+    S = np.empty((m, m))
+    L = np.zeros((m, m))
+    U = np.empty((6, m))
+    w = np.empty(m)
+    relin = 0
+    nis_prior[0] = math.nan
+    for it in range(SPEED_MAX_RELINEARISATIONS + 1):
+        for j in range(6):
+            for a in range(m):
+                s = 0.0
+                for k in range(6):
+                    s += Pcc[j, k] * Hc[a, k]
+                U[j, a] = s
+        for a in range(m):
+            for b in range(m):
+                s = R[a, b]
+                for k in range(6):
+                    s += Hc[a, k] * U[k, b]
+                S[a, b] = s
+        for a in range(m):
+            s = rc[a]
+            for k in range(6):
+                s += Hc[a, k] * delta[k]
+            w[a] = s
+        if not _cholesky_solve(S, m, w, L):
+            if it == 0:
+                return 0
+            break  # not reached for an SPD P; update_sparse reports it as ill-conditioned
+        if it == 0:
+            nis = 0.0
+            for a in range(m):
+                nis += r[a] * w[a]
+            nis_prior[0] = nis
+            if not nis <= gate:
+                return 0
+        if it == SPEED_MAX_RELINEARISATIONS:
+            break
+        step = np.empty(6)
+        for j in range(6):
+            s = 0.0
+            for a in range(m):
+                s += U[j, a] * w[a]
+            step[j] = s
+        for i in range(3):
+            d[i] = d0[i] + step[3 + i] - step[i]
+        m_new, near = _speed_rows(d, z, var, use, win, min_disp, Hn, rn, Rn)
+        if near or m_new != m:
+            break
+        converged = True
+        for a in range(m):
+            lin = rc[a]
+            for k in range(6):
+                lin -= Hc[a, k] * (step[k] - delta[k])
+            if abs(rn[a] - lin) > SPEED_RELINEARISATION_TOL * math.sqrt(R[a, a]):
+                converged = False
+        if converged:
+            break
+        for a in range(m):
+            rc[a] = rn[a]
+            for k in range(6):
+                Hc[a, k] = Hn[a, k]
+        for k in range(6):
+            delta[k] = step[k]
+        relin += 1
+    for a in range(m):
+        s = rc[a]
+        for k in range(6):
+            s += Hc[a, k] * delta[k]
+        ri[a] = s
+        for k in range(6):
+            Hi[a, k] = Hc[a, k]
+    return relin
+
+
+@_jit
 def speed_update(
     fs: FloatArray,
     ist: IntArray,
@@ -726,30 +934,7 @@ def speed_update(
     Hs = np.zeros((3, 6))
     r = np.zeros(3)
     R = np.zeros((3, 3))
-    m = 0
-    near = False
-    for comp in range(3):
-        if use[comp] == 0:
-            continue
-        if comp == 0:
-            rho = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-            lo, hi = 0, 3
-        elif comp == 1:
-            rho = math.sqrt(d[0] * d[0] + d[1] * d[1])
-            lo, hi = 0, 2
-        else:
-            rho = abs(d[2])
-            lo, hi = 2, 3
-        if not rho >= min_disp:
-            near = True
-            continue
-        for i in range(lo, hi):
-            g = d[i] / (rho * win)
-            Hs[m, i] = -g
-            Hs[m, 3 + i] = g
-        r[m] = z[comp] - rho / win
-        R[m, m] = var[comp]
-        m += 1
+    m, near = _speed_rows(d, z, var, use, win, min_disp, Hs, r, R)
     if near:
         ist[tc + (TC_CONST_NEAR_ZERO if const else TC_SPEED_NEAR_ZERO)] += 1
     if m == 0:
@@ -762,7 +947,22 @@ def speed_update(
     recover = kind == KIND_SPEED and 0 < pi[PI_GATE_RECOVERY] <= ist[IST_SPEED_GATE_RUN]
     if recover:
         gate = math.inf
-    res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+    Hi = np.zeros((3, 6))
+    ri = np.zeros(3)
+    nis_prior = np.empty(1)
+    relin = _speed_iterate(
+        cov_view(fs, pi), cols, d, z, var, use, win, min_disp, Hs, r, R, m, gate, Hi, ri, nis_prior
+    )
+    if relin > 0:  # gated on the prior innovation already; NIS and statistics stay the prior's
+        res = update_sparse(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
+        if res == 1:
+            st = pi[PI_OFF_STATS]
+            fs[st + 3 * kind + 1] += nis_prior[0] - out[0]
+            fs[st + 3 * kind] = nis_prior[0]
+            fs[st + STATS_SIZE - 1] = nis_prior[0]
+            out[0] = nis_prior[0]
+    else:
+        res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
     out[1] = m
     for a in range(m):
         out[2 + a] = r[a]
@@ -788,9 +988,6 @@ def speed_update(
 @_jit
 def _left_mul_f(
     dt: float,
-    fpt: FloatArray,
-    fpa: FloatArray,
-    fpg: FloatArray,
     fvt: FloatArray,
     fva: FloatArray,
     fvg: FloatArray,
@@ -799,24 +996,51 @@ def _left_mul_f(
     ncol: int,
     dst: FloatArray,
 ) -> None:
-    """``dst[:15, :ncol] = F @ src[:15, :ncol]`` using the block structure of ``F``."""
+    """``dst[:15, :ncol] = F @ src[:15, :ncol]`` using the block structure of ``F``.
+
+    The position rows of ``F`` are ``dt`` times the velocity rows' increment over two
+    (``F_p* = dt/2 F_v*`` for the attitude and bias columns), so each column needs the velocity
+    increment once: ``dp' = dp + dt dv + dt/2 (dv' - dv)``.
+    """
+    half_dt = 0.5 * dt
     for j in range(ncol):
+        t0, t1, t2 = src[6, j], src[7, j], src[8, j]
+        a0, a1, a2 = src[9, j], src[10, j], src[11, j]
+        g0, g1, g2 = src[12, j], src[13, j], src[14, j]
         for i in range(3):
-            sp = src[i, j] + dt * src[3 + i, j]
+            inc = (
+                fvt[i, 0] * t0
+                + fvt[i, 1] * t1
+                + fvt[i, 2] * t2
+                + fva[i, 0] * a0
+                + fva[i, 1] * a1
+                + fva[i, 2] * a2
+                + fvg[i, 0] * g0
+                + fvg[i, 1] * g1
+                + fvg[i, 2] * g2
+            )
             sv = src[3 + i, j]
-            st = src[6 + i, j]
-            for k in range(3):
-                t_k = src[6 + k, j]
-                a_k = src[9 + k, j]
-                g_k = src[12 + k, j]
-                sp += fpt[i, k] * t_k + fpa[i, k] * a_k + fpg[i, k] * g_k
-                sv += fvt[i, k] * t_k + fva[i, k] * a_k + fvg[i, k] * g_k
-                st += ftg[i, k] * g_k
-            dst[i, j] = sp
-            dst[3 + i, j] = sv
-            dst[6 + i, j] = st
-            dst[9 + i, j] = src[9 + i, j]
-            dst[12 + i, j] = src[12 + i, j]
+            dst[i, j] = src[i, j] + dt * sv + half_dt * inc
+            dst[3 + i, j] = sv + inc
+            dst[6 + i, j] = src[6 + i, j] + ftg[i, 0] * g0 + ftg[i, 1] * g1 + ftg[i, 2] * g2
+        for i in range(9, 15):
+            dst[i, j] = src[i, j]
+
+
+WK_BASE = 27 + 16 * 9 + 2 * 225
+"""Doubles of :func:`_propagate`'s work buffer before its ``(15, n)`` block: ``WK_BASE + 15 * nmax``."""
+
+
+@_jit
+def work_buffer(pi: IntArray) -> FloatArray:
+    """The scratch :func:`_propagate` needs for this layout (one per kernel call, reused per sample)."""
+    return np.empty(WK_BASE + 15 * pi[PI_NMAX])
+
+
+@_jit
+def _m3(wk: FloatArray, k: int) -> FloatArray:
+    """The ``k``-th (3, 3) matrix of the work buffer."""
+    return wk[27 + 9 * k : 36 + 9 * k].reshape((3, 3))
 
 
 @_jit
@@ -831,12 +1055,16 @@ def _propagate(
     f1: FloatArray,
     dt: float,
     record: bool,
+    wk: FloatArray,
 ) -> None:
-    """Nominal midpoint step and ``P <- F P F^T + Q`` (clone blocks: ``F P_xc``; ``P_cc`` unchanged)."""
-    a0 = np.empty(3)
-    a1 = np.empty(3)
-    wm = np.empty(3)
-    f = np.empty(3)
+    """Nominal midpoint step and ``P <- F P F^T + Q`` (clone blocks: ``F P_xc``; ``P_cc`` unchanged).
+
+    ``wk`` (:func:`work_buffer`) holds every temporary, so a step allocates nothing.
+    """
+    a0 = wk[0:3]
+    a1 = wk[3:6]
+    wm = wk[6:9]
+    f = wk[9:12]
     for i in range(3):
         a0[i] = w0[i] - fs[13 + i]
         a1[i] = w1[i] - fs[13 + i]
@@ -845,8 +1073,8 @@ def _propagate(
     # rotation vectors of the half and the full step, with the coning terms of a linear rate
     c12 = dt * dt / 12.0
     c48 = dt * dt / 48.0
-    ph = np.empty(3)
-    p1 = np.empty(3)
+    ph = wk[12:15]
+    p1 = wk[15:18]
     ph[0] = 0.5 * dt * wm[0] + c48 * (a0[1] * wm[2] - a0[2] * wm[1])
     ph[1] = 0.5 * dt * wm[1] + c48 * (a0[2] * wm[0] - a0[0] * wm[2])
     ph[2] = 0.5 * dt * wm[2] + c48 * (a0[0] * wm[1] - a0[1] * wm[0])
@@ -859,11 +1087,11 @@ def _propagate(
     ew, ex, ey, ez = _qexp(p1[0], p1[1], p1[2])
     nw, nx, ny, nz = _qmul(qw, qx, qy, qz, ew, ex, ey, ez)
     nw, nx, ny, nz = _qnormalize(nw, nx, ny, nz)
-    rh = np.empty((3, 3))
+    rh = _m3(wk, 0)
     _rotmat(mw, mx, my, mz, rh)
-    r1 = np.empty((3, 3))
+    r1 = _m3(wk, 1)
     _rotmat(nw, nx, ny, nz, r1)
-    fn = np.empty(3)
+    fn = wk[18:21]
     for i in range(3):
         fn[i] = rh[i, 0] * f[0] + rh[i, 1] * f[1] + rh[i, 2] * f[2]
     acc0 = fn[0]
@@ -881,46 +1109,51 @@ def _propagate(
 
     # Jacobian blocks (derivation in ekf.propagation_jacobian). d(phi)/d(bg):
     # half step -dt/2 I + [wm - a0]x dt^2/48, full step -dt I - [a0 - a1]x dt^2/12.
-    dh = np.empty((3, 3))
-    d1 = np.empty((3, 3))
-    eye = np.eye(3)
-    u = np.empty(3)
-    e = np.empty(3)
+    dh = _m3(wk, 2)
+    d1 = _m3(wk, 3)
+    u = wk[21:24]
+    e = wk[24:27]
     for i in range(3):
         u[i] = c48 * (wm[i] - a0[i])
         e[i] = -c12 * (a0[i] - a1[i])
-    _skew_mul(u, eye, dh)
-    _skew_mul(e, eye, d1)
+    _skew_into(u, dh)
+    _skew_into(e, d1)
     for i in range(3):
         dh[i, i] -= 0.5 * dt
         d1[i, i] -= dt
-    jr_h = np.empty((3, 3))
-    _right_jacobian(ph[0], ph[1], ph[2], jr_h)
-    jr_1 = np.empty((3, 3))
-    _right_jacobian(p1[0], p1[1], p1[2], jr_1)
-    rjd_h = _mm3(_mm3(rh, jr_h), dh)  # d(theta_half)/d(bg)
-    dfn = np.empty((3, 3))
+    kk = _m3(wk, 15)
+    jr_h = _m3(wk, 4)
+    _right_jacobian_into(ph[0], ph[1], ph[2], jr_h, kk)
+    jr_1 = _m3(wk, 5)
+    _right_jacobian_into(p1[0], p1[1], p1[2], jr_1, kk)
+    tmp = _m3(wk, 6)
+    rjd_h = _m3(wk, 7)
+    _mm3_into(rh, jr_h, tmp)
+    _mm3_into(tmp, dh, rjd_h)  # d(theta_half)/d(bg)
+    dfn = _m3(wk, 8)
     _skew_mul(fn, rjd_h, dfn)  # -d(fn)/d(bg)
-    sk = np.empty((3, 3))
-    _skew_mul(fn, eye, sk)  # [fn]x
-    fvt = _scaled(sk, -dt)
-    fpt = _scaled(sk, -half_dt2)
-    fva = _scaled(rh, -dt)
-    fpa = _scaled(rh, -half_dt2)
-    fvg = _scaled(dfn, -dt)
-    fpg = _scaled(dfn, -half_dt2)
-    ftg = _mm3(_mm3(r1, jr_1), d1)
+    sk = _m3(wk, 9)
+    _skew_into(fn, sk)  # [fn]x
+    fvt = _m3(wk, 10)
+    _scaled_into(sk, -dt, fvt)
+    fva = _m3(wk, 11)
+    _scaled_into(rh, -dt, fva)
+    fvg = _m3(wk, 12)
+    _scaled_into(dfn, -dt, fvg)
+    ftg = _m3(wk, 14)
+    _mm3_into(r1, jr_1, tmp)
+    _mm3_into(tmp, d1, ftg)
 
     P = cov_view(fs, pi)
     n = 15 + 3 * ist[IST_NCLONE]
-    M = np.empty((15, n))
-    _left_mul_f(dt, fpt, fpa, fpg, fvt, fva, fvg, ftg, P, n, M)  # F P[:15, :n]
-    T = np.empty((15, 15))
+    M = wk[WK_BASE : WK_BASE + 15 * n].reshape((15, n))
+    _left_mul_f(dt, fvt, fva, fvg, ftg, P, n, M)  # F P[:15, :n]
+    T = wk[171:396].reshape((15, 15))
     for i in range(15):
         for j in range(15):
             T[i, j] = M[j, i]  # (F P_xx)^T = P_xx F^T
-    C = np.empty((15, 15))
-    _left_mul_f(dt, fpt, fpa, fpg, fvt, fva, fvg, ftg, T, 15, C)  # F P_xx F^T
+    C = wk[396:621].reshape((15, 15))
+    _left_mul_f(dt, fvt, fva, fvg, ftg, T, 15, C)  # F P_xx F^T
     for i in range(15):
         for j in range(15):
             P[i, j] = 0.5 * (C[i, j] + C[j, i])
@@ -951,9 +1184,9 @@ def _propagate(
         for i in range(3):
             fs[scr + 15 * i + 3 + i] = dt
             for k in range(3):
-                fs[scr + 15 * i + 6 + k] = fpt[i, k]
-                fs[scr + 15 * i + 9 + k] = fpa[i, k]
-                fs[scr + 15 * i + 12 + k] = fpg[i, k]
+                fs[scr + 15 * i + 6 + k] = 0.5 * dt * fvt[i, k]
+                fs[scr + 15 * i + 9 + k] = 0.5 * dt * fva[i, k]
+                fs[scr + 15 * i + 12 + k] = 0.5 * dt * fvg[i, k]
                 fs[scr + 15 * (3 + i) + 6 + k] = fvt[i, k]
                 fs[scr + 15 * (3 + i) + 9 + k] = fva[i, k]
                 fs[scr + 15 * (3 + i) + 12 + k] = fvg[i, k]
@@ -1002,24 +1235,30 @@ def _still_push(
     if ist[IST_STILL_COUNT] < ns:
         return False
     thr_g2 = pf[PF_STILL_GYRO] * pf[PF_STILL_GYRO]
-    mean = np.zeros(3)
+    m0 = m1 = m2 = 0.0
     for k in range(ns):
         b = off + 6 * k
         g2 = 0.0
         for i in range(3):
             e = fs[b + i] - fs[13 + i]
             g2 += e * e
-            mean[i] += fs[b + 3 + i]
+        m0 += fs[b + 3]
+        m1 += fs[b + 4]
+        m2 += fs[b + 5]
         if g2 > thr_g2:
             return False
-    for i in range(3):
-        mean[i] /= ns
+    m0 /= ns
+    m1 /= ns
+    m2 /= ns
     var = 0.0
     for k in range(ns):
         b = off + 6 * k + 3
-        for i in range(3):
-            e = fs[b + i] - mean[i]
-            var += e * e
+        e0 = fs[b] - m0
+        e1 = fs[b + 1] - m1
+        e2 = fs[b + 2] - m2
+        var += e0 * e0
+        var += e1 * e1
+        var += e2 * e2
     var /= ns
     return bool(var <= pf[PF_STILL_ACC_STD] * pf[PF_STILL_ACC_STD])
 
@@ -1085,6 +1324,7 @@ def _step(
     t_ns: int,
     w: FloatArray,
     f: FloatArray,
+    wk: FloatArray,
 ) -> int:
     """One valid sample (finite, later than the state time): propagate or bridge a gap, detect
     stillness and apply a ZUPT, clone at clone instants (and the constant speed in that mode)."""
@@ -1103,12 +1343,12 @@ def _step(
         status = FLAG_USED | FLAG_GAP
     else:
         if ist[IST_HAVE_PREV] != 0:
-            w0 = fs[off_prev : off_prev + 3].copy()
-            f0 = fs[off_prev + 3 : off_prev + 6].copy()
+            w0 = fs[off_prev : off_prev + 3]  # read before the sample is stored there below
+            f0 = fs[off_prev + 3 : off_prev + 6]
         else:
             w0 = w
             f0 = f
-        _propagate(fs, ist, pf, pi, w0, w, f0, f, dt, record)
+        _propagate(fs, ist, pf, pi, w0, w, f0, f, dt, record, wk)
         ist[tc + TC_STEPS] += 1
         status = FLAG_USED
     # both leave P exactly symmetric; only the variance bounds remain to apply
@@ -1157,6 +1397,7 @@ def _entry(
     log_t: IntArray,
     log_u: FloatArray,
     live: bool,
+    wk: FloatArray,
 ) -> int:
     """Validate one sample, run :func:`_step`, and (live) count it and append it to the input log.
 
@@ -1176,7 +1417,7 @@ def _entry(
         if live:
             arr[AC_DT_NONPOSITIVE] += 1
         return -2
-    status = _step(fs, ist, pf, pi, t_ns, w, f)
+    status = _step(fs, ist, pf, pi, t_ns, w, f, wk)
     if live:
         cap = pi[PI_LOG_CAP]
         k = arr[AC_LOG_SEQ] % cap
@@ -1210,7 +1451,7 @@ def imu_one(
     f = np.empty(3)
     w[0], w[1], w[2] = gx, gy, gz
     f[0], f[1], f[2] = ax, ay, az
-    return _entry(fs, ist, arr, pf, pi, t_ns, w, f, log_t, log_u, True)
+    return _entry(fs, ist, arr, pf, pi, t_ns, w, f, log_t, log_u, True, work_buffer(pi))
 
 
 @_jit
@@ -1232,16 +1473,66 @@ def imu_run(
     """Samples ``start..`` of ``t_ns`` (n,), ``u`` (n, 6) ``[gyro, accel]``; ``status`` (n,) receives
     each status. Stops after a clone instant or a used sample at or after ``stop_t_ns`` so that the
     caller can take a snapshot or apply held measurements; returns the index of the next sample."""
+    return imu_run_states(
+        fs,
+        ist,
+        arr,
+        pf,
+        pi,
+        t_ns,
+        u,
+        start,
+        stop_t_ns,
+        status,
+        log_t,
+        log_u,
+        live,
+        np.zeros((0, 16)),
+        np.zeros((0, 15, 15)),
+    )
+
+
+@_jit
+def imu_run_states(
+    fs: FloatArray,
+    ist: IntArray,
+    arr: IntArray,
+    pf: FloatArray,
+    pi: IntArray,
+    t_ns: IntArray,
+    u: FloatArray,
+    start: int,
+    stop_t_ns: int,
+    status: IntArray,
+    log_t: IntArray,
+    log_u: FloatArray,
+    live: bool,
+    out_x: FloatArray,
+    out_p: FloatArray,
+) -> int:
+    """:func:`imu_run` that also stores, when ``out_x`` (n, 16) and ``out_p`` (n, 15, 15) have ``n``
+    rows (0 rows: nothing stored), the nominal core state and the core covariance after each used
+    sample (status > 0) at its row: what :meth:`InsEkf.nominal_state` / ``covariance`` return after
+    the per-sample call, so a caller needs no Python per sample."""
     n = t_ns.shape[0]
+    save = out_x.shape[0] == n and out_p.shape[0] == n
+    P = cov_view(fs, pi)
     i = start
     w = np.empty(3)
     f = np.empty(3)
+    wk = work_buffer(pi)
     while i < n:
         for k in range(3):
             w[k] = u[i, k]
             f[k] = u[i, 3 + k]
-        st = _entry(fs, ist, arr, pf, pi, t_ns[i], w, f, log_t, log_u, live)
+        st = _entry(fs, ist, arr, pf, pi, t_ns[i], w, f, log_t, log_u, live, wk)
         status[i] = st
+        if save and st > 0:
+            for k in range(16):
+                out_x[i, k] = fs[k]
+            for r in range(15):
+                for c in range(15):
+                    out_p[i, r, c] = P[r, c]
         i += 1
         if st > 0 and ((st & FLAG_CLONE) != 0 or t_ns[i - 1] >= stop_t_ns):
             break

@@ -77,7 +77,7 @@ from deep_speed_ins.ekf import (
 )
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig, ImuWindow
+from deep_speed_ins.imu_stream import ImuSamples, ImuStream, ImuStreamConfig, ImuWindow
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -370,6 +370,20 @@ class SpeedPipeline(_Input):
         return self.predict(windows) if windows else []
 
 
+def _valid_measurement(m: SpeedMeasurement) -> bool:
+    """Finite, no negative value or variance, positive total variance (what the filter accepts)."""
+    if not _finite_measurement(m) or m.variance_mps2 <= 0.0:
+        return False
+    values = (
+        m.speed_mps,
+        m.horizontal_mps,
+        m.horizontal_variance_mps2,
+        m.vertical_mps,
+        m.vertical_variance_mps2,
+    )
+    return all(v is None or v >= 0.0 for v in values)
+
+
 def _finite_measurement(m: SpeedMeasurement) -> bool:
     values = (
         m.speed_mps,
@@ -505,10 +519,12 @@ class OdometryPipeline(_Input):
 
     Counters (:attr:`counters`): ``samples`` (grid samples processed), ``odometry_out``, ``time_resets``,
     ``speeds_in``, ``speeds_held``, ``speeds_dropped_stale`` (an old epoch's, after a clock reset),
-    ``speeds_dropped_overflow``, ``speed_<reason>`` per :class:`~deep_speed_ins.ekf.MeasurementResult`
-    reason (``speed_applied``, ``speed_rejected_gate``, ``speed_too_late``, ...), ``fallback_activations``,
-    ``fallback_recoveries``, ``fallback_speeds_applied``, ``fallback_speeds_rejected``; the stream's
-    counters prefixed ``stream_`` and the filter's prefixed ``ekf_`` (summed over resets).
+    ``speeds_dropped_overflow``, ``speeds_rejected_duplicate`` (a valid speed for a window end already
+    received in this epoch: one window, one measurement), ``speed_<reason>`` per
+    :class:`~deep_speed_ins.ekf.MeasurementResult` reason (``speed_applied``, ``speed_rejected_gate``,
+    ``speed_too_late``, ...), ``fallback_activations``, ``fallback_recoveries``,
+    ``fallback_speeds_applied``, ``fallback_speeds_rejected``; the stream's counters prefixed
+    ``stream_`` and the filter's prefixed ``ekf_`` (summed over resets).
     """
 
     def __init__(
@@ -579,6 +595,7 @@ class OdometryPipeline(_Input):
         self._fallback = False
         self._ekf_totals: dict[str, int] = {}
         self._speed_reasons: dict[str, int] = {}
+        self._speed_ends: set[int] = set()  # window ends of the valid speeds received in this epoch
         self._counts = dict.fromkeys(
             (
                 "samples",
@@ -588,6 +605,7 @@ class OdometryPipeline(_Input):
                 "speeds_held",
                 "speeds_dropped_stale",
                 "speeds_dropped_overflow",
+                "speeds_rejected_duplicate",
                 "fallback_activations",
                 "fallback_recoveries",
                 "fallback_speeds_applied",
@@ -672,6 +690,7 @@ class OdometryPipeline(_Input):
         if self._held:
             self._counts["speeds_dropped_stale"] += len(self._held)
             self._held.clear()
+        self._speed_ends.clear()
         # The filter restarts at the next processed sample; speeds pushed before that are the new
         # epoch's and wait for it (they are not "late" against the old epoch's time).
         if self._t_last >= 0:
@@ -679,15 +698,32 @@ class OdometryPipeline(_Input):
         self._t_last = -1
 
     def push_speed(self, measurement: SpeedMeasurement) -> MeasurementResult:
-        """A speed for ``(t_start, t_end]``: applied now (late: by rollback) or held until ``t_end``."""
+        """A speed for ``(t_start, t_end]``: applied now (late: by rollback) or held until ``t_end``.
+
+        Judged in this order, each offer counted once: a non-finite or negative value or variance is
+        given to the filter at once, which rejects and counts it (``speed_non_finite``,
+        ``speed_invalid``), never held; an old epoch's speed in flight is ``speeds_dropped_stale``; a
+        second speed for a window end already received in this epoch is ``speeds_rejected_duplicate``
+        (remembered while it could still be applied, ``max_speed_delay_s`` behind the newest sample);
+        the rest is held or applied.
+        """
         if not isinstance(measurement, SpeedMeasurement):
             raise ConfigError(f"push_speed needs a SpeedMeasurement, got {type(measurement).__name__}")
         self._counts["speeds_in"] += 1
+        if not _valid_measurement(measurement):
+            return self._apply_speed(measurement, self._t_last)
         t_end = measurement.t_end_ns
         old = self._old_epoch_newest_ns
         if old is not None and self._newest_input_ns + self._reset_ns < t_end <= old + self._window_ns:
             self._counts["speeds_dropped_stale"] += 1
             return MeasurementResult(False, "stale")
+        if t_end in self._speed_ends:
+            self._counts["speeds_rejected_duplicate"] += 1
+            return MeasurementResult(False, "duplicate")
+        if len(self._speed_ends) > 2 * self._max_held:
+            horizon = self._t_last - self._ekf_config.max_speed_delay_ns
+            self._speed_ends = {t for t in self._speed_ends if t >= horizon}
+        self._speed_ends.add(t_end)
         if t_end > self._t_last:
             if len(self._held) >= self._max_held:
                 self._held.pop(0)
@@ -763,6 +799,53 @@ class OdometryPipeline(_Input):
         result = self._ekf.on_speed(m)
         self._counts["fallback_speeds_applied" if result.accepted else "fallback_speeds_rejected"] += 1
 
+    def _batch_stop(self, i: int, t_ns: IntArray, breaks: IntArray) -> int:
+        """See :func:`_batch_stop_impl`; ``breaks``: indices whose stamp is not above the previous.
+        A few samples at a time (a live node: one per message) take the per-sample loop, which is
+        cheaper there; the two give identical results."""
+        if t_ns.shape[0] < _MIN_BATCH_SAMPLES:
+            return i
+        return _batch_stop_impl(self, i, t_ns, breaks)
+
+    def _run_batch(  # noqa: PLR0917  (process()'s output buffers)
+        self,
+        samples: ImuSamples,
+        i: int,
+        stop: int,
+        states: FloatArray,
+        covs: FloatArray,
+        rows: IntArray,
+        k: int,
+    ) -> int:
+        """Samples ``i..stop-1`` through :meth:`InsEkf.on_imu_batch_states` (no Python per sample),
+        with the per-sample loop's odometry rows (publish decimation) and, after the last sample, its
+        held speeds; the run comes from :meth:`_batch_stop`, so nothing else of the loop acts inside
+        it. Returns the new row count ``k``."""
+        t = samples.t_ns[i:stop]
+        used, x, p = self._ekf.on_imu_batch_states(t, samples.gyro_rad_s[i:stop], samples.accel_mps2[i:stop])
+        t_last = int(t[-1])
+        self._t_last = t_last
+        idx = np.flatnonzero(used)
+        if idx.shape[0]:
+            period = self._publish_period_ns
+            if period:
+                bucket = t[idx] // period
+                keep = np.empty(idx.shape[0], dtype=np.bool_)
+                keep[0] = int(bucket[0]) != self._last_bucket
+                keep[1:] = bucket[1:] != bucket[:-1]
+                self._last_bucket = int(bucket[-1])
+                idx = idx[keep]
+            else:
+                self._last_bucket = int(t[idx[-1]])
+            m = idx.shape[0]
+            states[k : k + m] = x[idx]
+            covs[k : k + m] = p[idx]
+            rows[k : k + m] = i + idx
+            k += m
+        while self._held and self._held[0].t_end_ns <= t_last:
+            self._apply_speed(self._held.pop(0).measurement, t_last)
+        return k
+
     def process(self) -> OdometryBatch:
         """Run the filter over every grid sample pushed so far; returns the new odometry rows.
 
@@ -784,7 +867,16 @@ class OdometryPipeline(_Input):
         k = 0
         period = self._publish_period_ns
         cnn = self._cnn
+        batch_end = 0  # samples before it were run by the batch path (_run_batch)
+        increasing = np.flatnonzero(np.diff(samples.t_ns) <= 0) + 1  # where a run must stop
         for i in range(n):
+            if i < batch_end:
+                continue
+            stop = self._batch_stop(i, samples.t_ns, increasing)
+            if stop > i:
+                k = self._run_batch(samples, i, stop, states, covs, rows, k)
+                batch_end = stop
+                continue
             t = t_list[i]
             if t <= self._t_last or self._jump_from_ns is not None:
                 self._time_reset(t)
@@ -824,6 +916,32 @@ class OdometryPipeline(_Input):
             states, covs, idx = states[:bad], covs[:bad], idx[:bad]
         self._counts["odometry_out"] += idx.shape[0]
         return odometry_from_states(samples.t_ns[idx], states, covs, gyro[idx], self._ekf_config)
+
+
+_MIN_BATCH_SAMPLES: Final = 16
+"""Fewer grid samples in one :meth:`OdometryPipeline.process` call take the per-sample loop."""
+
+
+def _batch_stop_impl(pipe: OdometryPipeline, i: int, t_ns: IntArray, breaks: IntArray) -> int:
+    """End (exclusive) of the run of samples from ``i`` that :meth:`OdometryPipeline._run_batch` can
+    process exactly as the per-sample loop would; ``i`` when sample ``i`` needs the per-sample path."""
+    ekf = pipe._ekf
+    t0 = int(t_ns[i])
+    if not ekf.initialized or pipe._jump_from_ns is not None or t0 <= pipe._t_last:
+        return i
+    n = t_ns.shape[0]
+    j = int(np.searchsorted(breaks, i, side="right"))
+    end = int(breaks[j]) if j < breaks.shape[0] else n  # strictly increasing stamps only
+    if pipe._cnn:
+        ref = pipe._speed_ref_ns
+        if pipe._fallback or ref is None or t0 < ref:
+            return i  # the watchdog acts (sets its reference, or applies the fallback)
+        # The watchdog does nothing while t - ref <= timeout (ref changes only at held speeds).
+        end = min(end, i + int(np.searchsorted(t_ns[i:end], ref + pipe._timeout_ns, side="right")))
+    if pipe._held:
+        # Held speeds are applied after the first sample at or after their window end: stop there.
+        end = min(end, i + int(np.searchsorted(t_ns[i:end], pipe._held[0].t_end_ns, side="left")) + 1)
+    return end
 
 
 def warm_up(stream_config: ImuStreamConfig, ekf_config: EkfConfig) -> None:

@@ -38,6 +38,7 @@ and the output bag is still closed properly (:attr:`ReplaySummary.interrupted`).
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import math
@@ -63,7 +64,7 @@ from deep_speed_ins.bag_io import (
     TOPIC_SPEED,
     BagStream,
     BagWriter,
-    RawMessage,
+    RawBatch,
     decode_accel_batch,
     decode_gyro_batch,
     decode_imu_batch,
@@ -545,16 +546,16 @@ class _Replayer:
         self.undecodable: dict[str, int] = {}
         self.imu_messages = 0
 
-    def _decode(self, chunk: Sequence[RawMessage]) -> tuple[IntArray, IntArray, FloatArray]:
+    def _decode(self, chunk: RawBatch) -> tuple[IntArray, IntArray, FloatArray]:
         """IMU messages of a chunk in log order: kind (m,), header stamp (m,), values (m, 6) (split
         topics fill columns 0:3). Undecodable messages are dropped and counted per topic."""
         tp = self.topics
-        names = frozenset(tp.names)
-        groups: dict[str, list[int]] = {}
-        for i, msg in enumerate(chunk):
-            if msg.topic in names:
-                groups.setdefault(msg.topic, []).append(i)
-        m = sum(len(rows) for rows in groups.values())
+        groups: dict[str, IntArray] = {}
+        for name in tp.names:
+            found = chunk.rows_of(name)
+            if found.shape[0]:
+                groups[name] = found
+        m = sum(int(rows.shape[0]) for rows in groups.values())
         self.imu_messages += m
         position = np.full(len(chunk), -1, dtype=np.int64)
         kinds = np.empty(m, dtype=np.int64)
@@ -563,7 +564,8 @@ class _Replayer:
         order = np.empty(m, dtype=np.int64)  # chunk position of each decoded row, for log order
         n = 0
         for topic, rows in groups.items():
-            raws = [chunk[i].data for i in rows]
+            matrix = chunk.matrix(rows)  # equal-length messages: decoded without a copy per message
+            raws = matrix if matrix is not None else chunk.raws(rows)
             if topic == tp.imu:
                 decoded, kind, width = decode_imu_batch(raws), _KIND_IMU, 6
             elif topic == tp.accel:
@@ -697,6 +699,10 @@ def replay_bag(
     warnings: list[str] = []
     with BagStream(inp) as probe:
         types = {t.name: t.msgtype for t in probe.topics}
+        if probe.salvaged:
+            warnings.append(
+                f"the bag's metadata or index is unreadable: read its {probe.storage} data file directly"
+            )
     topics = find_imu_topics(
         types, imu_topic=opts.imu_topic, accel_topic=opts.accel_topic, gyro_topic=opts.gyro_topic
     )
@@ -730,10 +736,17 @@ def replay_bag(
     reading = set(topics.names) | set(copied)
     with BagStream(inp, topics=reading) as bag, BagWriter(outp, opts.storage) as writer:
         bar = _progress_bar(bag.message_count, progress)
+        # The loop makes short-lived objects per message (byte views, index entries) and no reference
+        # cycles of its own; left on, the cyclic collector keeps rescanning everything the process
+        # holds (torch, numba): about 13 % of a replay. It runs young generations once per chunk
+        # instead (so a stray cycle is still freed) and is restored afterwards.
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
         try:
-            for chunk in bag.chunks(opts.chunk_messages):
-                for msg in chunk:
-                    messages_in[msg.topic] = messages_in.get(msg.topic, 0) + 1
+            for chunk in bag.batches(opts.chunk_messages):
+                gc.collect(1)
+                for topic, count in chunk.counts().items():
+                    messages_in[topic] = messages_in.get(topic, 0) + count
                 kinds, stamps, values = replayer._decode(chunk)
                 out.speeds, out.odometry = [], []
                 out.speed_log_offsets, out.odometry_log_offsets = [], []
@@ -743,20 +756,12 @@ def replay_bag(
                 batches = _output_batches(opts, replayer.frame_id or "imu_link", out)
                 for topic, _, t, _ in batches:
                     messages_out[topic] = messages_out.get(topic, 0) + int(np.asarray(t).shape[0])
-                if copied:
-                    inputs = [msg for msg in chunk if msg.topic in copied]
-                    for name in copied:
-                        rows = [msg for msg in inputs if msg.topic == name]
-                        if rows:
-                            batches.append(
-                                (
-                                    name,
-                                    rows[0].msgtype,
-                                    np.array([r.log_ns for r in rows], np.int64),
-                                    [r.data for r in rows],
-                                )
-                            )
-                            messages_out[name] = messages_out.get(name, 0) + len(rows)
+                for name in copied:
+                    rows = chunk.rows_of(name)
+                    if rows.shape[0]:
+                        kind = chunk.msgtypes[int(chunk.topic_code[rows[0]])]
+                        batches.append((name, kind, chunk.log_ns[rows], chunk.raws(rows)))
+                        messages_out[name] = messages_out.get(name, 0) + int(rows.shape[0])
                 writer.write_raw(batches)
                 if out.last_p is not None:
                     final_p = out.last_p
@@ -765,6 +770,8 @@ def replay_bag(
         except KeyboardInterrupt:
             interrupted = True
         finally:
+            if gc_was_enabled:
+                gc.enable()
             if bar is not None:
                 bar.close()
         damage = bag.damage
@@ -799,7 +806,6 @@ def _output_batches(
             frame_id=frame_id,
             horizontal=arr["horizontal"],
             vertical=arr["vertical"],
-            node_layout=True,
         )
         log_ns = arr["t_ns"] + np.asarray(out.speed_log_offsets, dtype=np.int64)
         batches.append((opts.speed_topic, MSGTYPE_SPEED, log_ns, raws))
@@ -828,6 +834,7 @@ def _output_batches(
 
 _STREAM_REJECTIONS = (
     "rejected_non_finite",
+    "rejected_saturated",
     "rejected_malformed",
     "rejected_out_of_order",
     "rejected_duplicate",

@@ -170,8 +170,14 @@ def test_speed_and_odometry_round_trip(tmp_path: Path, storage: str) -> None:
     assert full.frame_id == "base"
     _, raw = _raw(bag, TOPIC_SPEED)[0]
     cov = np.asarray(raw.twist.covariance)
-    assert cov[21] == cov[28] == cov[35] == -1.0
-    assert np.isnan(raw.twist.twist.angular.x)
+    # The speed node's layout (README): the angular part and every other covariance entry are 0.
+    angular = raw.twist.twist.angular
+    assert (angular.x, angular.y, angular.z) == (0.0, 0.0, 0.0)
+    assert cov[0] == var[0]
+    assert cov[7] == 0.5 * var[0]
+    assert cov[14] == -1.0
+    others = np.delete(cov, [0, 7, 14])
+    assert np.all(others == 0.0)
     odom = read_odometry(bag)
     np.testing.assert_array_equal(odom.position_m, p)
     np.testing.assert_array_equal(odom.orientation_wxyz, q)

@@ -213,6 +213,29 @@ def _dense_update(
     return boxplus(x, K @ r), ikh @ P @ ikh.T + K @ R @ K.T, float(r @ np.linalg.solve(S, r))
 
 
+def _dense_iekf(
+    x: np.ndarray,
+    P: np.ndarray,
+    meas: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    z: np.ndarray,
+    R: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Iterated EKF (Gauss-Newton) reference of the speed update: relinearise at each iterate until
+    the linear prediction of the next one is within the kernel's tolerance of ``h``; NIS of the prior."""
+    h0, H0 = meas(x)
+    nis = float((z - h0) @ np.linalg.solve(H0 @ P @ H0.T + R, z - h0))
+    hc, Hc, delta = h0, H0, np.zeros(P.shape[0])
+    for _ in range(kn.SPEED_MAX_RELINEARISATIONS):
+        K = P @ Hc.T @ np.linalg.inv(Hc @ P @ Hc.T + R)
+        step = K @ (z - hc + Hc @ delta)
+        hn, Hn = meas(boxplus(x, step))
+        if np.all(np.abs(hn - hc - Hc @ (step - delta)) <= kn.SPEED_RELINEARISATION_TOL * np.sqrt(np.diag(R))):
+            break
+        hc, Hc, delta = hn, Hn, step
+    x_post, P_post, _ = _dense_update(x, P, Hc, z - hc + Hc @ delta, R)
+    return x_post, P_post, nis
+
+
 def test_kernel_updates_match_dense_joseph() -> None:
     cfg = EkfConfig(zupt_enabled=False, gating_probability=1.0)
     rng = np.random.default_rng(7)
@@ -227,17 +250,19 @@ def test_kernel_updates_match_dense_joseph() -> None:
     ):
         x, P = f.augmented_state(), f.covariance(full=True)
         js, je = times.index(m.t_start_ns), times.index(m.t_end_ns)
+        parts = ("total",) if m.horizontal_mps is None else ("horizontal", "vertical")
+
+        def meas(xs: np.ndarray, parts: tuple[str, ...] = parts) -> tuple[np.ndarray, np.ndarray]:
+            rows = [speed_measurement(xs, js, je, cfg.window_s, p) for p in parts]
+            return np.array([h for h, _ in rows]), np.stack([row for _, row in rows])
+
         if m.horizontal_mps is None:
-            h, Hrow = speed_measurement(x, js, je, cfg.window_s)
-            H, z, R = Hrow[None], np.array([m.speed_mps]), np.diag([m.variance_mps2])
-            hv = np.array([h])
+            z, R = np.array([m.speed_mps]), np.diag([m.variance_mps2])
         else:
-            hh, Hh = speed_measurement(x, js, je, cfg.window_s, "horizontal")
-            hz, Hz = speed_measurement(x, js, je, cfg.window_s, "vertical")
-            H, hv = np.stack([Hh, Hz]), np.array([hh, hz])
             z = np.array([m.horizontal_mps, m.vertical_mps])
             R = np.diag([m.horizontal_variance_mps2, m.vertical_variance_mps2])
-        x_ref, P_ref, nis = _dense_update(x, P, H, z - hv, R)
+        H = meas(x)[1]
+        x_ref, P_ref, nis = _dense_iekf(x, P, meas, z, R)
         res = f.on_speed(m)
         assert res.accepted
         assert res.dof == H.shape[0]

@@ -22,6 +22,7 @@ from deep_speed_ins.ekf import (
     chi2_quantile,
 )
 from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul
+from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 
@@ -177,18 +178,19 @@ def test_attitude_error_small_on_walk_with_speed() -> None:
     rec = simulate("walk_turns", 60.0, seed=41, config=SimConfig(noise=_noise()))
     cfg = EkfConfig()
     f = InsEkf(cfg)
-    t = rec.imu_t_ns
+    stream = ImuStream(ImuStreamConfig(), emit_windows=False)
+    stream.push_imu_batch(rec.imu_t_ns, rec.gyro_rad_s, rec.accel_mps2)
+    grid = stream.pop_samples()
     hop, win = cfg.clone_interval_ns, cfg.window_ns
     rng = np.random.default_rng(4)
-    i = 0
-    while i < t.shape[0]:
-        j = min(i + 50, t.shape[0])
-        f.on_imu_batch(t[i:j], rec.gyro_rad_s[i:j], rec.accel_mps2[i:j])
-        i = j
-        te = f.t_ns
-        if f.initialized and te % hop == 0:
+    applied = 0
+    for k in range(grid.t_ns.shape[0]):
+        te = int(grid.t_ns[k])
+        f.on_imu(te, grid.gyro_rad_s[k], grid.accel_mps2[k])
+        if f.initialized and te % hop == 0 and te - win >= rec.truth_t_ns[0]:
             s = float(rec.window_speed_mps(te, 2.0)[0]) + rng.normal() * 0.1
-            f.on_speed(SpeedMeasurement(te - win, te, max(s, 0.0), 0.01))
+            applied += f.on_speed(SpeedMeasurement(te - win, te, max(s, 0.0), 0.01)).accepted
+    assert applied >= 100  # nearly every 0.5 s hop of the 60 s walk gives an applied speed
     k = int(np.searchsorted(rec.truth_t_ns, f.t_ns))
     dtheta = quat_log(quat_mul(f.nominal_state()[6:10], quat_conj(rec.orientation_wxyz[k])))
     tilt = float(np.linalg.norm(dtheta[:2]))

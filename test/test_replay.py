@@ -132,7 +132,7 @@ def test_true_speeds_bound_the_trajectory(tmp_path: Path, rec: SimRecording, bag
     replay_bag(bag, const, ReplayOptions(speed_mode="constant"))
     err_cnn, walked = _aligned_errors_m(rec, cnn)
     err_const, _ = _aligned_errors_m(rec, const)
-    assert walked > 14.0
+    assert walked > 12.0  # the walk is 14.0 m
     assert err_cnn[-1] < 0.05 * walked  # measured 0.29 m of 16.3 m
     assert float(err_cnn.max()) < 3.0  # measured 2.0 m
     assert err_const[-1] > 2.0 * err_cnn[-1]  # measured 1.35 m
@@ -234,7 +234,10 @@ def test_corrupt_and_unreadable_bags_exit_2_with_one_line(
     shutil.copytree(good, truncated)
     data = next(f for f in truncated.iterdir() if f.suffix in (".mcap", ".db3"))
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
-    cases.append((truncated, "cannot open bag"))
+    if storage == "mcap":
+        cases.append(
+            (truncated, "cannot open bag")
+        )  # footer gone; sqlite3 reads up to the cut (test_faults_bags)
     garbage = tmp_path / f"garbage.{'mcap' if storage == 'mcap' else 'db3'}"
     garbage.write_bytes(
         b"\x89MCAP0\r\n" + bytes(range(256)) * 8 if storage == "mcap" else b"SQLite format 3\0" + b"x" * 4000
@@ -368,7 +371,7 @@ def test_replay_speed_messages_are_byte_for_byte_the_speed_nodes() -> None:
     """The replay's fast encoder writes exactly what speed_node publishes for the same measurement."""
     from rclpy.serialization import serialize_message
 
-    from deep_speed_ins.bag_io import encode_speed_batch
+    from deep_speed_ins.bag_io import MSGTYPE_SPEED, encode_speed_batch, speed_message, typestore
     from deep_speed_ins.ekf import SpeedMeasurement
     from deep_speed_ins.nodes.conversions import speed_measurement_to_msg
 
@@ -382,12 +385,16 @@ def test_replay_speed_messages_are_byte_for_byte_the_speed_nodes() -> None:
         frame_id="phone",
         horizontal=(np.array([1.2, 1.2]), np.array([0.02, 0.02])),
         vertical=(np.array([0.1, 0.1]), np.array([0.03, 0.03])),
-        node_layout=True,
     )
     expected = [zero_padding(serialize_message(speed_measurement_to_msg(m, "phone"))) for m in both]
     assert [bytes(r) for r in raws] == expected
-    raws = encode_speed_batch(
-        t_end, np.array([0.5, 0.5]), np.array([0.04, 0.04]), frame_id="p", node_layout=True
+    store = typestore()
+    one = speed_message(
+        int(t_end[0]), 1.25, 0.01, frame_id="phone", horizontal=(1.2, 0.02), vertical=(0.1, 0.03)
     )
+    assert zero_padding(bytes(store.serialize_cdr(one, MSGTYPE_SPEED))) == expected[0]
+    raws = encode_speed_batch(t_end, np.array([0.5, 0.5]), np.array([0.04, 0.04]), frame_id="p")
     expected = [zero_padding(serialize_message(speed_measurement_to_msg(m, "p"))) for m in total_only]
     assert [bytes(r) for r in raws] == expected
+    one = speed_message(int(t_end[1]), 0.5, 0.04, frame_id="p")
+    assert zero_padding(bytes(store.serialize_cdr(one, MSGTYPE_SPEED))) == expected[1]

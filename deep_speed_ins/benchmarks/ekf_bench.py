@@ -4,7 +4,9 @@
 
 * ``propagation_us_per_sample``: ``on_imu_batch`` on a walk (no still samples, so no ZUPT) with the
   clones of normal operation (``max_clones`` of them, 11 by default); ``propagation_on_imu_us_per_sample``
-  the same through the per-sample ``on_imu`` call;
+  the same through the per-sample ``on_imu`` call; ``propagation_batch_states_us_per_sample`` through
+  ``on_imu_batch_states`` in 50-sample runs, returning every sample's state and covariance (the
+  odometry pipeline's batch path, what offline replay runs);
 * ``speed_update_us``: one ``on_speed`` arriving 0.1 s late (rollback, update, 10 samples replayed);
   ``speed_update_on_time_us``: one arriving on time;
 * ``zupt_us``: one ZUPT kernel call on a state with every clone;
@@ -194,6 +196,11 @@ def run() -> dict[str, float]:
     for i in range(t.shape[0]):
         f.on_imu(int(t[i]), g[i], a[i])
     out["propagation_on_imu_us_per_sample"] = (time.perf_counter() - t0) / t.shape[0] * 1e6
+    f = _start(walk_cfg, data)
+    t0 = time.perf_counter()
+    for i in range(0, t.shape[0], 50):  # the odometry pipeline's runs: one hop of samples at a time
+        f.on_imu_batch_states(t[i : i + 50], g[i : i + 50], a[i : i + 50])
+    out["propagation_batch_states_us_per_sample"] = (time.perf_counter() - t0) / t.shape[0] * 1e6
 
     # speed updates: 0.1 s late (rollback + replay of 10 samples) and on time
     speeds = _speeds(t, walk_cfg)

@@ -5,13 +5,16 @@ each to an mcap bag of ``/imu`` only, and replays each bag in a fresh Python pro
 ``speed_mode`` cnn (the shipped model, or where it is missing a freshly initialised default network:
 the timing depends on the architecture, not on the weights), default node settings (odometry at every
 100 Hz grid sample). In the child, a 10 s replay warms up numba and torch first; then the replay is
-timed with ``time.perf_counter`` and the peak resident memory is the process's ``VmHWM``. The two
-lengths show whether memory stays flat in the bag's length. Not a test: numbers only.
+timed with ``time.perf_counter``, best of :data:`REPEATS` runs (each into a fresh output bag, the
+previous one deleted; a shared machine's other load only ever slows a run down), and the peak
+resident memory is the process's ``VmHWM``. The two lengths show whether memory stays flat in the
+bag's length. Not a test: numbers only.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -24,10 +27,11 @@ import numpy as np
 from deep_speed_ins.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, encode_imu_batch
 from deep_speed_ins.simulator import simulate
 
-__all__ = ["LONG_S", "SHORT_S", "replay_child", "run", "write_imu_bag"]
+__all__ = ["LONG_S", "REPEATS", "SHORT_S", "replay_child", "run", "write_imu_bag"]
 
 LONG_S = 3600.0
 SHORT_S = 600.0
+REPEATS = 3
 _WARMUP_S = 10.0
 _WRITE_CHUNK = 20_000
 
@@ -37,7 +41,7 @@ _CHILD = textwrap.dedent(
     from pathlib import Path
     from deep_speed_ins.benchmarks.replay_bench import replay_child
     bag, warmup, work, model = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]), sys.argv[4] or None
-    print(json.dumps(replay_child(bag, warmup, work, model)))
+    print(json.dumps(replay_child(bag, warmup, work, model, int(sys.argv[5]))))
     """
 )
 
@@ -63,8 +67,11 @@ def _peak_rss_mb() -> float:
     return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024.0
 
 
-def replay_child(bag: Path, warmup_bag: Path, out_dir: Path, model: str | None) -> dict[str, float]:
-    """In the benchmark's child process: warm up, replay ``bag`` once, report time and peak memory."""
+def replay_child(
+    bag: Path, warmup_bag: Path, out_dir: Path, model: str | None, repeats: int = 1
+) -> dict[str, float]:
+    """In the benchmark's child process: warm up, replay ``bag`` ``repeats`` times, report the best
+    time, every time and the peak memory."""
     from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415
     from deep_speed_ins.replay import ReplayOptions, replay_bag  # noqa: PLC0415
 
@@ -72,9 +79,17 @@ def replay_child(bag: Path, warmup_bag: Path, out_dir: Path, model: str | None) 
     options = ReplayOptions(speed_mode="cnn")
     replay_bag(warmup_bag, out_dir / "warmup_out", options, predictor=estimator)
     rss_before = _peak_rss_mb()
-    summary = replay_bag(bag, out_dir / "out", options, predictor=estimator)
+    walls: list[float] = []
+    for k in range(max(1, repeats)):
+        out = out_dir / f"out_{k}"
+        summary = replay_bag(bag, out, options, predictor=estimator)
+        walls.append(summary.wall_s)
+        if k + 1 < repeats:
+            shutil.rmtree(out)
     return {
-        "wall_s": summary.wall_s,
+        "wall_s": min(walls),
+        "wall_s_worst": max(walls),
+        "runs": float(len(walls)),
         "duration_s": summary.duration_s,
         "odometry_out": float(summary.messages_out.get("/odom", 0)),
         "speeds_out": float(summary.messages_out.get("/speed", 0)),
@@ -115,7 +130,7 @@ def _shipped_model() -> str | None:
 def _replay_in_child(bag: Path, warmup: Path, work: Path, model: str | None) -> dict[str, float]:
     work.mkdir()
     proc = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(bag), str(warmup), str(work), model or ""],
+        [sys.executable, "-c", _CHILD, str(bag), str(warmup), str(work), model or "", str(REPEATS)],
         capture_output=True,
         text=True,
         check=False,
@@ -129,8 +144,9 @@ def _replay_in_child(bag: Path, warmup: Path, work: Path, model: str | None) -> 
 
 
 def run() -> dict[str, float]:
-    """``replay_realtime_factor`` and ``replay_peak_rss_mb`` of the one-hour bag, the same for 10 min,
-    and the message counts (see the module docstring)."""
+    """``replay_realtime_factor`` (best of ``replay_runs``; ``_worst_run`` the slowest) and
+    ``replay_peak_rss_mb`` of the one-hour bag, the same for 10 min, and the message counts (see the
+    module docstring)."""
     model = _shipped_model()
     with tempfile.TemporaryDirectory(prefix="replay_bench_") as tmp_name:
         tmp = Path(tmp_name)
@@ -146,6 +162,8 @@ def run() -> dict[str, float]:
     long_, short = results["60min"], results["10min"]
     return {
         "replay_realtime_factor": long_["duration_s"] / long_["wall_s"],
+        "replay_realtime_factor_worst_run": long_["duration_s"] / long_["wall_s_worst"],
+        "replay_runs": long_["runs"],
         "replay_peak_rss_mb": long_["peak_rss_mb"],
         "replay_wall_s_60min": long_["wall_s"],
         "replay_odometry_out_60min": long_["odometry_out"],
