@@ -1,4 +1,5 @@
-"""Reading and writing rosbag2 bags (mcap or sqlite3) with ``rosbags``; no rclpy.
+"""Reading rosbag2 bags (mcap or sqlite3) and ROS 1 ``.bag`` files, writing rosbag2, with ``rosbags``;
+no rclpy.
 
 Messages use the ROS 2 Jazzy type store:
 
@@ -16,6 +17,23 @@ Data time is the **header stamp** (integer nanoseconds); the writers also use it
 time. Readers return messages in log-time order. Every failure to open, write or parse a bag (missing
 path, corrupt file, unknown storage, missing topic, wrong type) raises :class:`BagError` with a
 one-line message.
+
+ROS 1 bags (a file named ``.bag`` or starting with the ``#ROSBAG V2.0`` magic; storage ``"rosbag1"``)
+are read with ``rosbags.rosbag1`` and every message is converted on reading, byte level, to the ROS 2
+CDR of the same type (``Typestore.ros1_to_cdr`` with the Jazzy store: the ``Header.seq`` field is
+dropped, stamps and everything else are copied). Everything downstream (:class:`BagStream`, the batch
+decoders, :func:`read_imu` ...) therefore sees exactly what a rosbag2 bag of the same data gives, byte
+for byte, and the rosbag2 paths (the mcap batch fast path included) are unchanged. Supported: every type
+whose ROS 1 definition hash (the connection's md5sum) is Noetic's and whose Noetic and Jazzy wire formats
+agree, among them ``sensor_msgs/Imu``, ``nav_msgs/Odometry``, ``geometry_msgs/TwistWithCovarianceStamped``,
+``AccelStamped``, ``TwistStamped`` and ``Vector3Stamped``. A topic of any other type (unknown, or a
+non-standard definition under a standard name) is listed with its type and its messages are yielded
+with empty data, which no decoder accepts, so nothing is misread (:attr:`BagStream.unconverted` names
+such topics; ``read_*`` and ``replay`` refuse one as their input, with one line); a message that does
+not convert is yielded empty too and counted as undecodable. rosbags reads a ROS 1 bag through its
+index, so one without (truncated, a cut index, a recorder that died) is refused with one line; damage
+found while reading the chunks ends the read where it is, as for rosbag2. Output is always rosbag2
+(:class:`BagWriter`).
 """
 
 from __future__ import annotations
@@ -37,7 +55,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from rosbags.interfaces import Connection
+from rosbags.interfaces import Connection, Nodetype
+from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1 import ReaderError as Ros1ReaderError
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.rosbag2.enums import CompressionMode
 from rosbags.rosbag2.storage_mcap import McapReader, McapWriter
@@ -45,6 +65,7 @@ from rosbags.rosbag2.storage_mcap import decompress as mcap_decompress
 from rosbags.rosbag2.storage_mcap import msgsrc as mcap_msgsrc
 from rosbags.rosbag2.storage_mcap import write_record as mcap_write_record
 from rosbags.rosbag2.storage_mcap import write_string as mcap_write_string
+from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -60,6 +81,7 @@ __all__ = [
     "MSGTYPE_TWIST_STAMPED",
     "MSGTYPE_VECTOR3_STAMPED",
     "STORAGES",
+    "STORAGE_ROS1",
     "TOPIC_GROUND_TRUTH",
     "TOPIC_IMU",
     "TOPIC_ODOM",
@@ -108,12 +130,17 @@ MSGTYPE_TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 STORAGES: tuple[str, ...] = ("mcap", "sqlite3")
 _PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 _SUFFIXES = {".mcap": "mcap", ".db3": "sqlite3"}
+STORAGE_ROS1 = "rosbag1"
+"""The storage name of a ROS 1 bag (read only; never an output storage)."""
+_ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _NS_PER_S = 1_000_000_000
 _UNKNOWN_VARIANCE = -1.0
 
 # What a corrupt or truncated bag makes rosbags raise besides its own errors.
 _READ_ERRORS = (
     ReaderError,
+    Ros1ReaderError,
+    SerdeError,  # malformed CDR in a message that must be deserialised
     OSError,
     ValueError,
     KeyError,
@@ -123,6 +150,7 @@ _READ_ERRORS = (
     EOFError,
     struct.error,
     OverflowError,  # rosbags seeking by a garbage record length in a damaged mcap chunk
+    RuntimeError,  # lz4.frame reporting a damaged compressed chunk (ROS 1 or mcap)
 )
 
 FloatArray = NDArray[np.float64]
@@ -768,7 +796,128 @@ def write_recording(
 # Reading.
 
 
+def _is_ros1(path: Path) -> bool:
+    """Whether ``path`` is a ROS 1 bag file: named ``.bag``, or starting with the ROS 1 magic."""
+    if not path.is_file():
+        return False
+    if path.suffix == ".bag":
+        return True
+    try:
+        with path.open("rb") as f:
+            return f.read(len(_ROS1_MAGIC)) == _ROS1_MAGIC
+    except OSError:
+        return False
+
+
+@functools.cache
+def _ros1_typestore() -> Typestore:
+    """The ROS 1 Noetic type store: the definitions ROS 1 bags are checked against."""
+    return get_typestore(Stores.ROS1_NOETIC)
+
+
+@functools.cache
+def _ros1_convertible(msgtype: str, md5sum: str) -> bool:
+    """Whether ROS 1 messages of ``msgtype`` with definition hash ``md5sum`` convert to the Jazzy CDR
+    of ``msgtype`` by :meth:`Typestore.ros1_to_cdr`: the definition is Noetic's, and Noetic's and
+    Jazzy's wire formats agree (up to ``Header.seq``, which the conversion drops)."""
+    noetic, jazzy = _ros1_typestore(), typestore()
+    if msgtype not in noetic.fielddefs or msgtype not in jazzy.fielddefs:
+        return False
+    if noetic.generate_msgdef(msgtype, ros_version=1)[1] != md5sum:
+        return False
+    return _same_wire_format(noetic, jazzy, msgtype)
+
+
+def _same_wire_format(noetic: Typestore, jazzy: Typestore, msgtype: str) -> bool:
+    """Whether ``msgtype`` has the same fields, in the same order and of the same types, in both stores,
+    nested types included; ``std_msgs/msg/Header`` counts as the same (``ros1_to_cdr`` drops ``seq``)."""
+    if msgtype == "std_msgs/msg/Header":
+        return True
+    if msgtype not in noetic.fielddefs or msgtype not in jazzy.fielddefs:
+        return False
+    ours, theirs = noetic.fielddefs[msgtype][1], jazzy.fielddefs[msgtype][1]
+    if len(ours) != len(theirs):
+        return False
+    for (_, a), (_, b) in zip(ours, theirs, strict=True):
+        if a != b:
+            return False
+        inner: Any = a[1][0] if a[0] in (Nodetype.ARRAY, Nodetype.SEQUENCE) else a
+        if inner[0] == Nodetype.NAME and not _same_wire_format(noetic, jazzy, str(inner[1])):
+            return False
+    return True
+
+
+class _Ros1Bag:
+    """A ROS 1 bag behind the part of the rosbag2 ``Reader`` interface this module uses (``open``,
+    ``close``, ``connections``, ``topics``, ``message_count``, ``start_time``, ``end_time``,
+    ``messages``), its messages converted to ROS 2 CDR (module docstring)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._reader = Ros1Reader(path)
+        self.is_open = False
+
+    def open(self) -> None:
+        """Open the bag; a chunk that holds messages of a connection the index does not define (a
+        damaged connection id) is refused, rather than read as a topic without messages."""
+        self._reader.open()
+        self.is_open = True
+        known = {c.id for c in self._reader.connections}
+        for info in self._reader.chunk_infos:
+            stray = sorted(set(info.connection_counts) - known)
+            if stray:
+                self.close()
+                raise Ros1ReaderError(
+                    f"the index looks damaged: the chunk at byte {info.pos} holds messages of connection "
+                    f"{stray[0]}, which the bag does not define"
+                )
+
+    def close(self) -> None:
+        if self.is_open:
+            self.is_open = False
+            self._reader.close()
+
+    @property
+    def connections(self) -> list[Connection]:
+        return self._reader.connections
+
+    @property
+    def topics(self) -> dict[str, Any]:
+        return self._reader.topics
+
+    @property
+    def message_count(self) -> int:
+        return self._reader.message_count
+
+    @property
+    def start_time(self) -> int:
+        return self._reader.start_time
+
+    @property
+    def end_time(self) -> int:
+        return self._reader.end_time
+
+    def unconverted(self) -> dict[str, str]:
+        """Topics whose messages cannot be converted (topic -> ROS 1 type)."""
+        return {c.topic: c.msgtype for c in self.connections if not _ros1_convertible(c.msgtype, c.digest)}
+
+    def messages(
+        self, connections: Collection[Connection] = ()
+    ) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
+        """``(connection, log time ns, ROS 2 CDR)`` in log-time order; empty data where the message's
+        type or the message itself does not convert."""
+        store = typestore()
+        for conn, t_ns, raw in self._reader.messages(connections=connections):
+            data: bytes | memoryview = b""
+            if _ros1_convertible(conn.msgtype, conn.digest):
+                with contextlib.suppress(SerdeError, *_READ_ERRORS):
+                    data = store.ros1_to_cdr(raw, conn.msgtype)
+            yield conn, t_ns, data
+
+
 def _storage_of(path: Path) -> str:
+    if _is_ros1(path):
+        return STORAGE_ROS1
     files = [path] if path.is_file() else sorted(path.iterdir())
     for f in files:
         if f.suffix in _SUFFIXES:
@@ -776,12 +925,13 @@ def _storage_of(path: Path) -> str:
     return "unknown"
 
 
-def _open_reader(path: str | Path) -> Reader:
+def _open_reader(path: str | Path) -> Reader | _Ros1Bag:
     p = Path(path)
     if not p.exists():
         raise BagError(f"bag {p} does not exist")
+    reader: Reader | _Ros1Bag
     try:
-        reader = Reader(p)
+        reader = _Ros1Bag(p) if _is_ros1(p) else Reader(p)
         reader.open()
     except _READ_ERRORS as err:
         raise BagError(f"cannot open bag {p}: {_one_line(err)}") from err
@@ -828,6 +978,11 @@ def _read_messages(path: str | Path, topic: str | None, msgtype: str) -> tuple[s
         wrong = sorted({c.msgtype for c in conns if c.msgtype != msgtype})
         if wrong:
             raise BagError(f"topic {names[0]} in {path} holds {', '.join(wrong)}, expected {msgtype}")
+        if isinstance(reader, _Ros1Bag) and any(c.topic in reader.unconverted() for c in conns):
+            raise BagError(
+                f"ROS 1 topic {names[0]} of {path} holds {msgtype} with a non-standard message definition "
+                "(md5sum); it cannot be converted to ROS 2"
+            )
         store = typestore()
         msgs = [store.deserialize_cdr(raw, msgtype) for _, _, raw in reader.messages(connections=conns)]
     except _READ_ERRORS as err:
@@ -955,7 +1110,10 @@ class BagStream:
       (``salvaged`` is True);
     * an mcap bag folder whose ``metadata.yaml`` is lost or unreadable is read from its only ``.mcap``
       file (``salvaged`` is True);
-    * an error while reading (either storage) ends the iteration: :attr:`damage` then says where it
+    * a ROS 1 bag is read through its index (rosbags needs it: a bag without one is refused) and
+      converted to ROS 2 CDR (module docstring); :attr:`unconverted` names its topics of a type that
+      does not convert;
+    * an error while reading (any storage) ends the iteration: :attr:`damage` then says where it
       stopped (messages read, last log time, the error) instead of raising.
     """
 
@@ -969,18 +1127,28 @@ class BagStream:
         self.messages_read = 0
         self.last_log_ns = -1
         self._wanted = None if topics is None else frozenset(topics)
-        self._reader: Reader | None = None
+        self._reader: Reader | _Ros1Bag | None = None
         self._db: sqlite3.Connection | None = None
         self._db_topics: dict[int, tuple[str, str]] = {}
-        reader: Reader | None = None
-        try:
-            reader = Reader(self.path)
-            reader.open()
-        except _stream_errors() as err:
-            reader = self._open_refused(err)
+        self.unconverted: dict[str, str] = {}
+        reader: Reader | _Ros1Bag | None = None
+        if self.storage == STORAGE_ROS1:
+            reader = _Ros1Bag(self.path)
+            try:
+                reader.open()
+            except _stream_errors() as err:
+                raise BagError(f"cannot open ROS 1 bag {self.path}: {_one_line(err)}") from err
+        else:
+            try:
+                reader = Reader(self.path)
+                reader.open()
+            except _stream_errors() as err:
+                reader = self._open_refused(err)
         if reader is not None:
             self._reader = reader
             try:
+                if isinstance(reader, _Ros1Bag):
+                    self.unconverted = reader.unconverted()
                 self.topics = tuple(
                     TopicSummary(name, info.msgtype or "", int(info.msgcount))
                     for name, info in sorted(reader.topics.items())
@@ -1275,12 +1443,14 @@ class RawBatch:
         ]
 
 
-def _mcap_fast_source(reader: Reader, wanted: frozenset[str] | None) -> Iterator[RawBatch] | None:
+def _mcap_fast_source(reader: Reader | _Ros1Bag, wanted: frozenset[str] | None) -> Iterator[RawBatch] | None:
     """The messages of a single-file, indexed mcap bag, one :class:`RawBatch` per mcap chunk, found
     through the chunks' message indexes with numpy: what ``reader.messages`` yields (same order: by log
     time, chunk records in file order on ties), without its per-message Python. None when the bag is
-    not of that kind (several files, per-message compression, no chunk index, chunks overlapping in
-    time): use ``reader``."""
+    not of that kind (a ROS 1 bag, several files, per-message compression, no chunk index, chunks
+    overlapping in time): use ``reader``."""
+    if not isinstance(reader, Reader):
+        return None
     storage: Any = reader.storage
     storages = getattr(storage, "storages", [storage])
     if len(storages) != 1 or not isinstance(storages[0], McapReader) or reader.compression_mode == "message":

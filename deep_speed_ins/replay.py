@@ -30,6 +30,10 @@ own epoch.
 Determinism: the same input and options give byte-identical outputs (no wall clock, no threads; one
 torch thread; batches fixed by the chunking).
 
+Input: a rosbag2 bag (mcap or sqlite3) or a ROS 1 ``.bag`` file, whose messages
+:class:`~deep_speed_ins.bag_io.BagStream` converts to ROS 2 CDR as they are read, so a ROS 1 bag gives
+byte for byte the outputs of a rosbag2 bag with the same messages. Output is always rosbag2.
+
 Damage: a bag that cannot be opened raises :class:`~deep_speed_ins.errors.BagError`; one damaged
 while reading (a corrupt sqlite3 page, a broken mcap chunk) is processed up to the damage and the
 summary says where reading stopped (:attr:`ReplaySummary.damage`). ``KeyboardInterrupt`` ends the loop
@@ -703,9 +707,16 @@ def replay_bag(
             warnings.append(
                 f"the bag's metadata or index is unreadable: read its {probe.storage} data file directly"
             )
+        unconverted = dict(probe.unconverted)
     topics = find_imu_topics(
         types, imu_topic=opts.imu_topic, accel_topic=opts.accel_topic, gyro_topic=opts.gyro_topic
     )
+    for name in topics.names:
+        if name in unconverted:
+            raise BagError(
+                f"ROS 1 topic {name} of {inp} holds {unconverted[name]} with a non-standard message "
+                "definition (md5sum); it cannot be converted to ROS 2"
+            )
     copied: list[str] = []
     if opts.include_inputs:
         known = typestore().types
@@ -714,6 +725,8 @@ def replay_bag(
                 warnings.append(f"input topic {name} not copied: the replay writes its own {name}")
             elif kind not in known:
                 warnings.append(f"input topic {name} not copied: type {kind} is not a ROS 2 Jazzy type")
+            elif name in unconverted:
+                warnings.append(f"input topic {name} not copied: its ROS 1 messages do not convert")
             else:
                 copied.append(name)
     cnn = opts.speed_mode == SpeedMode.CNN.value

@@ -1,8 +1,9 @@
 """Fault suite: damaged bags through ``deep-speed-ins replay`` (issue #8).
 
-The corpus (:mod:`deep_speed_ins.fault_corpus`) damages a clean simulated bag of each storage in well
-over 50 ways. Every case goes through the real command line, in-process (``cli.main``, stdout and stderr
-captured, on a worker thread with a timeout so that a hang fails instead of blocking), and a
+The corpus (:mod:`deep_speed_ins.fault_corpus`) damages a clean simulated bag of each format (rosbag2
+mcap and sqlite3, ROS 1 ``.bag``) in well over 50 ways. Every case goes through the real command line,
+in-process (``cli.main``, stdout and stderr captured, on a worker thread with a timeout so that a hang
+fails instead of blocking), and a
 representative handful through a subprocess (``python -m deep_speed_ins.cli``). Each case must end in one
 of the outcomes its generator allows (:class:`~deep_speed_ins.fault_corpus.Outcome`):
 
@@ -38,7 +39,15 @@ import pytest
 from conftest import REPO_ROOT, FaultRecorder
 
 from deep_speed_ins import cli
-from deep_speed_ins.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED, BagStream, read_odometry, read_speed
+from deep_speed_ins.bag_io import (
+    STORAGE_ROS1,
+    STORAGES,
+    TOPIC_ODOM,
+    TOPIC_SPEED,
+    BagStream,
+    read_odometry,
+    read_speed,
+)
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.fault_corpus import BagCase, Outcome, bag_corpus, write_clean_bag
 
@@ -47,6 +56,8 @@ pytestmark = pytest.mark.faults
 CALL_TIMEOUT_S = 60.0
 """Longest one in-process replay may take before it counts as a hang (each takes ~0.05 s)."""
 GROUP = "bags ({storage}) through deep-speed-ins replay"
+FORMATS = (*STORAGES, STORAGE_ROS1)
+"""The input formats: rosbag2 storages and ROS 1 bags."""
 _OUTCOME_TEXT = {
     Outcome.REFUSED: "exit 2, one error line, no traceback, no output bag",
     Outcome.PARTIAL: "exit 2, one line saying where reading stopped; output holds what could be read",
@@ -65,12 +76,19 @@ class Run:
     summary: dict[str, object] | None
 
 
+def _clean_name(name: str, storage: str) -> str:
+    """A clean bag's path name: a folder for rosbag2, a ``.bag`` file for ROS 1."""
+    return f"{name}.bag" if storage == STORAGE_ROS1 else name
+
+
 @pytest.fixture(scope="module")
 def corpora(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[BagCase]]:
     root = tmp_path_factory.mktemp("bag_corpus")
     return {
-        storage: bag_corpus(write_clean_bag(root / f"clean_{storage}", storage), root / storage, seed=8)
-        for storage in STORAGES
+        storage: bag_corpus(
+            write_clean_bag(root / _clean_name(f"clean_{storage}", storage), storage), root / storage, seed=8
+        )
+        for storage in FORMATS
     }
 
 
@@ -174,7 +192,7 @@ def _check(case: BagCase, run: Run) -> Outcome:
     return got
 
 
-@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("storage", FORMATS)
 def test_every_damaged_bag_is_refused_read_up_to_the_damage_or_replayed(
     tmp_path: Path, corpora: dict[str, list[BagCase]], storage: str, fault_record: FaultRecorder
 ) -> None:
@@ -182,7 +200,12 @@ def test_every_damaged_bag_is_refused_read_up_to_the_damage_or_replayed(
     assert len(cases) >= 50
     clean = _replay_in_process(
         BagCase(
-            "clean", "none", storage, cases[0].path.parent.parent / f"clean_{storage}", frozenset(Outcome), ""
+            "clean",
+            "none",
+            storage,
+            cases[0].path.parent.parent / _clean_name(f"clean_{storage}", storage),
+            frozenset(Outcome),
+            "",
         ),
         tmp_path,
     )
@@ -221,9 +244,9 @@ def test_every_damaged_bag_is_refused_read_up_to_the_damage_or_replayed(
         assert reads == sorted(reads)
 
 
-@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("storage", FORMATS)
 def test_the_corpus_is_deterministic(tmp_path: Path, storage: str) -> None:
-    clean = write_clean_bag(tmp_path / "clean", storage, duration_s=6.0, seed=1)
+    clean = write_clean_bag(tmp_path / _clean_name("clean", storage), storage, duration_s=6.0, seed=1)
     a = bag_corpus(clean, tmp_path / "a", seed=3)
     b = bag_corpus(clean, tmp_path / "b", seed=3)
     assert [c.name for c in a] == [c.name for c in b]
@@ -236,11 +259,11 @@ def test_the_corpus_is_deterministic(tmp_path: Path, storage: str) -> None:
         assert files_a == files_b
         for rel in files_a:
             fa, fb = ca.path / rel, cb.path / rel
-            if fa.is_file() and fa.suffix in (".mcap", ".db3"):
+            if fa.is_file() and fa.suffix in (".mcap", ".db3", ".bag"):
                 assert fa.read_bytes() == fb.read_bytes(), (ca.name, rel)
         if ca.path.is_file():
             assert ca.path.read_bytes() == cb.path.read_bytes(), ca.name
-    short = write_clean_bag(tmp_path / "short", storage, duration_s=3.0, seed=1)
+    short = write_clean_bag(tmp_path / _clean_name("short", storage), storage, duration_s=3.0, seed=1)
     with pytest.raises(ConfigError, match="at least 500 /imu messages"):
         bag_corpus(short, tmp_path / "c")
 
@@ -256,7 +279,8 @@ def test_representative_damaged_bags_through_a_subprocess(
 ) -> None:
     picks = {
         "mcap": ("truncated_mid_last_chunk", "cut_payloads"),
-        "sqlite3": ("truncated_at_50pct", "ros1.bag"),
+        "sqlite3": ("truncated_at_50pct", "ros1_unindexed.bag"),
+        STORAGE_ROS1: ("bitflip_message_time.bag",),
     }
     checked = 0
     failures: list[str] = []
@@ -282,7 +306,7 @@ def test_representative_damaged_bags_through_a_subprocess(
                 failures.append(f"{storage} {name}: {' '.join(str(err).split())[:300]}")
     fault_record(
         "bags through deep-speed-ins replay (subprocess)",
-        "representative damaged bags (truncation, cut payload, foreign format)",
+        "representative damaged bags (truncation, cut payload, foreign format, ROS 1 damage)",
         checked,
         "same outcome as in-process; stderr one line, no traceback, process exits within 120 s",
     )

@@ -61,11 +61,14 @@ def register(subparsers: Subparsers) -> None:
         "play",
         help="publish a bag's messages on their topics (rclpy), paced by the log times",
         description=(
-            "Publish the messages of a rosbag2 bag on their topics with rclpy, paced by the bag's log times "
+            "Publish the messages of a bag (rosbag2 or ROS 1) on their topics with rclpy, "
+            "paced by the bag's log times "
             "scaled by --rate, optionally with /clock for use_sim_time. Ctrl-C stops (exit 0)."
         ),
     )
-    parser.add_argument("input", type=Path, metavar="IN", help="bag (directory, .mcap or .db3)")
+    parser.add_argument(
+        "input", type=Path, metavar="IN", help="bag (rosbag2 directory, .mcap or .db3, or ROS 1 .bag)"
+    )
     parser.add_argument("--rate", type=positive_float, default=1.0, help="playback speed factor (default 1)")
     parser.add_argument("--loop", action="store_true", help="play again and again until Ctrl-C")
     parser.add_argument(

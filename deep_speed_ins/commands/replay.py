@@ -39,12 +39,15 @@ def register(subparsers: Subparsers) -> None:
         "replay",
         help="run the speed and EKF processing over a bag offline and write /speed and /odom",
         description=(
-            "Replay a rosbag2 bag (mcap or sqlite3) through the same processing as speed_node and ekf_node, "
+            "Replay a bag (rosbag2 mcap or sqlite3, or ROS 1 .bag) through the same processing as "
+            "speed_node and ekf_node, "
             "as fast as possible, and write the speeds and odometry to a new bag. A speed for the window "
             "ending at t_end reaches the filter right after the IMU sample at t_end."
         ),
     )
-    parser.add_argument("input", type=Path, metavar="IN", help="input bag (directory, .mcap or .db3)")
+    parser.add_argument(
+        "input", type=Path, metavar="IN", help="input bag (rosbag2 directory, .mcap or .db3, or ROS 1 .bag)"
+    )
     parser.add_argument(
         "--out", required=True, type=Path, metavar="OUT", help="output bag directory to create"
     )
