@@ -3,6 +3,14 @@
 The estimator loads a verified model file (:mod:`deep_speed_ins.model_file`) and runs it under
 ``torch.inference_mode()`` on the CPU with a fixed number of intra-op threads.
 
+Batch invariance: the CPU kernels round differently for different batch sizes (a window predicted
+alone and inside a batch of 40 differed in the last bits), and a filter amplifies such differences, so
+the live node (a window or two per call) and offline replay (a chunk's worth per call) drifted apart.
+:meth:`SpeedEstimator.predict` therefore always runs the network on blocks of exactly
+:data:`BATCH_WINDOWS` windows, zero-padding the last block: a window's prediction is then the same bit
+for bit however the windows are grouped into calls (pinned by a test). Padding costs little: at most
+``BATCH_WINDOWS - 1`` extra windows per call.
+
 Variances: the default network predicts a log-variance per output; it is multiplied by the
 ``variance_scale`` stored in the metadata (calibrated on held-out data at training time, 1.0 when
 absent). The ``paper`` network has no variance head: its variance is the cross-validation RMSE^2
@@ -23,9 +31,12 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.model_file import load_model
-from deep_speed_ins.speed_model import NUM_CHANNELS
+from deep_speed_ins.speed_model import NUM_CHANNELS, SpeedOutput
 
-__all__ = ["SpeedEstimator", "SpeedPrediction"]
+__all__ = ["BATCH_WINDOWS", "SpeedEstimator", "SpeedPrediction"]
+
+BATCH_WINDOWS = 16
+"""Windows per network call (module docstring: batch invariance)."""
 
 F32 = NDArray[np.float32]
 
@@ -130,9 +141,29 @@ class SpeedEstimator:
             raise ValueError("windows must be finite")
         if torch.get_num_threads() != self._num_threads:
             torch.set_num_threads(self._num_threads)
-        x = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
+        n = arr.shape[0]
+        blocks = -(-n // BATCH_WINDOWS)
+        x_np = np.zeros((blocks * BATCH_WINDOWS, *arr.shape[1:]), dtype=np.float32)
+        x_np[:n] = arr
+        x = torch.from_numpy(x_np)
         with torch.inference_mode():
-            out = self._model(x)
+            parts = [self._model(x[i : i + BATCH_WINDOWS]) for i in range(0, x.shape[0], BATCH_WINDOWS)]
+
+        def cat(field: str) -> torch.Tensor | None:
+            if getattr(parts[0], field) is None:
+                return None
+            return torch.cat([getattr(p, field) for p in parts])[:n]
+
+        speed_t = cat("speed_mps")
+        assert speed_t is not None
+        out = SpeedOutput(
+            speed_t,
+            cat("speed_logvar"),
+            cat("horizontal_mps"),
+            cat("horizontal_logvar"),
+            cat("vertical_mps"),
+            cat("vertical_logvar"),
+        )
         speed = _to_np(out.speed_mps)
         if self._constant_variance is not None:
             # The paper network's linear output can dip below zero on still windows; a speed cannot.

@@ -238,3 +238,30 @@ def test_default_model_path_search(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     checkout.mkdir(parents=True)
     (checkout / model_file.DEFAULT_MODEL_FILENAME).write_bytes(b"x")
     assert model_file.default_model_path() == checkout / model_file.DEFAULT_MODEL_FILENAME
+
+
+def test_predictions_do_not_depend_on_how_windows_are_grouped() -> None:
+    """A window's prediction is bit-identical alone, in any batch and at any position (live == offline).
+
+    Without the fixed network batch (``inference.BATCH_WINDOWS``) a window predicted alone and the same
+    window inside a batch of 40 differ in the last bits on the CPU kernels, which the filter amplifies.
+    """
+    est = SpeedEstimator.load(
+        Path(__file__).resolve().parent.parent / "models" / "speed_cnn_default.safetensors"
+    )
+    rng = np.random.default_rng(5)
+    scale = np.array([0.5, 0.5, 0.5, 2.0, 2.0, 2.0], dtype=np.float32)
+    windows = rng.normal(size=(41, est.window_samples, 6)).astype(np.float32) * scale
+    windows[..., 5] += np.float32(9.81)
+    ref = est.predict(windows)
+    assert ref.horizontal_mps is not None
+    assert ref.vertical_variance_mps2 is not None
+    for n in (1, 2, 15, 16, 17, 33):
+        idx = rng.permutation(windows.shape[0])[:n]
+        got = est.predict(windows[idx])
+        assert np.array_equal(got.speed_mps, ref.speed_mps[idx]), n
+        assert np.array_equal(got.variance_mps2, ref.variance_mps2[idx]), n
+        assert got.horizontal_mps is not None
+        assert got.vertical_variance_mps2 is not None
+        assert np.array_equal(got.horizontal_mps, ref.horizontal_mps[idx]), n
+        assert np.array_equal(got.vertical_variance_mps2, ref.vertical_variance_mps2[idx]), n
