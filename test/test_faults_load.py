@@ -9,11 +9,11 @@
 
 Why the accounting is exact. Before the data, the feeder sends NaN primers (rejected by the nodes,
 ``rejected_total``) all stamped one period before the first data stamp, until both nodes report input;
-then the data on a uniform grid. The nodes' :class:`~deep_speed_ins.nodes.imu_input.MissingCounter`
-sees one uniform stamp sequence from the last primer on, so a loss anywhere in the data, the first
-message included, is an interval of several periods; the newest messages are never the ones a full
-KEEP_LAST queue drops, so nothing is lost after the last one received. Hence for each node
-``(messages_in - rejected_total) + imu_missing == published``.
+then the data on a uniform grid, then for a second NaN trailers stamped at the next grid instant. The
+nodes' :class:`~deep_speed_ins.nodes.imu_input.MissingCounter` sees one uniform stamp sequence from
+the last primer to the first trailer, so a loss anywhere in the data, the first and the last message
+included (the last ones can be lost in transit), is an interval of several periods. Hence for each
+node ``(messages_in - rejected_total) + imu_missing == published``.
 
 The feeder (this file run as a script, ``python test/test_faults_load.py --rate-hz ...``; also used by
 test_faults_signals.py) paces with absolute deadlines (``t0 + k / rate``), never ``sleep(period)``,
@@ -114,7 +114,7 @@ def _feed(args: argparse.Namespace) -> int:
     msg = Imu()
     msg.header.frame_id = "phone_imu"
     msg.orientation_covariance[0] = -1.0
-    primers = published = 0
+    primers = published = trailers = 0
     late_max_s = 0.0
     try:
         while pub.get_subscription_count() < args.subscribers:
@@ -147,6 +147,18 @@ def _feed(args: argparse.Namespace) -> int:
             pub.publish(msg)
             published += 1
         wall_s = time.monotonic() - t0
+        # Trailers: NaN messages (rejected like the primers) stamped at the next grid instant, for a
+        # second. The newest data messages can be lost in transit too, and losses after the last
+        # message a node receives are invisible to stamp-gap counting; the first trailer a node
+        # receives closes that interval, so the tail is counted like any other loss.
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(start_ns + gyro.shape[0] * period_ns, NS)
+        msg.angular_velocity.x = msg.angular_velocity.y = msg.angular_velocity.z = 0.0
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = math.nan, 0.0, 0.0
+        trailer_end = time.monotonic() + 1.0
+        while time.monotonic() < trailer_end:
+            pub.publish(msg)
+            trailers += 1
+            time.sleep(0.02)
         time.sleep(0.5)  # the last best-effort samples are still in flight
     except (KeyboardInterrupt, ExternalShutdownException):
         wall_s = math.nan
@@ -154,7 +166,15 @@ def _feed(args: argparse.Namespace) -> int:
         node.destroy_node()  # type: ignore[no-untyped-call]
         rclpy.utilities.try_shutdown()
     print(
-        json.dumps({"published": published, "primers": primers, "late_max_s": late_max_s, "wall_s": wall_s}),
+        json.dumps(
+            {
+                "published": published,
+                "primers": primers,
+                "trailers": trailers,
+                "late_max_s": late_max_s,
+                "wall_s": wall_s,
+            }
+        ),
         flush=True,
     )
     return 0
