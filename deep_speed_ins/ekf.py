@@ -144,6 +144,17 @@ class EkfConfig:
       ``speed_gate_recoveries`` when it would have been gated). ``P`` is not inflated first: a speed
       observes only ``|dp|``, so scaling the kinematic covariance frees the unobserved velocity
       directions (tried: fading-memory scaling to the gate made swing-01 diverge, DR 2.5e5 %).
+    * The still detector's accelerometer statistic (``still_accel_std_max_mps2``) is the spread plus
+      the change of the mean between the window's older and newer half
+      (:func:`deep_speed_ins.ekf_kernels._still_push`): with the spread alone, smooth starts of the
+      fitted simulator's walks were called still for up to ~0.6 s at up to 0.85 m/s, and those ZUPTs
+      pulled 3-4 sigma of gyro bias into the filter. On the real recordings (0.5 s windows) it calls
+      0.8 % of walking and 1.6 % of stairs still (1.4, 1.9 % before), 58 % of standing (67 %),
+      62 % of escalator rides (74 %). The still initialisation keeps the spread alone.
+    * Speed updates are iterated (Gauss-Newton, :func:`deep_speed_ins.ekf_kernels._speed_iterate`):
+      after a straight stretch the cross-track velocity is unobserved, and at the next turn the
+      first-order step on the chord norm overshoots (0.77 m/s of velocity change for a 0.2 m/s
+      innovation where the iterated step is 0.16 m/s); gate and NIS use the prior innovation.
     * ``speed_min_displacement_m``: a speed component whose predicted window displacement is shorter is
       skipped (its Jacobian direction is undefined near zero); ``zupt_speed_threshold_mps``: a window
       speed below it also applies a ZUPT (sigma ``speed_zupt_sigma_mps``) at ``t_end``.

@@ -1219,9 +1219,13 @@ def _gap(fs: FloatArray, ist: IntArray, pf: FloatArray, pi: IntArray, dt: float,
 def _still_push(
     fs: FloatArray, ist: IntArray, pf: FloatArray, pi: IntArray, w: FloatArray, f: FloatArray
 ) -> bool:
-    """Add a sample to the detector window; still when the window is full, the accelerometer's total
-    standard deviation (sqrt of the summed per-axis variances) is at most ``PF_STILL_ACC_STD`` and
-    every bias-corrected gyro norm is at most ``PF_STILL_GYRO``."""
+    """Add a sample to the detector window; still when the window is full, the accelerometer's
+    ``sqrt(total variance + |newer-half mean - older-half mean|^2)`` (per-axis variances summed) is
+    at most ``PF_STILL_ACC_STD`` and every bias-corrected gyro norm is at most ``PF_STILL_GYRO``.
+
+    The decision is for the newest sample, at the end of the window. A smooth start of walking is an
+    acceleration trend, which the spread alone reaches late (with it, the fitted simulator's starts
+    were called still for up to ~0.6 s, at up to 0.85 m/s); the trend shifts the half means at once."""
     ns = pi[PI_NSTILL]
     off = pi[PI_OFF_STILL]
     idx = ist[IST_STILL_IDX]
@@ -1260,6 +1264,17 @@ def _still_push(
         var += e1 * e1
         var += e2 * e2
     var /= ns
+    nh = ns // 2
+    h0 = h1 = h2 = 0.0
+    for j in range(nh):
+        b = off + 6 * ((idx - j + ns) % ns) + 3
+        h0 += fs[b]
+        h1 += fs[b + 1]
+        h2 += fs[b + 2]
+    h0 = 2.0 * (h0 / nh - m0)  # newer-half mean minus older-half mean (even ns)
+    h1 = 2.0 * (h1 / nh - m1)
+    h2 = 2.0 * (h2 / nh - m2)
+    var += h0 * h0 + h1 * h1 + h2 * h2
     return bool(var <= pf[PF_STILL_ACC_STD] * pf[PF_STILL_ACC_STD])
 
 

@@ -229,7 +229,8 @@ def _dense_iekf(
         K = P @ Hc.T @ np.linalg.inv(Hc @ P @ Hc.T + R)
         step = K @ (z - hc + Hc @ delta)
         hn, Hn = meas(boxplus(x, step))
-        if np.all(np.abs(hn - hc - Hc @ (step - delta)) <= kn.SPEED_RELINEARISATION_TOL * np.sqrt(np.diag(R))):
+        residual = np.abs(hn - hc - Hc @ (step - delta))
+        if np.all(residual <= kn.SPEED_RELINEARISATION_TOL * np.sqrt(np.diag(R))):
             break
         hc, Hc, delta = hn, Hn, step
     x_post, P_post, _ = _dense_update(x, P, Hc, z - hc + Hc @ delta, R)
@@ -252,7 +253,9 @@ def test_kernel_updates_match_dense_joseph() -> None:
         js, je = times.index(m.t_start_ns), times.index(m.t_end_ns)
         parts = ("total",) if m.horizontal_mps is None else ("horizontal", "vertical")
 
-        def meas(xs: np.ndarray, parts: tuple[str, ...] = parts) -> tuple[np.ndarray, np.ndarray]:
+        def meas(
+            xs: np.ndarray, parts: tuple[str, ...] = parts, js: int = js, je: int = je
+        ) -> tuple[np.ndarray, np.ndarray]:
             rows = [speed_measurement(xs, js, je, cfg.window_s, p) for p in parts]
             return np.array([h for h, _ in rows]), np.stack([row for _, row in rows])
 

@@ -21,7 +21,7 @@ from deep_speed_ins.ekf import (
     boxplus,
     chi2_quantile,
 )
-from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul
+from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul, quat_to_euler_rpy
 from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
@@ -222,3 +222,66 @@ def test_nominal_mechanization_tracks_a_noiseless_walk() -> None:
     assert float(np.linalg.norm(x[0:3] - rec.position_m[-1])) < 0.1
     assert float(np.linalg.norm(x[3:6] - rec.velocity_mps[-1])) < 0.01
     assert float(np.linalg.norm(quat_log(quat_mul(x[6:10], quat_conj(rec.orientation_wxyz[-1]))))) < 1e-3
+
+
+def _still_while_moving(scenario: str, cfg: EkfConfig) -> tuple[int, int, int]:
+    """Samples the still detector calls still while the device moves faster than 0.2 m/s, while it
+    stands (< 0.05 m/s), and the standing samples after initialisation (phone noise, seed 41)."""
+    rec = simulate(scenario, 60.0, seed=41, config=SimConfig(noise=_noise()))
+    f = InsEkf(cfg)
+    speed = np.linalg.norm(rec.velocity_mps[rec.imu_truth_index], axis=1)
+    false_still = true_still = standing = 0
+    for k in range(rec.imu_t_ns.shape[0]):
+        f.on_imu(int(rec.imu_t_ns[k]), rec.gyro_rad_s[k], rec.accel_mps2[k])
+        if not f.initialized:
+            continue
+        standing += int(speed[k] < 0.05)
+        false_still += int(f.is_still and speed[k] > 0.2)
+        true_still += int(f.is_still and speed[k] < 0.05)
+    return false_still, true_still, standing
+
+
+@pytest.mark.parametrize("scenario", ["walk_turns", "stairs", "walk_stops"])
+def test_still_detector_does_not_fire_when_walking_starts(scenario: str) -> None:
+    """The detector decides for the end of its window, so it lags a smooth start: the accelerometer
+    spread alone called 19-37 samples per minute still at > 0.2 m/s here (every one at a start or a
+    stop), and their ZUPTs pulled the gyro bias 3-4 sigma off. With the half-window mean change in
+    the statistic, (almost) none, and most of the standing is still found."""
+    false_still, true_still, standing = _still_while_moving(scenario, EkfConfig())
+    assert false_still <= 5
+    assert true_still > 0.5 * standing
+
+
+def test_turns_after_straight_walking_keep_speeds_accepted() -> None:
+    """Noiseless IMU, heading from the truth, true window speeds + N(0, 0.1^2): only the filter can
+    lose here. After a straight stretch the cross-track velocity is unobserved (sigma ~0.9 m/s after
+    8 s); at the turn a first-order speed step made a 0.77 m/s velocity change for a 0.2 m/s
+    innovation and the filter gated 65 of 117 speeds (50 with the still detector fixed alone).
+    Iterated speed updates keep every speed and the tilt."""
+    rec = simulate("walk_turns", 60.0, seed=41, config=SimConfig(noise=ImuNoiseConfig.noiseless()))
+    yaw0 = float(quat_to_euler_rpy(rec.orientation_wxyz[100])[2])
+    cfg = EkfConfig(initial_yaw_rad=yaw0)
+    f = InsEkf(cfg)
+    t = rec.imu_t_ns
+    hop, win = cfg.clone_interval_ns, cfg.window_ns
+    rng = np.random.default_rng(4)
+    results = []
+    i = 0
+    for te in range((int(t[0]) // hop + 1) * hop, int(t[-1]) + 1, hop):
+        j = int(np.searchsorted(t, te, side="right"))
+        f.on_imu_batch(t[i:j], rec.gyro_rad_s[i:j], rec.accel_mps2[i:j])
+        i = j
+        if f.initialized and te - win >= t[0]:
+            s = float(rec.window_speed_mps(te, cfg.window_s)[0]) + rng.normal() * 0.1
+            results.append(f.on_speed(SpeedMeasurement(te - win, te, max(s, 0.0), 0.01)))
+    applied = sum(r.accepted for r in results)
+    gated = sum(r.reason == "rejected_gate" for r in results)
+    kt = int(np.searchsorted(rec.truth_t_ns, f.t_ns))
+    x = f.nominal_state()
+    tilt = float(np.linalg.norm(quat_log(quat_mul(x[6:10], quat_conj(rec.orientation_wxyz[kt])))[:2]))
+    horizontal_m = float(np.linalg.norm(x[0:2] - rec.position_m[kt, :2]))
+    assert len(results) >= 110
+    assert gated <= 2
+    assert applied >= len(results) - 4  # the first windows have no clone yet
+    assert tilt < 0.005
+    assert horizontal_m < 0.15 * rec.walked_distance_m()

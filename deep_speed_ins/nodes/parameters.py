@@ -336,7 +336,9 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
     "gyro_bias_sigma_max_rad_s": FieldDoc("gyro bias standard deviation ceiling", 0.0, 100.0),
     "init_still_window_s": FieldDoc("still time needed to initialise roll, pitch and gyro bias", 0.02, 60.0),
     "still_window_s": FieldDoc("window of the still detector (ZUPT)", 0.02, 60.0),
-    "still_accel_std_max_mps2": FieldDoc("still detector: largest accelerometer spread", 0.0, 100.0),
+    "still_accel_std_max_mps2": FieldDoc(
+        "still detector: largest accelerometer spread plus change of the half-window means", 0.0, 100.0
+    ),
     "still_gyro_norm_max_rad_s": FieldDoc("still detector: largest gyro norm", 0.0, 100.0),
     "zupt_enabled": FieldDoc("apply zero-velocity updates when still"),
     "zupt_sigma_mps": FieldDoc("ZUPT standard deviation", 1e-6, 10.0),
