@@ -226,7 +226,9 @@ def test_looped_bag_into_both_nodes_under_sim_time(tmp_path: Path, fault_record:
 
         assert wait_until(primed, 30.0, 0.05), "no IMU primer reached the nodes"
         cmd = [sys.executable, "-m", "deep_speed_ins.cli", "play", str(bag), "--loop", "--clock", "100"]
-        player = NodeProcess([*cmd, "--wait-for-subscribers", "20", "--delay", "2.0"], tmp_path / "play.log")
+        # Both nodes must have matched /imu before the first message (play waits for one by default).
+        waits = ["--wait-for-subscribers", "20", "--subscribers", "2", "--delay", "2.0"]
+        player = NodeProcess([*cmd, *waits], tmp_path / "play.log")
 
         def two_laps() -> bool:
             t = np.array([m.header.stamp.sec * S + m.header.stamp.nanosec for m in odom.items[-5:]])
