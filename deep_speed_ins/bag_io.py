@@ -1300,17 +1300,21 @@ class BagStream:
             except StopIteration:
                 break
             except errors as err:
-                where = f"log time {self.last_log_ns} ns" if self.last_log_ns >= 0 else "the first message"
-                self.damage = (
-                    f"bag {self.path} is damaged: reading stopped after {self.messages_read} messages "
-                    f"(at {where}): {_one_line(err)}"
-                )
+                self._stop_on_damage(err)
                 break
             for a in range(0, len(batch), max_messages):
                 part = batch.part(a, min(len(batch), a + max_messages))
                 self.messages_read += len(part)
                 self.last_log_ns = int(part.log_ns[-1])
                 yield part
+
+    def _stop_on_damage(self, err: BaseException) -> None:
+        """Record where reading stopped because of ``err`` (:attr:`damage`, one line)."""
+        where = f"log time {self.last_log_ns} ns" if self.last_log_ns >= 0 else "the first message"
+        self.damage = (
+            f"bag {self.path} is damaged: reading stopped after {self.messages_read} messages "
+            f"(at {where}): {_one_line(err)}"
+        )
 
     def chunks(self, max_messages: int = 4096) -> Iterator[list[RawMessage]]:
         """Lists of at most ``max_messages`` messages, in log-time order; stops early on damage."""
@@ -1325,11 +1329,7 @@ class BagStream:
             except StopIteration:
                 break
             except errors as err:
-                where = f"log time {self.last_log_ns} ns" if self.last_log_ns >= 0 else "the first message"
-                self.damage = (
-                    f"bag {self.path} is damaged: reading stopped after {self.messages_read} messages "
-                    f"(at {where}): {_one_line(err)}"
-                )
+                self._stop_on_damage(err)
                 break
             chunk.append(msg)
             self.messages_read += 1

@@ -14,10 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.benchmarks.bench_model import bench_model_path
 from deep_speed_ins.inference import SpeedEstimator
-from deep_speed_ins.model_file import default_model_path, save_model
-from deep_speed_ins.speed_model import DefaultSpeedNet
 
 __all__ = ["BATCH", "run"]
 
@@ -26,21 +24,8 @@ _WARMUP = 20
 
 
 def _estimator(tmp: Path) -> tuple[SpeedEstimator, float]:
-    try:
-        return SpeedEstimator.load(default_model_path(), num_threads=1), 1.0
-    except ModelFileError:
-        net = DefaultSpeedNet()
-        path = tmp / "untrained.safetensors"
-        save_model(
-            path,
-            net,
-            architecture="default",
-            hyperparameters=net.config.hyperparameters(),
-            window_s=2.0,
-            rate_hz=100.0,
-            normalization=net.config.normalization,
-        )
-        return SpeedEstimator.load(path, num_threads=1), 0.0
+    path, shipped = bench_model_path(tmp)
+    return SpeedEstimator.load(path, num_threads=1), 1.0 if shipped else 0.0
 
 
 def _time_per_call_s(fn: object, x: np.ndarray, min_calls: int, min_time_s: float) -> float:

@@ -30,10 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.model_file import default_model_path, save_model
+from deep_speed_ins.benchmarks.bench_model import bench_model_path
 from deep_speed_ins.simulator import simulate
-from deep_speed_ins.speed_model import DefaultSpeedNet
 
 __all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "run"]
 
@@ -45,21 +43,7 @@ _NS = 1_000_000_000
 
 
 def _model(tmp: Path) -> Path:
-    try:
-        return default_model_path()
-    except ModelFileError:
-        net = DefaultSpeedNet()
-        path = tmp / "untrained.safetensors"
-        save_model(
-            path,
-            net,
-            architecture="default",
-            hyperparameters=net.config.hyperparameters(),
-            window_s=2.0,
-            rate_hz=100.0,
-            normalization=net.config.normalization,
-        )
-        return path
+    return bench_model_path(tmp)[0]
 
 
 def _rss_mb(pid: int) -> float:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from deep_speed_ins.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, encode_imu_batch
+from deep_speed_ins.benchmarks.bench_model import save_untrained_model
 from deep_speed_ins.simulator import simulate
 
 __all__ = ["LONG_S", "REPEATS", "SHORT_S", "replay_child", "run", "write_imu_bag"]
@@ -100,21 +101,8 @@ def replay_child(
 
 def _untrained_estimator(tmp: Path) -> Any:
     from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415
-    from deep_speed_ins.model_file import save_model  # noqa: PLC0415
-    from deep_speed_ins.speed_model import DefaultSpeedNet  # noqa: PLC0415
 
-    net = DefaultSpeedNet()
-    path = tmp / "untrained.safetensors"
-    save_model(
-        path,
-        net,
-        architecture="default",
-        hyperparameters=net.config.hyperparameters(),
-        window_s=2.0,
-        rate_hz=100.0,
-        normalization=net.config.normalization,
-    )
-    return SpeedEstimator.load(path, num_threads=1)
+    return SpeedEstimator.load(save_untrained_model(tmp), num_threads=1)
 
 
 def _shipped_model() -> str | None:
