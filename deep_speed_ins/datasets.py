@@ -62,6 +62,7 @@ __all__ = [
     "read_raw_sequence",
     "resolve_data_dir",
     "seconds_to_ns",
+    "window_speed_labels",
     "windows_from_arrays",
 ]
 
@@ -364,6 +365,32 @@ def _stream_windows(
     return np.concatenate(chunks), np.concatenate(ends)
 
 
+def window_speed_labels(
+    t_end_ns: I64,
+    window_s: float,
+    truth_t_ns: I64,
+    position_m: F64,
+    up_axis: int = 2,
+) -> tuple[F64, F64, F64]:
+    """The speed labels of windows ending at ``t_end_ns`` ``(B,)``: speed ``|dp| / window_s``,
+    horizontal ``|dp_h| / window_s`` and vertical ``|dp_up| / window_s``, each ``(B,)`` float64, where
+    ``dp = p(t_end) - p(t_end - window_s)`` is linearly interpolated in the ground truth ``truth_t_ns``
+    ``(k,)``, ``position_m`` ``(k, 3)`` (axis ``up_axis`` vertical). No screening: see
+    :func:`windows_from_arrays` for which windows training keeps."""
+    t_start_ns = t_end_ns - round(window_s * _NS_PER_S)
+    tt = (truth_t_ns - truth_t_ns[0]).astype(np.float64)
+    ts = (t_start_ns - truth_t_ns[0]).astype(np.float64)
+    te = (t_end_ns - truth_t_ns[0]).astype(np.float64)
+    dp = np.empty((t_end_ns.size, 3))
+    for k in range(3):
+        dp[:, k] = np.interp(te, tt, position_m[:, k]) - np.interp(ts, tt, position_m[:, k])
+    horiz_axes = [k for k in range(3) if k != up_axis]
+    speed = np.linalg.norm(dp, axis=1) / window_s
+    horizontal = np.linalg.norm(dp[:, horiz_axes], axis=1) / window_s
+    vertical = np.abs(dp[:, up_axis]) / window_s
+    return speed, horizontal, vertical
+
+
 def _labels(
     cfg: WindowingConfig,
     t_end_ns: I64,
@@ -373,9 +400,6 @@ def _labels(
 ) -> tuple[F64, F64, F64, NDArray[np.bool_], NDArray[np.bool_]]:
     """Speed, horizontal, vertical ``(B,)`` and masks ``covered``, ``clean`` ``(B,)``."""
     t_start_ns = t_end_ns - cfg.window_ns
-    tt = (truth_t_ns - truth_t_ns[0]).astype(np.float64)
-    ts = (t_start_ns - truth_t_ns[0]).astype(np.float64)
-    te = (t_end_ns - truth_t_ns[0]).astype(np.float64)
     covered = (t_start_ns >= truth_t_ns[0]) & (t_end_ns <= truth_t_ns[-1])
     gap_ns = cfg.max_truth_gap_s * _NS_PER_S
     if truth_t_ns.size >= 2:
@@ -385,13 +409,7 @@ def _labels(
             covered &= steps[i - 1] <= gap_ns
     else:
         covered &= False
-    dp = np.empty((t_end_ns.size, 3))
-    for k in range(3):
-        dp[:, k] = np.interp(te, tt, position_m[:, k]) - np.interp(ts, tt, position_m[:, k])
-    horiz_axes = [k for k in range(3) if k != up_axis]
-    speed = np.linalg.norm(dp, axis=1) / cfg.window_s
-    horizontal = np.linalg.norm(dp[:, horiz_axes], axis=1) / cfg.window_s
-    vertical = np.abs(dp[:, up_axis]) / cfg.window_s
+    speed, horizontal, vertical = window_speed_labels(t_end_ns, cfg.window_s, truth_t_ns, position_m, up_axis)
     clean = speed <= cfg.max_speed_mps
     if truth_t_ns.size >= 2:
         step_speed = np.linalg.norm(np.diff(position_m, axis=0), axis=1) / np.maximum(
