@@ -15,11 +15,16 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   grid sample with valid ground truth. ZUPTs stay on in all three modes (they are part of the filter);
   ``ins_only`` is mode ``none`` with the ZUPTs off as well, the paper's pure-INS baseline, and
   ``cnn_no_gate`` mode ``cnn`` with the filter's chi-square gate off (an ablation); the dead reckoning
-  is also run without the gate (``dead_reckoning_no_gate``).
+  is also run without the gate (``dead_reckoning_no_gate``). ``oracle`` is the filter's mode ``cnn``
+  fed the ground-truth window speeds instead of the CNN's (:func:`oracle_speeds`: exactly the
+  labels ``|dp|/W``, ``|dp_xy|/W``, ``|dp_z|/W`` at every window end the stream emitted, each with
+  sigma ``oracle_sigma_mps``, none for windows with invalid ground truth at either end): the bound
+  any speed model can give this filter. It needs no model.
 * **dead reckoning**: the forward filter alone (mode ``cnn``, no fixes), from the same initial state:
   the final position error, the same as a percentage of the ground-truth distance travelled, and the
   ATE (RMSE of the 3-D position error; translation aligned at the start by construction, yaw aligned
   only at the start, see below; no best-fit rotation over the whole track, which would hide drift).
+  ``dead_reckoning_oracle``: the same with the oracle speeds (its own start-yaw alignment).
 
 Initial state. The ground-truth orientations of ADVIO/Aalto are not in the IMU frame (see
 :mod:`deep_speed_ins.datasets`), so they are never used: roll and pitch come from the mean
@@ -53,7 +58,8 @@ held-out training sequences, per-fold variance scale) and cached under ``fold_ca
 fold's sequences and the training configuration; each sequence is evaluated only with the model of the
 fold that held it out.
 
-Report (``REPORT_VERSION`` 1), the stable keys::
+Report (``REPORT_VERSION`` 1; the oracle keys were added without a version change, as nothing was
+removed or renamed), the stable keys::
 
     {"report_version", "ground_truth", "config": {...EvalConfig},
      "model": {"source": "file"|"cross_validated", "path", "weights_sha256", "training_sequences",
@@ -65,18 +71,23 @@ Report (``REPORT_VERSION`` 1), the stable keys::
                               "coverage_1sigma", "coverage_2sigma", "n_windows",
                               "by_mode": {mode: rmse_mps}, "by_mode_n_windows": {mode: n},
                               "by_mode_const_mps": {mode: rmse_mps}},
-                    "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate"},
+                    "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
                     "path": {"duration_s", "n_fixes", "n_samples", "init_still", "imu_quiet_at_start",
                              "initial_yaw_rad", "fix_interval_s"},
                     "dead_reckoning": {"final_error_m", "final_error_pct", "ate_m", "distance_m",
                                        "speeds_in", "speeds_applied", "speeds_rejected_gate"},
-                    "dead_reckoning_no_gate": {"final_error_m", "final_error_pct", "ate_m"}}],
+                    "dead_reckoning_no_gate": {"final_error_m", "final_error_pct", "ate_m"},
+                    "dead_reckoning_oracle": {"final_error_m", "final_error_pct", "ate_m", "speeds_in",
+                                              "speeds_applied", "speeds_rejected_gate"},
+                    "n_speed_measurements", "n_oracle_speeds"}],
      "pooled": {"speed_rmse_mps", "speed_rmse_const_mps", "speed_rmse_mean_mps", "coverage_1sigma",
                 "coverage_2sigma", "n_windows", "by_mode": {mode: {"rmse_mps", "rmse_const_mps", "n"}},
-                "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate"}, "path_rmse_m_all",
-                "path_rmse_m_median", "path_pool_excluded", "path_rmse_ratio_cnn_constant",
+                "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
+                "path_rmse_m_all", "path_rmse_m_median", "path_pool_excluded",
+                "path_rmse_ratio_cnn_constant", "path_rmse_ratio_oracle_constant",
                 "dead_reckoning_final_error_pct_median", "dead_reckoning_ate_m_median",
-                "dead_reckoning_no_gate_final_error_pct_median", "dead_reckoning_speeds_rejected_share"},
+                "dead_reckoning_no_gate_final_error_pct_median",
+                "dead_reckoning_oracle_final_error_pct_median", "dead_reckoning_speeds_rejected_share"},
      "wall_s"}
 
 Speeds in m/s, distances in m, times in s. Pooled speed numbers are over all windows of all sequences;
@@ -108,6 +119,7 @@ from deep_speed_ins.datasets import (
     concat_window_sets,
     discover_sequences,
     read_raw_sequence,
+    window_speed_labels,
     windows_from_arrays,
 )
 from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
@@ -125,6 +137,7 @@ from deep_speed_ins.metrics import (
 __all__ = [
     "CONSTANT_BASELINE_MPS",
     "EXTRA_PATH_MODES",
+    "ORACLE_SIGMA_MPS",
     "PATH_MODES",
     "REPORT_VERSION",
     "DeadReckoningResult",
@@ -139,6 +152,8 @@ __all__ = [
     "fold_key",
     "initial_state",
     "load_recording",
+    "oracle_measurements",
+    "oracle_speeds",
     "path_experiment",
     "pool_results",
     "prepare_fold_models",
@@ -150,10 +165,15 @@ __all__ = [
 
 REPORT_VERSION = 1
 CONSTANT_BASELINE_MPS = 0.75
+ORACLE_SIGMA_MPS = 0.1
 PATH_MODES: tuple[str, ...] = ("none", "constant", "cnn")
-EXTRA_PATH_MODES: tuple[str, ...] = ("ins_only", "cnn_no_gate")
+EXTRA_PATH_MODES: tuple[str, ...] = ("ins_only", "cnn_no_gate", "oracle")
 """``ins_only``: mode ``none`` with the ZUPTs off too (the paper's pure-INS baseline);
-``cnn_no_gate``: mode ``cnn`` with the filter's chi-square gate off (an ablation)."""
+``cnn_no_gate``: mode ``cnn`` with the filter's chi-square gate off (an ablation); ``oracle``: the
+filter's mode ``cnn`` fed the ground-truth window speeds (:func:`oracle_speeds`), the bound any speed
+model can give this filter."""
+_FILTER_MODE = {"ins_only": "none", "cnn_no_gate": "cnn", "oracle": "cnn"}
+"""The filter's :class:`~deep_speed_ins.ekf.SpeedMode` of each path mode not named like one."""
 _NS_PER_S = 1_000_000_000
 _CHUNK_NS = 10 * _NS_PER_S
 
@@ -184,6 +204,8 @@ class EvalConfig:
     ``align_distance_m``: metres of travel used for the initial yaw; ``max_path_s``: cut the path and
     dead-reckoning experiments after this many seconds (None: whole sequence);
     ``initial_yaw_sigma_rad``: initial yaw standard deviation of the path experiments;
+    ``oracle_sigma_mps``: standard deviation given to the filter with each oracle speed (total,
+    horizontal and vertical alike; mode ``oracle``);
     ``ground_truth``: ``arkit`` or ``pose`` (ADVIO); ground truth within ``jump_margin_s`` of a step
     faster than ``max_step_speed_mps`` (or across a gap > ``max_truth_gap_s``) is not used.
     """
@@ -196,6 +218,7 @@ class EvalConfig:
     max_path_s: float | None = None
     initial_yaw_sigma_rad: float = 0.1
     constant_speed_mps: float = CONSTANT_BASELINE_MPS
+    oracle_sigma_mps: float = ORACLE_SIGMA_MPS
     ground_truth: str = "arkit"
     max_truth_gap_s: float = 0.2
     max_step_speed_mps: float = 4.0
@@ -604,6 +627,59 @@ def _cnn_measurements(rec: Recording, model: Any, window_ns: int) -> tuple[list[
     return speed_measurements_from_prediction(rec.window_end_ns.tolist(), window_ns, pred), pred
 
 
+def oracle_measurements(
+    t_end_ns: I64,
+    window_ns: int,
+    speed_mps: F64,
+    horizontal_mps: F64,
+    vertical_mps: F64,
+    *,
+    sigma_mps: float,
+) -> list[SpeedMeasurement]:
+    """:class:`SpeedMeasurement` s of exact window speeds: window ends ``(B,)``, speed, horizontal and
+    vertical ``(B,)``, each part with variance ``sigma_mps**2`` (what a CNN speed carries, so the
+    filter treats them alike)."""
+    var = float(sigma_mps) ** 2
+    return [
+        SpeedMeasurement(
+            t_start_ns=int(t) - window_ns,
+            t_end_ns=int(t),
+            speed_mps=float(s),
+            variance_mps2=var,
+            horizontal_mps=float(h),
+            horizontal_variance_mps2=var,
+            vertical_mps=float(v),
+            vertical_variance_mps2=var,
+        )
+        for t, s, h, v in zip(
+            t_end_ns.tolist(), speed_mps.tolist(), horizontal_mps.tolist(), vertical_mps.tolist(), strict=True
+        )
+    ]
+
+
+def oracle_speeds(rec: Recording, config: EvalConfig, window_s: float) -> list[SpeedMeasurement]:
+    """The ground-truth speed of every window the stream emitted (``rec.window_end_ns``, ``t_start =
+    t_end - window_s``): exactly the training label (:func:`deep_speed_ins.datasets.window_speed_labels`:
+    total, horizontal and vertical), sigma ``config.oracle_sigma_mps``. Windows whose ground truth is
+    invalid at either end (:func:`truth_valid_mask`: uncovered, a gap, or within ``jump_margin_s`` of
+    a tracking-loss step) get none; a list in window order, possibly empty.
+
+    Raises:
+        DataError: when the recording has no ground truth (fewer than 2 samples).
+    """
+    if rec.truth_t_ns.size < 2:
+        raise DataError(f"{rec.name}: no ground truth, so no oracle speeds (mode oracle needs one)")
+    window_ns = round(window_s * _NS_PER_S)
+    ends = rec.window_end_ns
+    ok = truth_valid_mask(rec, ends, config) & truth_valid_mask(rec, ends - window_ns, config)
+    speed, horizontal, vertical = window_speed_labels(
+        ends[ok], window_s, rec.truth_t_ns, rec.truth_position_m, up_axis=2
+    )
+    return oracle_measurements(
+        ends[ok], window_ns, speed, horizontal, vertical, sigma_mps=config.oracle_sigma_mps
+    )
+
+
 # ---------------------------------------------------------------------------------------- filters
 
 
@@ -641,7 +717,7 @@ class DeadReckoningResult:
 
 
 def _ekf_config(mode: str, config: EvalConfig, window_s: float) -> EkfConfig:
-    base = {"ins_only": "none", "cnn_no_gate": "cnn"}.get(mode, mode)
+    base = _FILTER_MODE.get(mode, mode)
     return EkfConfig(
         speed_mode=SpeedMode(base),
         zupt_enabled=mode != "ins_only",
@@ -746,7 +822,8 @@ def path_experiment(
     config: EvalConfig,
     window_s: float,
 ) -> PathResult:
-    """The fix-point experiment for one speed ``mode`` (``none``/``constant``/``cnn``)."""
+    """The fix-point experiment for one speed ``mode`` (:data:`PATH_MODES`, :data:`EXTRA_PATH_MODES`);
+    ``speeds`` are used by the modes the filter runs as ``cnn`` (``cnn``, ``cnn_no_gate``, ``oracle``)."""
     from deep_speed_ins.smoother import reconstruct_path  # noqa: PLC0415
 
     if mode not in PATH_MODES + EXTRA_PATH_MODES:
@@ -758,7 +835,8 @@ def path_experiment(
     fix_t = t[fix_idx][fix_ok]
     fix_p = _truth_at(rec, fix_t)
     cfg = _ekf_config(mode, config, window_s)
-    use = [m for m in speeds if t[0] < m.t_end_ns <= t[-1]] if mode in ("cnn", "cnn_no_gate") else []
+    takes_speeds = _FILTER_MODE.get(mode, mode) == SpeedMode.CNN.value
+    use = [m for m in speeds if t[0] < m.t_end_ns <= t[-1]] if takes_speeds else []
     traj = reconstruct_path(
         t,
         rec.gyro_rad_s[init.start : init.stop],
@@ -796,8 +874,10 @@ def evaluate_recording(
     pooled numbers and plots need (``speed_pred``, ``speed_true``, ``speed_var``, ``modes``,
     ``path_sq_err`` {mode: (sum of squared errors, count)}, ``path_err`` {mode: 2 Hz errors}).
 
-    ``path_speeds`` overrides the speeds given to the filter per mode (e.g. true speeds, for tests);
-    ``plot`` is called with the recording and the per-sequence arrays before they are dropped.
+    ``path_speeds`` overrides the speeds given to the filter per mode (e.g. true speeds, for tests;
+    ``cnn`` also for the dead reckoning, ``oracle`` also for its dead reckoning); the oracle speeds
+    (:func:`oracle_speeds`) need no model. ``plot`` is called with the recording and the per-sequence
+    arrays before they are dropped.
     """
     window_s = float(model.window_s)
     window_ns = round(window_s * _NS_PER_S)
@@ -818,13 +898,18 @@ def evaluate_recording(
     y_lab = ws.speed_mps.astype(np.float64)
     speed = speed_metrics(p_lab, v_lab, y_lab, ws.mode, mean_baseline_mps)
     init0 = initial_state(rec, config)
-    dr_speeds = (path_speeds or {}).get("cnn", speeds)
+    given = {"oracle": oracle_speeds(rec, config, window_s), **(path_speeds or {})}
+    if log and not given["oracle"]:
+        log(f"{rec.name}: no window has valid ground truth at both ends: mode oracle runs without speeds")
+    dr_speeds = given.get("cnn", speeds)
     dr, init = dead_reckoning(rec, init0, dr_speeds, config, window_s)
     dr_ng, _ = dead_reckoning(rec, init0, dr_speeds, config, window_s, gate=False)
+    dr_or, _ = dead_reckoning(rec, init0, given["oracle"], config, window_s)
     paths: dict[str, PathResult] = {}
     for mode in PATH_MODES + EXTRA_PATH_MODES:
-        given = (path_speeds or {}).get(mode, speeds)
-        paths[mode] = path_experiment(rec, init, mode, given, config=config, window_s=window_s)
+        paths[mode] = path_experiment(
+            rec, init, mode, given.get(mode, speeds), config=config, window_s=window_s
+        )
         if log:
             log(f"{rec.name}: path {mode} RMSE {paths[mode].rmse_m:.2f} m")
     truth_all = _truth_at(rec, rec.imu_t_ns[init.start : init.stop])
@@ -862,7 +947,16 @@ def evaluate_recording(
             "final_error_pct": dr_ng.final_error_pct,
             "ate_m": dr_ng.ate_m,
         },
+        "dead_reckoning_oracle": {
+            "final_error_m": dr_or.final_error_m,
+            "final_error_pct": dr_or.final_error_pct,
+            "ate_m": dr_or.ate_m,
+            "speeds_in": dr_or.speeds_in,
+            "speeds_applied": dr_or.speeds_applied,
+            "speeds_rejected_gate": dr_or.speeds_rejected_gate,
+        },
         "n_speed_measurements": len(speeds),
+        "n_oracle_speeds": len(given["oracle"]),
         "wall_s": 0.0,
     }
     arrays: dict[str, Any] = {
@@ -960,11 +1054,17 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
     out["path_rmse_m_median"] = {
         m: _median([e["path_rmse_m"][m] for e in entries]) for m in PATH_MODES + EXTRA_PATH_MODES
     }
-    out["path_rmse_ratio_cnn_constant"] = (
-        path["cnn"] / path["constant"] if path["constant"] and math.isfinite(path["constant"]) else math.nan
-    )
+    for mode in ("cnn", "oracle"):
+        out[f"path_rmse_ratio_{mode}_constant"] = (
+            path[mode] / path["constant"]
+            if path["constant"] and math.isfinite(path["constant"])
+            else math.nan
+        )
     out["dead_reckoning_final_error_pct_median"] = _median(
         [e["dead_reckoning"]["final_error_pct"] for e in entries]
+    )
+    out["dead_reckoning_oracle_final_error_pct_median"] = _median(
+        [e["dead_reckoning_oracle"]["final_error_pct"] for e in entries]
     )
     out["dead_reckoning_ate_m_median"] = _median([e["dead_reckoning"]["ate_m"] for e in entries])
     out["dead_reckoning_no_gate_final_error_pct_median"] = _median(
@@ -1263,8 +1363,9 @@ def run_evaluation(
             log(
                 f"{rec.name}: speed RMSE {s['rmse_mps']:.3f} m/s (const {s['rmse_const_mps']:.3f}), path "
                 f"none/const/cnn {entry['path_rmse_m']['none']:.2f}/{entry['path_rmse_m']['constant']:.2f}/"
-                f"{entry['path_rmse_m']['cnn']:.2f} m, "
-                f"DR {entry['dead_reckoning']['final_error_pct']:.1f} %, "
+                f"{entry['path_rmse_m']['cnn']:.2f} m (oracle {entry['path_rmse_m']['oracle']:.2f}), "
+                f"DR {entry['dead_reckoning']['final_error_pct']:.1f} % "
+                f"(oracle {entry['dead_reckoning_oracle']['final_error_pct']:.1f}), "
                 f"{entry['wall_s']:.0f} s"
             )
         del rec

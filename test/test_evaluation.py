@@ -13,6 +13,7 @@ import pytest
 
 from deep_speed_ins.datasets import mode_intervals
 from deep_speed_ins.ekf import SpeedMeasurement
+from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation import (
     EXTRA_PATH_MODES,
     PATH_MODES,
@@ -20,6 +21,7 @@ from deep_speed_ins.evaluation import (
     Recording,
     dead_reckoning,
     initial_state,
+    oracle_speeds,
     path_experiment,
     recording_from_arrays,
     run_evaluation,
@@ -159,6 +161,65 @@ def test_true_speeds_beat_no_speed_in_the_fix_point_experiment(walk: tuple[SimRe
     assert dr.ate_m < 6.0
 
 
+# ------------------------------------------------------------------------------------------- oracle
+
+
+def test_oracle_speeds_are_exactly_the_labels() -> None:
+    sim = _sim("walk_turns", 30.0, seed=5)
+    rec = _recording(sim, EvalConfig())
+    cfg = EvalConfig(oracle_sigma_mps=0.2)
+    oracle = oracle_speeds(rec, cfg, 2.0)
+    ends = np.array([m.t_end_ns for m in oracle], dtype=np.int64)
+    # every window the stream emitted (the simulated truth is valid everywhere), in window order
+    np.testing.assert_array_equal(ends, rec.window_end_ns)
+    assert all(m.t_start_ns == m.t_end_ns - 2 * _NS for m in oracle)
+    variances = {(m.variance_mps2, m.horizontal_variance_mps2, m.vertical_variance_mps2) for m in oracle}
+    assert variances == {(0.2**2, 0.2**2, 0.2**2)}
+    parts = {
+        name: np.array([getattr(m, name) for m in oracle])
+        for name in ("speed_mps", "horizontal_mps", "vertical_mps")
+    }
+    # the training labels (float32) of the labelled windows, bit for bit
+    k = np.searchsorted(ends, rec.labelled.t_end_ns)
+    assert k.size > 40
+    for name, values in parts.items():
+        np.testing.assert_array_equal(values[k].astype(np.float32), getattr(rec.labelled, name))
+    # and the simulator's own window speeds
+    for values, exact in zip(parts.values(), sim.window_speed_parts_mps(ends, 2.0), strict=True):
+        np.testing.assert_allclose(values, exact, rtol=0.0, atol=1e-12)
+
+
+def test_oracle_skips_tracking_losses_and_refuses_a_recording_without_ground_truth() -> None:
+    sim = _sim("walk_turns", 30.0, seed=5)
+    jump_ns = SIM_START_NS + 15 * _NS
+    position = sim.position_m.copy()
+    position[sim.truth_t_ns > jump_ns] += [5.0, 0.0, 0.0]  # an ARKit-like tracking loss at 15 s
+    cfg = EvalConfig()
+    rec = recording_from_arrays(
+        "jump",
+        sim.imu_t_ns,
+        sim.gyro_rad_s,
+        sim.imu_t_ns,
+        sim.accel_mps2,
+        truth_t_ns=sim.truth_t_ns,
+        truth_position_m=position,
+        config=cfg,
+        merged=True,
+    )
+    ends = np.array([m.t_end_ns for m in oracle_speeds(rec, cfg, 2.0)], dtype=np.int64)
+    # no window with an end within jump_margin_s (1 s) of the jump: ends in [14 s, 18 s] are skipped
+    margin = round(cfg.jump_margin_s * _NS)
+    skipped = rec.window_end_ns[~np.isin(rec.window_end_ns, ends)]
+    assert skipped.size == 9
+    assert skipped.min() >= jump_ns - margin
+    assert skipped.max() <= jump_ns + 2 * _NS + margin
+    no_truth = dataclasses.replace(
+        rec, truth_t_ns=np.zeros(0, dtype=np.int64), truth_position_m=np.zeros((0, 3))
+    )
+    with pytest.raises(DataError, match="no ground truth"):
+        oracle_speeds(no_truth, cfg, 2.0)
+
+
 def _check_keys(report: dict[str, Any]) -> None:
     assert set(report) >= {"model", "sequences", "pooled", "config", "report_version"}
     for seq in report["sequences"]:
@@ -171,12 +232,14 @@ def _check_keys(report: dict[str, Any]) -> None:
         assert all(math.isfinite(v) for v in s["by_mode"].values())
         assert all(math.isfinite(seq["path_rmse_m"][m]) for m in PATH_MODES)
         assert all(math.isfinite(seq["path_rmse_m"][m]) for m in EXTRA_PATH_MODES)
-        for block in ("dead_reckoning", "dead_reckoning_no_gate"):
+        for block in ("dead_reckoning", "dead_reckoning_no_gate", "dead_reckoning_oracle"):
             dr = seq[block]
             assert all(math.isfinite(dr[k]) for k in ("final_error_m", "final_error_pct", "ate_m"))
-        gate = seq["dead_reckoning"]
-        assert gate["speeds_applied"] + gate["speeds_rejected_gate"] <= gate["speeds_in"]
-        assert gate["speeds_in"] > 0
+        for block in ("dead_reckoning", "dead_reckoning_oracle"):
+            gate = seq[block]
+            assert gate["speeds_applied"] + gate["speeds_rejected_gate"] <= gate["speeds_in"]
+            assert gate["speeds_in"] > 0
+        assert seq["n_oracle_speeds"] > 0
         assert 0.0 <= s["coverage_1sigma"] <= s["coverage_2sigma"] <= 1.0
     pooled = report["pooled"]
     for key in (
@@ -184,10 +247,14 @@ def _check_keys(report: dict[str, Any]) -> None:
         "speed_rmse_const_mps",
         "dead_reckoning_final_error_pct_median",
         "dead_reckoning_no_gate_final_error_pct_median",
+        "dead_reckoning_oracle_final_error_pct_median",
         "dead_reckoning_speeds_rejected_share",
+        "path_rmse_ratio_cnn_constant",
+        "path_rmse_ratio_oracle_constant",
     ):
         assert math.isfinite(pooled[key]), key
-    assert all(math.isfinite(pooled["path_rmse_m"][m]) for m in PATH_MODES)
+    assert all(math.isfinite(pooled["path_rmse_m"][m]) for m in PATH_MODES + EXTRA_PATH_MODES)
+    assert "oracle" in EXTRA_PATH_MODES
 
 
 @pytest.fixture(scope="module")
@@ -286,21 +353,29 @@ def test_cross_validation_never_evaluates_a_sequence_with_its_own_model(
     ]
 
 
-def test_cli_evaluates_a_simulated_bag(tmp_path: Path) -> None:
+def test_cli_evaluates_a_simulated_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from deep_speed_ins.bag_io import write_recording
     from deep_speed_ins.cli import main
 
     bag = tmp_path / "walk_bag"
     write_recording(bag, _sim("walk_stops", 30.0, seed=21), ground_truth_every=2)
     out = tmp_path / "report.json"
-    assert main(["evaluate", str(bag), "--json", str(out), "--fix-interval-s", "10", "--quiet"]) == 0
+    args = ["evaluate", str(bag), "--json", str(out), "--fix-interval-s", "10", "--oracle-sigma", "0.2"]
+    assert main([*args, "--quiet"]) == 0
     report = json.loads(out.read_text())
     _check_keys(report)
+    assert report["config"]["oracle_sigma_mps"] == 0.2
     (seq,) = report["sequences"]
+    # the bag's ground truth (every second sample) gives an oracle speed at every window
+    assert seq["n_oracle_speeds"] == seq["n_speed_measurements"]
     assert seq["name"] == "walk_bag"
     assert seq["path"]["n_fixes"] == 4  # 0, 10, 20, 30 s
     assert seq["in_sample"] is False
     assert seq["speed"]["rmse_mps"] < seq["speed"]["rmse_const_mps"]
+    # no ground truth, no evaluation (nor oracle): one clear line
+    capsys.readouterr()
+    assert main([*args, "--pose-topic", "/nope"]) == 2
+    assert "no topic /nope" in capsys.readouterr().err
 
 
 def test_cli_reports_a_missing_input_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

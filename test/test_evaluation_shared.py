@@ -36,7 +36,10 @@ def test_one_advio_sequence_gives_sane_finite_numbers() -> None:
     assert 0.4 < s["coverage_1sigma"] <= s["coverage_2sigma"] <= 1.0
     assert 60.0 < seq["distance_m"] < 300.0  # walking ~1.2 m/s for most of 120 s
     paths = seq["path_rmse_m"]
-    assert all(math.isfinite(paths[m]) and paths[m] > 0.0 for m in ("none", "constant", "cnn"))
+    assert all(math.isfinite(paths[m]) and paths[m] > 0.0 for m in ("none", "constant", "cnn", "oracle"))
+    # ground-truth speeds at nearly every window (a few ARKit tracking losses have none)
+    assert 0.9 * seq["n_speed_measurements"] < seq["n_oracle_speeds"] <= seq["n_speed_measurements"]
+    assert math.isfinite(seq["dead_reckoning_oracle"]["final_error_pct"])
     assert paths["cnn"] < 5.0
     assert paths["ins_only"] > paths["cnn"]  # without ZUPTs or speeds the INS drifts between fixes
     dr = seq["dead_reckoning"]

@@ -3,7 +3,9 @@
 PATH are ADVIO / Aalto sequence folders, folders holding them (e.g. ``../shared/data``), or bags with a
 ``nav_msgs/Odometry`` ground-truth topic. Per sequence and pooled: speed RMSE of the model and of the
 baselines (per motion mode, sigma calibration), path RMSE of the fix-point smoother (fixes from the
-ground truth every ``--fix-interval-s``) for the speed modes none / constant / cnn, and dead reckoning.
+ground truth every ``--fix-interval-s``) for the speed modes none / constant / cnn / oracle (the
+ground-truth window speeds with sigma ``--oracle-sigma``: the bound any speed model can give the
+filter), and dead reckoning with the CNN and the oracle speeds.
 ``--cross-validate`` trains one model per leave-sequences-out fold (cached in ``--fold-cache``) so no
 sequence is evaluated by a model that trained on it; without it the model file is used and sequences
 of its training pool are flagged ``in_sample``. The report's keys are documented in
@@ -54,6 +56,13 @@ def register(subparsers: Subparsers) -> None:
         "--train-epochs", type=int, default=None, help="fold training epochs (default: the shipped model's)"
     )
     p.add_argument("--max-path-s", type=positive_float, default=None, help="cut the path experiments (s)")
+    p.add_argument(
+        "--oracle-sigma",
+        type=positive_float,
+        default=0.1,
+        metavar="MPS",
+        help="sigma (m/s) given to the filter with each ground-truth window speed (mode oracle)",
+    )
     p.add_argument("--imu-topic", default=None, help="bags: sensor_msgs/Imu topic (default: the only one)")
     p.add_argument("--pose-topic", default="/ground_truth/odom", help="bags: ground-truth Odometry topic")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -72,7 +81,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
     config = EvalConfig(
-        fix_interval_s=args.fix_interval_s, ground_truth=args.ground_truth, max_path_s=args.max_path_s
+        fix_interval_s=args.fix_interval_s,
+        ground_truth=args.ground_truth,
+        max_path_s=args.max_path_s,
+        oracle_sigma_mps=args.oracle_sigma,
     )
     if args.folds < 2:
         raise ConfigError(f"--folds must be >= 2, got {args.folds}")
@@ -114,8 +126,9 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {args.json_out}: {pooled['n_sequences']} sequences, speed RMSE "
         f"{fmt(pooled['speed_rmse_mps'], '.3f')} m/s "
         f"(constant {fmt(pooled['speed_rmse_const_mps'], '.3f')}), "
-        f"path RMSE none/constant/cnn {fmt(path['none'], '.2f')}/{fmt(path['constant'], '.2f')}/"
-        f"{fmt(path['cnn'], '.2f')} m, dead reckoning median "
-        f"{fmt(pooled['dead_reckoning_final_error_pct_median'], '.1f')} %"
+        f"path RMSE none/constant/cnn/oracle {fmt(path['none'], '.2f')}/{fmt(path['constant'], '.2f')}/"
+        f"{fmt(path['cnn'], '.2f')}/{fmt(path['oracle'], '.2f')} m, dead reckoning median "
+        f"{fmt(pooled['dead_reckoning_final_error_pct_median'], '.1f')} % "
+        f"(oracle {fmt(pooled['dead_reckoning_oracle_final_error_pct_median'], '.1f')} %)"
     )
     return 0
