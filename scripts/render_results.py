@@ -59,7 +59,10 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
     cfg = report["config"]
     path = pooled["path_rmse_m"]
     ratio = pooled.get("path_rmse_ratio_cnn_constant")
+    ratio_oracle = pooled.get("path_rmse_ratio_oracle_constant")
     dr_med = pooled.get("dead_reckoning_final_error_pct_median")
+    dr_oracle = pooled.get("dead_reckoning_oracle_final_error_pct_median")
+    oracle_sigma = cfg.get("oracle_sigma_mps")
     cv = model["source"] == "cross_validated"
     n_in = sum(1 for s in seqs if s.get("in_sample"))
     lines = [
@@ -163,8 +166,26 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
             f"{_f(path.get('cnn_no_gate'), '.2f')} |"
         ),
         (
+            "| path RMSE, oracle speed (ground-truth window speeds, sigma "
+            f"{_f(oracle_sigma, 'g')} m/s) | - | {_f(path.get('oracle'), '.2f')} |"
+        ),
+        (
             f"| ratio CNN / constant | {PAPER_PATH_RMSE_M['cnn'] / PAPER_PATH_RMSE_M['constant']:.2f} | "
             f"{_f(ratio, '.2f')} |"
+        ),
+        f"| ratio oracle / constant | - | {_f(ratio_oracle, '.2f')} |",
+        "",
+        (
+            "The oracle row gives the filter the ground-truth window speeds (exactly the training labels, "
+            "total, horizontal and"
+        ),
+        (
+            f"vertical, each with sigma {_f(oracle_sigma, 'g')} m/s) in place of the CNN's: it is the bound "
+            "any speed model can give this filter."
+        ),
+        (
+            "A CNN row far above it is the speeds' fault; an oracle row no better than the constant "
+            "pseudo-speed is the filter's."
         ),
         "",
         (
@@ -174,14 +195,16 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
             "pooled over every sequence: "
             f"none {_f(pooled.get('path_rmse_m_all', {}).get('none'), '.2f')} m, constant "
             f"{_f(pooled.get('path_rmse_m_all', {}).get('constant'), '.2f')} m, CNN "
-            f"{_f(pooled.get('path_rmse_m_all', {}).get('cnn'), '.2f')} m."
+            f"{_f(pooled.get('path_rmse_m_all', {}).get('cnn'), '.2f')} m, oracle "
+            f"{_f(pooled.get('path_rmse_m_all', {}).get('oracle'), '.2f')} m."
         ),
         "",
         (
             "Medians over sequences of the per-sequence path RMSE: none "
             f"{_f(pooled['path_rmse_m_median']['none'], '.2f')} m, constant "
             f"{_f(pooled['path_rmse_m_median']['constant'], '.2f')} m, CNN "
-            f"{_f(pooled['path_rmse_m_median']['cnn'], '.2f')} m."
+            f"{_f(pooled['path_rmse_m_median']['cnn'], '.2f')} m, oracle "
+            f"{_f(pooled['path_rmse_m_median'].get('oracle'), '.2f')} m."
         ),
         "",
         "## Targets",
@@ -195,6 +218,10 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
         (
             f"| dead reckoning final error <= {TARGET_DR_PCT:g} % of distance (median over sequences) | "
             f"{_f(dr_med, '.1f')} % | {_yes(_lt(dr_med, TARGET_DR_PCT))} |"
+        ),
+        (
+            "| (bound) the same with the oracle speeds | "
+            f"{_f(dr_oracle, '.1f')} % | {_yes(_lt(dr_oracle, TARGET_DR_PCT))} |"
         ),
         "",
         (
@@ -232,21 +259,24 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
         "",
         (
             "| sequence | min | dist m | speed RMSE | const | mean | 1 sigma % | path none | constant | CNN "
-            "| DR final m | DR % | ATE m | speeds gated % | DR no gate % |"
+            "| oracle | DR final m | DR % | ATE m | speeds gated % | DR no gate % | DR oracle % |"
         ),
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in seqs:
         sp, pr, dr = s["speed"], s["path_rmse_m"], s["dead_reckoning"]
+        dr_or = s.get("dead_reckoning_oracle", {})
         lines.append(
             f"| {s['name']}{' (in-sample)' if s.get('in_sample') else ''} | "
             f"{_f(s['duration_s'] / 60, '.1f')} | "
             f"{_f(s['distance_m'], '.0f')} | {_f(sp['rmse_mps'])} | {_f(sp['rmse_const_mps'])} | "
             f"{_f(sp['rmse_mean_mps'])} | {_f(100 * sp['coverage_1sigma'], '.0f')} | "
             f"{_f(pr['none'], '.2f')} | "
-            f"{_f(pr['constant'], '.2f')} | {_f(pr['cnn'], '.2f')} | {_f(dr['final_error_m'], '.1f')} | "
+            f"{_f(pr['constant'], '.2f')} | {_f(pr['cnn'], '.2f')} | {_f(pr.get('oracle'), '.2f')} | "
+            f"{_f(dr['final_error_m'], '.1f')} | "
             f"{_f(dr['final_error_pct'], '.1f')} | {_f(dr['ate_m'], '.1f')} | "
-            f"{_gated_pct(dr)} | {_f(s.get('dead_reckoning_no_gate', {}).get('final_error_pct'), '.1f')} |"
+            f"{_gated_pct(dr)} | {_f(s.get('dead_reckoning_no_gate', {}).get('final_error_pct'), '.1f')} | "
+            f"{_f(dr_or.get('final_error_pct'), '.1f')} |"
         )
     cnn_wins = sum(
         1 for s in seqs if (s["path_rmse_m"]["cnn"] or math.inf) < (s["path_rmse_m"]["constant"] or 0)
@@ -343,6 +373,11 @@ def _method_notes(cfg: dict[str, Any]) -> list[str]:
         ),
         "  no ZUPTs, the paper's pure-INS row. `cnn_no_gate` (and `dead_reckoning_no_gate`): `cnn` with",
         "  the filter's chi-square gate switched off, an ablation; everything else is the node's filter.",
+        "  `oracle` (and `dead_reckoning_oracle`): `cnn` fed the ground-truth window speeds instead, at",
+        (
+            "  every window end the stream emitted (none where the ground truth is invalid at either end), "
+            f"sigma {cfg.get('oracle_sigma_mps', 0.1):g} m/s."
+        ),
         "* **Dead reckoning**: the same filter in `cnn` mode without fixes. Final error: 3-D distance to",
         "  the ground truth at the last valid instant; per cent of the ground-truth path length (3-D).",
         "  ATE: RMSE of the 3-D position error at every speed instant (2 Hz), translation aligned at the",

@@ -287,6 +287,10 @@ def test_shipped_model_report_has_documented_keys_and_in_sample_flag(
     page = _render_module().render(report, "plots", set(pngs))
     assert f"{report['pooled']['speed_rmse_mps']:.3f}" in page
     assert f"{report['pooled']['path_rmse_m']['cnn']:.2f}" in page
+    assert f"{report['pooled']['path_rmse_m']['oracle']:.2f}" in page
+    assert f"{report['pooled']['path_rmse_ratio_oracle_constant']:.2f}" in page
+    assert f"{report['pooled']['dead_reckoning_oracle_final_error_pct_median']:.1f} %" in page
+    assert "bound any speed model can give this filter" in page
     assert "(plots/paths_sim-a.png)" in page
     assert "| advio-02 (in-sample) |" in page
     assert "Protocol: one model file" in page
