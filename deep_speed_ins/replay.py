@@ -12,6 +12,12 @@ have), and writes what they produce before reading on, so memory stays flat howe
 * ``/odom`` (``nav_msgs/Odometry``): the rows of the odometry pipeline, the layout of ``ekf_node``;
 * with ``include_inputs``, every input topic copied unchanged (except input topics named like an output).
 
+Given speeds: ``replay_bag(..., speeds=...)`` replaces the speed chain (``speed_mode`` cnn, no model
+loaded) with a list of :class:`~deep_speed_ins.ekf.SpeedMeasurement` s made elsewhere (the demo's
+ground-truth oracle speeds): each is pushed to the odometry pipeline with the chunk whose IMU stamps
+reach its ``t_end`` and written to ``/speed``, so the filter applies it exactly when it would apply a
+CNN speed of that window. They are for one clock epoch (a bag without clock resets).
+
 Output log times are the header stamps (data time), shifted after each clock reset of a looped bag so
 that they keep increasing (the epochs stay in order for readers). Latency model: the speed of the window
 ending at ``t_end`` reaches the filter right after the IMU grid sample at ``t_end`` (see the pipeline
@@ -42,6 +48,7 @@ and the output bag is still closed properly (:attr:`ReplaySummary.interrupted`).
 
 from __future__ import annotations
 
+import bisect
 import gc
 import itertools
 import json
@@ -524,7 +531,13 @@ def _concat_odometry(batches: Sequence[OdometryBatch]) -> OdometryBatch:
 class _Replayer:
     """The replay loop's state (one instance per :func:`replay_bag` call)."""
 
-    def __init__(self, options: ReplayOptions, topics: ImuTopics, predictor: SpeedPredictor | None) -> None:
+    def __init__(
+        self,
+        options: ReplayOptions,
+        topics: ImuTopics,
+        predictor: SpeedPredictor | None,
+        given: Sequence[SpeedMeasurement] | None = None,
+    ) -> None:
         self.options = options
         self.topics = topics
         stream = options.stream
@@ -540,6 +553,9 @@ class _Replayer:
         self.speed = (
             None if predictor is None else SpeedPipeline(stream, predictor, device_to_body_rpy_rad=rpy)
         )
+        self.given = None if given is None else sorted(given, key=lambda m: m.t_end_ns)
+        self.given_ends = [] if self.given is None else [m.t_end_ns for m in self.given]
+        self.given_next = 0
         self.reset_ns = stream.backward_jump_reset_ns
         self.slice_ns = round(SPLIT_SLICE_S * _NS_PER_S)
         self.newest_ns = -1
@@ -655,14 +671,25 @@ class _Replayer:
             return
         self._run_once(kinds, stamps, values, out)
 
+    def _given_until(self, newest_ns: int) -> list[SpeedMeasurement]:
+        """The given speeds not yet pushed whose window ends at or before ``newest_ns``."""
+        assert self.given is not None
+        stop = bisect.bisect_right(self.given_ends, newest_ns, lo=self.given_next)
+        taken = self.given[self.given_next : stop]
+        self.given_next = stop
+        return taken
+
     def _run_once(self, kinds: IntArray, stamps: IntArray, values: FloatArray, out: _Collector) -> None:
         self._push(kinds, stamps, values)
+        speeds: list[SpeedMeasurement] = []
         if self.speed is not None:
             speeds = self.speed.process()
-            for m in speeds:
-                self.odometry.push_speed(m)
-            out.speeds.extend(speeds)
-            out.speed_log_offsets.extend([out.log_offset_ns] * len(speeds))
+        elif self.given is not None and stamps.shape[0]:
+            speeds = self._given_until(int(stamps.max()))
+        for m in speeds:
+            self.odometry.push_speed(m)
+        out.speeds.extend(speeds)
+        out.speed_log_offsets.extend([out.log_offset_ns] * len(speeds))
         out.add_odometry(self.odometry.process())
 
     def finish_duration_s(self) -> float:
@@ -686,16 +713,21 @@ def replay_bag(
     options: ReplayOptions | None = None,
     *,
     predictor: SpeedPredictor | None = None,
+    speeds: Sequence[SpeedMeasurement] | None = None,
     progress: bool = False,
 ) -> ReplaySummary:
     """Replay ``input_path`` through the pipelines into the new bag ``output_path`` (module docstring).
 
-    ``predictor`` replaces the model file (``speed_mode`` cnn). ``progress`` shows a tqdm bar on stderr
+    ``predictor`` replaces the model file (``speed_mode`` cnn); ``speeds`` replace the speed chain
+    altogether (``speed_mode`` cnn, no model; module docstring). ``progress`` shows a tqdm bar on stderr
     when it is a terminal. Raises BagError / ConfigError / ModelFileError for what cannot be started
     (unreadable bag, missing topic, bad model); damage found while reading and Ctrl-C end the replay
     early with a complete, closed output bag (see :class:`ReplaySummary`).
     """
     opts = options if options is not None else ReplayOptions()
+    cnn = opts.speed_mode == SpeedMode.CNN.value
+    if speeds is not None and (not cnn or predictor is not None):
+        raise ConfigError("given speeds need speed_mode cnn and no predictor")
     inp, outp = Path(input_path), Path(output_path)
     if outp.exists():
         raise BagError(f"{outp} already exists; not overwriting")
@@ -729,8 +761,7 @@ def replay_bag(
                 warnings.append(f"input topic {name} not copied: its ROS 1 messages do not convert")
             else:
                 copied.append(name)
-    cnn = opts.speed_mode == SpeedMode.CNN.value
-    if cnn and predictor is None:
+    if cnn and predictor is None and speeds is None:
         from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
         from deep_speed_ins.model_file import default_model_path  # noqa: PLC0415
 
@@ -740,7 +771,7 @@ def replay_bag(
             expected_window_s=opts.stream.window_s,
             expected_rate_hz=opts.stream.rate_hz,
         )
-    replayer = _Replayer(opts, topics, predictor if cnn else None)
+    replayer = _Replayer(opts, topics, predictor if cnn else None, speeds)
     messages_in: dict[str, int] = {}
     messages_out: dict[str, int] = {}
     final_p: FloatArray | None = None

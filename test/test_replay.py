@@ -34,7 +34,8 @@ from deep_speed_ins.bag_io import (
     read_speed,
     summarize_bag,
 )
-from deep_speed_ins.errors import BagError
+from deep_speed_ins.ekf import SpeedMeasurement
+from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.geometry import quat_to_rotmat
 from deep_speed_ins.pipeline import OdometryPipeline
 from deep_speed_ins.replay import ReplayOptions, replay_bag
@@ -137,6 +138,29 @@ def test_true_speeds_bound_the_trajectory(tmp_path: Path, rec: SimRecording, bag
     assert float(err_cnn.max()) < 3.0  # measured 2.0 m
     assert err_const[-1] > 2.0 * err_cnn[-1]  # measured 1.35 m
     assert not (const / "metadata.yaml").read_text().count(TOPIC_SPEED)
+
+
+def test_given_speeds_replay_like_a_model_that_predicts_them(
+    tmp_path: Path, rec: SimRecording, bag: Path
+) -> None:
+    """Speeds given to replay_bag (the demo's oracle) reach the filter exactly when a model's would."""
+    via_model = tmp_path / "model"
+    replay_bag(bag, via_model, ReplayOptions(), predictor=OraclePredictor(rec, sigma_mps=0.1))
+    ends = read_speed(via_model).t_ns
+    parts = [x.astype(np.float32).tolist() for x in rec.window_speed_parts_mps(ends, 2.0)]
+    var = float(np.float32(0.1**2))
+    speeds = [
+        SpeedMeasurement(int(t) - 2_000_000_000, int(t), s, var, h, var, v, var)
+        for t, s, h, v in zip(ends.tolist(), *parts, strict=True)
+    ]
+    given = tmp_path / "given"
+    summary = replay_bag(bag, given, ReplayOptions(), speeds=speeds[::-1])  # any order
+    assert summary.complete
+    assert summary.counters["speed_applied"] > 25
+    for topic in (TOPIC_SPEED, TOPIC_ODOM):
+        assert raw_messages(given, topic) == raw_messages(via_model, topic), topic
+    with pytest.raises(ConfigError, match="speed_mode cnn"):
+        replay_bag(bag, tmp_path / "x", ReplayOptions(speed_mode="constant"), speeds=speeds)
 
 
 def test_replay_is_deterministic_through_the_cli(
