@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +12,14 @@ import numpy as np
 import pytest
 
 from deep_speed_ins import cli
-from deep_speed_ins.bag_io import TOPIC_GROUND_TRUTH, TOPIC_IMU, read_imu, read_odometry, summarize_bag
+from deep_speed_ins.bag_io import (
+    TOPIC_GROUND_TRUTH,
+    TOPIC_IMU,
+    read_imu,
+    read_odometry,
+    read_speed,
+    summarize_bag,
+)
 from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, simulate
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -124,10 +133,24 @@ def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.Capture
         TOPIC_GROUND_TRUTH,
         "Walked",
         "baseline",
+        "Oracle speeds",
     ):
         assert word in first
-    for name in ("odometry.mcap", "baseline_constant.mcap", "demo.png", "summary.json"):
+    for name in (
+        "odometry.mcap",
+        "baseline_constant.mcap",
+        "baseline_oracle.mcap",
+        "demo.png",
+        "summary.json",
+    ):
         assert (out_dir / name).exists(), name
+    report = json.loads((out_dir / "summary.json").read_text())
+    for run in ("cnn", "constant_baseline", "oracle"):
+        assert math.isfinite(report[run]["final_position_error_percent"]), run
+    assert report["oracle"]["sigma_mps"] == 0.1
+    # the oracle replay got the exact speed of every window the CNN run got a speed for
+    oracle_speed = read_speed(out_dir / "baseline_oracle.mcap")
+    np.testing.assert_array_equal(oracle_speed.t_ns, read_speed(out_dir / "odometry.mcap").t_ns)
     (bag / "stale.txt").write_text("from an old run")
     assert cli.main(["demo", "--out", str(out_dir), "--offline"]) == 0
     assert not (bag / "stale.txt").exists()

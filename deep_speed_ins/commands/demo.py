@@ -10,10 +10,14 @@
    ``OUT/odometry.mcap``. Elsewhere (or with ``--offline``) the offline ``replay``, the same core, writes
    that bag instead. The offline replay always runs too, as the reference the live run is compared with.
 3. Runs the constant-pseudo-speed baseline (offline replay, ``speed_mode`` constant) into
-   ``OUT/baseline_constant.mcap``.
+   ``OUT/baseline_constant.mcap``, and the oracle (the same offline replay given the simulator's exact
+   window speeds, total, horizontal and vertical, with sigma
+   :data:`~deep_speed_ins.evaluation.ORACLE_SIGMA_MPS`, at every window end the CNN run got a speed
+   for: the bound any speed model can give this filter) into ``OUT/baseline_oracle.mcap``.
 4. Writes ``OUT/demo.png`` (trajectory and speed against the ground truth, matplotlib Agg) and
    ``OUT/summary.json``, and prints the errors: speed RMSE of the CNN against the true window speeds,
-   final and largest position error, and the final error in % of the distance walked.
+   final and largest position error, and the final error in % of the distance walked, for the CNN,
+   the constant baseline and the oracle.
 
 Trajectories are compared after turning and moving the estimate onto the truth at the filter's first
 row: the filter starts with heading ``initial_yaw_rad`` (heading is unobservable without a compass),
@@ -33,6 +37,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,12 +60,14 @@ from deep_speed_ins.bag_io import (
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
 from deep_speed_ins.errors import BagError, DeepSpeedInsError
+from deep_speed_ins.evaluation import ORACLE_SIGMA_MPS, oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
-from deep_speed_ins.replay import ReplayOptions, replay_bag
+from deep_speed_ins.replay import ReplayOptions, ReplaySummary, replay_bag
 from deep_speed_ins.simulator import MODE_NAMES, SimRecording, simulate
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
+    from deep_speed_ins.ekf import SpeedMeasurement
 
 __all__ = [
     "BASELINE_BAG_NAME",
@@ -69,8 +76,10 @@ __all__ = [
     "DEMO_SCENARIO",
     "LIVE_RATE",
     "ODOMETRY_BAG_NAME",
+    "ORACLE_BAG_NAME",
     "PLOT_NAME",
     "TrackErrors",
+    "oracle_speeds",
     "register",
     "run",
     "track_errors",
@@ -79,6 +88,7 @@ __all__ = [
 DEMO_BAG_NAME = "walk.mcap"
 ODOMETRY_BAG_NAME = "odometry.mcap"
 BASELINE_BAG_NAME = "baseline_constant.mcap"
+ORACLE_BAG_NAME = "baseline_oracle.mcap"
 PLOT_NAME = "demo.png"
 SUMMARY_NAME = "summary.json"
 DEMO_DURATION_S = 60.0
@@ -88,6 +98,7 @@ _REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 _LIVE_TIMEOUT_S = 120.0
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 def register(subparsers: Subparsers) -> None:
@@ -99,7 +110,8 @@ def register(subparsers: Subparsers) -> None:
             f"Simulate a {DEMO_DURATION_S:g} s '{DEMO_SCENARIO}' walk into OUT/{DEMO_BAG_NAME}, run "
             f"speed_node and ekf_node on it (live over DDS inside scripts/loopback_ns.sh, else the offline "
             f"replay), write "
-            f"OUT/{ODOMETRY_BAG_NAME}, OUT/{BASELINE_BAG_NAME}, OUT/{PLOT_NAME} and print the errors."
+            f"OUT/{ODOMETRY_BAG_NAME}, OUT/{BASELINE_BAG_NAME}, OUT/{ORACLE_BAG_NAME}, OUT/{PLOT_NAME} and "
+            "print the errors."
         ),
     )
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
@@ -174,6 +186,31 @@ def track_errors(rec: SimRecording, odom: OdometryArrays, speed: SpeedArrays | N
             if np.any(sel):
                 by_mode[name] = float(np.sqrt(np.mean(sq[sel])))
     return TrackErrors(float(err[-1]), float(err.max()), walked, rmse, aligned[:, :2], by_mode)
+
+
+def oracle_speeds(
+    rec: SimRecording, t_end_ns: IntArray, window_s: float, sigma_mps: float = ORACLE_SIGMA_MPS
+) -> list[SpeedMeasurement]:
+    """The simulator's exact window speeds (total, horizontal, vertical) for the window ends
+    ``t_end_ns`` ``(k,)`` whose window lies inside the truth span, each with sigma ``sigma_mps``."""
+    window_ns = round(window_s * 1_000_000_000)
+    ends = t_end_ns[(t_end_ns - window_ns >= rec.truth_t_ns[0]) & (t_end_ns <= rec.truth_t_ns[-1])]
+    total, horizontal, vertical = rec.window_speed_parts_mps(ends, window_s)
+    return oracle_measurements(ends, window_ns, total, horizontal, vertical, sigma_mps=sigma_mps)
+
+
+def _offline_run(
+    walk_bag: Path,
+    out_bag: Path,
+    rec: SimRecording,
+    options: ReplayOptions,
+    speeds: Sequence[SpeedMeasurement] | None = None,
+) -> tuple[ReplaySummary, TrackErrors, OdometryArrays]:
+    """A baseline: the offline replay of ``walk_bag`` into ``out_bag`` (``speeds``: given instead of
+    the CNN's), scored against the truth without a speed RMSE."""
+    summary = replay_bag(walk_bag, out_bag, options, speeds=speeds)
+    odom = read_odometry(out_bag)
+    return summary, track_errors(rec, odom, None), odom
 
 
 # ---------------------------------------------------------------------------------------- live run
@@ -412,7 +449,9 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
     """The demonstration (module docstring); ``live`` None: live inside the loopback namespace."""
     use_live = os.environ.get("DEEP_SPEED_INS_NETNS") == "1" if live is None else live
     out.mkdir(parents=True, exist_ok=True)
-    bags = {name: out / name for name in (DEMO_BAG_NAME, ODOMETRY_BAG_NAME, BASELINE_BAG_NAME)}
+    bags = {
+        name: out / name for name in (DEMO_BAG_NAME, ODOMETRY_BAG_NAME, BASELINE_BAG_NAME, ORACLE_BAG_NAME)
+    }
     for bag in bags.values():
         _remove_old_bag(bag)
     recording = simulate(DEMO_SCENARIO, DEMO_DURATION_S, seed=seed)
@@ -444,17 +483,27 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
             reference_odom = read_odometry(reference)
         else:
             mode = "offline replay (the nodes' core; DDS runs only inside scripts/loopback_ns.sh)"
-        baseline = replay_bag(
-            bags[DEMO_BAG_NAME], bags[BASELINE_BAG_NAME], ReplayOptions(speed_mode="constant")
+        baseline, base_errors, base_odom = _offline_run(
+            bags[DEMO_BAG_NAME], bags[BASELINE_BAG_NAME], recording, ReplayOptions(speed_mode="constant")
         )
     finally:
         if reference.exists():
             shutil.rmtree(reference)
     odom, speed = read_odometry(bags[ODOMETRY_BAG_NAME]), read_speed(bags[ODOMETRY_BAG_NAME])
-    base_odom = read_odometry(bags[BASELINE_BAG_NAME])
+    cnn_options = ReplayOptions(speed_mode="cnn")
+    oracle, oracle_errors, oracle_odom = _offline_run(
+        bags[DEMO_BAG_NAME],
+        bags[ORACLE_BAG_NAME],
+        recording,
+        cnn_options,
+        oracle_speeds(recording, speed.t_ns, cnn_options.stream.window_s),
+    )
     cnn_errors = track_errors(recording, odom, speed)
-    base_errors = track_errors(recording, base_odom, None)
-    runs = {"CNN speed": (cnn_errors, odom, speed), "constant 0.75 m/s": (base_errors, base_odom, None)}
+    runs = {
+        "CNN speed": (cnn_errors, odom, speed),
+        "constant 0.75 m/s": (base_errors, base_odom, None),
+        "oracle speed": (oracle_errors, oracle_odom, None),
+    }
     _plot(out / PLOT_NAME, recording, runs)
     agreement = None
     if use_live and reference_odom.t_ns.shape == odom.t_ns.shape:
@@ -470,11 +519,13 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         "walked_m": round(cnn_errors.walked_m, 3),
         "cnn": _errors_dict(cnn_errors),
         "constant_baseline": _errors_dict(base_errors),
+        "oracle": {**_errors_dict(oracle_errors), "sigma_mps": ORACLE_SIGMA_MPS},
         "odometry_messages": int(odom.t_ns.shape[0]),
         "speed_messages": int(speed.t_ns.shape[0]),
         "live_vs_offline_final_m": agreement,
         "offline_replay_warnings": list(offline.warnings),
         "baseline_warnings": list(baseline.warnings),
+        "oracle_warnings": list(oracle.warnings),
     }
     (out / SUMMARY_NAME).write_text(json.dumps(report, indent=2) + "\n")
     print(f"Run: {mode}; {odom.t_ns.shape[0]} odometry and {speed.t_ns.shape[0]} speed messages.")
@@ -489,11 +540,17 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         f"Constant 0.75 m/s baseline (offline replay): final position error {base_errors.final_m:.2f} m "
         f"({base_errors.final_percent:.1f} %), largest {base_errors.max_m:.2f} m."
     )
+    print(
+        f"Oracle speeds (the simulator's exact window speeds, sigma {ORACLE_SIGMA_MPS:g} m/s, offline "
+        "replay; the bound any speed model can give this filter): final position error "
+        f"{oracle_errors.final_m:.2f} m ({oracle_errors.final_percent:.1f} %), largest "
+        f"{oracle_errors.max_m:.2f} m."
+    )
     if agreement is not None:
         print(f"Live and offline runs end {agreement * 1000:.1f} mm apart (the same core).")
     print(
-        f"Wrote {bags[ODOMETRY_BAG_NAME]}, {bags[BASELINE_BAG_NAME]}, {out / PLOT_NAME}, "
-        f"{out / SUMMARY_NAME}."
+        f"Wrote {bags[ODOMETRY_BAG_NAME]}, {bags[BASELINE_BAG_NAME]}, {bags[ORACLE_BAG_NAME]}, "
+        f"{out / PLOT_NAME}, {out / SUMMARY_NAME}."
     )
     return 0
 
