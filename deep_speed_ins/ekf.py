@@ -211,6 +211,11 @@ class EkfConfig:
     # gating and gaps
     gating_probability: float = 0.9999
     gate_recovery_count: int = 4
+    zupt_veto_speed_mps: float = 0.3
+    divergence_speed_mps: float = 6.0
+    divergence_accel_bias_mps2: float = 1.0
+    divergence_gyro_bias_rad_s: float = 0.2
+    observability_constrained: bool = True
     gap_velocity_sigma_mps: float = 1.0
     gap_attitude_rate_sigma_rad_s: float = 0.2
 
@@ -225,7 +230,7 @@ class EkfConfig:
         object.__setattr__(self, "speed_mode", mode)
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("speed_mode", "zupt_enabled", "gate_zupt", "gate_fix"):
+            if f.name in ("speed_mode", "zupt_enabled", "gate_zupt", "gate_fix", "observability_constrained"):
                 continue
             if f.name == "max_pending":
                 if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -242,8 +247,10 @@ class EkfConfig:
                 if not (isinstance(value, (int, float)) and math.isfinite(value)):
                     raise ConfigError(f"EkfConfig.initial_yaw_rad must be finite, got {value!r}")
                 continue
+            if (f.name.startswith("divergence_") or f.name == "zupt_veto_speed_mps") and value == math.inf:
+                continue  # that check off
             _finite_positive(f.name, value, allow_zero=allow_zero or "noise_density" in f.name)
-        for name in ("zupt_enabled", "gate_zupt", "gate_fix"):
+        for name in ("zupt_enabled", "gate_zupt", "gate_fix", "observability_constrained"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"EkfConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if not 9.0 <= self.gravity_mps2 <= 10.5:
@@ -864,6 +871,8 @@ class InsEkf:
         off += kn.STATS_SIZE
         pi[kn.PI_OFF_SCR] = off
         off += kn.SCR_SIZE
+        pi[kn.PI_OFF_N] = off
+        off += nmax
         self._fs_size = off
         pi[kn.PI_KMAX] = kmax
         pi[kn.PI_NMAX] = nmax
@@ -887,6 +896,7 @@ class InsEkf:
         pi[kn.PI_GATE_ZUPT] = int(cfg.gate_zupt)
         pi[kn.PI_GATE_FIX] = int(cfg.gate_fix)
         pi[kn.PI_GATE_RECOVERY] = cfg.gate_recovery_count
+        pi[kn.PI_OC] = int(cfg.observability_constrained)
         self._ist_size = kn.IST_SIZE + kmax + kn.TC_COUNT
         pf = np.zeros(kn.PF_SIZE)
         pf[kn.PF_G] = cfg.gravity_mps2
@@ -903,6 +913,12 @@ class InsEkf:
         pf[kn.PF_MIN_DISP] = cfg.speed_min_displacement_m
         pf[kn.PF_GAP_VEL_VAR] = cfg.gap_velocity_sigma_mps**2
         pf[kn.PF_GAP_ATT_RATE_VAR] = cfg.gap_attitude_rate_sigma_rad_s**2
+        pf[kn.PF_ZUPT_VETO] = cfg.zupt_veto_speed_mps
+        pf[kn.PF_DIV_SPEED] = cfg.divergence_speed_mps
+        pf[kn.PF_DIV_BA] = cfg.divergence_accel_bias_mps2
+        pf[kn.PF_DIV_BG] = cfg.divergence_gyro_bias_rad_s
+        pf[kn.PF_INIT_VAR_BA] = cfg.initial_accel_bias_sigma_mps2**2
+        pf[kn.PF_INIT_VAR_BG] = cfg.initial_gyro_bias_sigma_rad_s**2
         floors = (
             cfg.position_sigma_min_m,
             cfg.velocity_sigma_min_mps,
@@ -1124,6 +1140,7 @@ class InsEkf:
         self._initialized = True
         self._py["initializations"] += 1
         seq = int(self._arr[kn.AC_LOG_SEQ]) - 1
+        kn.nullspace_init(fs, ist, pi)
         if t_ns % self._cfg.clone_interval_ns == 0:
             kn.add_clone(fs, ist, pi, t_ns)
         self._take_snapshot(t_ns, seq)

@@ -185,7 +185,9 @@ PI_OFF_TC = 19
 PI_GATE_ZUPT = 20
 PI_GATE_FIX = 21
 PI_GATE_RECOVERY = 22  # consecutive gated CNN speeds before the next one is forced in (0: never)
-PI_SIZE = 23
+PI_OFF_N = 23  # offset of the yaw direction of the unobservable subspace (NMAX doubles)
+PI_OC = 24  # 1: speed updates and ZUPTs are observability-constrained (see _oc_project)
+PI_SIZE = 25
 
 MODE_CNN = 0
 MODE_CONSTANT = 1
@@ -209,7 +211,13 @@ PF_GAP_ATT_RATE_VAR = 13
 PF_FLOOR = 14  # 5 entries: variance floors of the position, velocity, attitude, ba, bg blocks
 PF_CEIL = 19  # 5 entries: variance ceilings
 PF_GATE = 24  # PF_GATE + m: chi-square gate for an m-dimensional innovation, m = 1..6
-PF_SIZE = 31
+PF_DIV_SPEED = 31  # divergence: speed estimate above this (m/s)
+PF_DIV_BA = 32  # divergence: an accelerometer-bias component above this (m/s^2)
+PF_DIV_BG = 33  # divergence: a gyro-bias component above this (rad/s)
+PF_INIT_VAR_BA = 34  # variance an accelerometer-bias component is reset to
+PF_INIT_VAR_BG = 35  # variance a gyro-bias component is reset to
+PF_ZUPT_VETO = 36  # a window speed whose 2-sigma lower bound exceeds this (m/s) vetoes still ZUPTs
+PF_SIZE = 37
 
 # ---- int state (ist) ----
 IST_T = 0
@@ -219,7 +227,8 @@ IST_STILL_COUNT = 3
 IST_STILL_IDX = 4
 IST_STILL = 5
 IST_SPEED_GATE_RUN = 6  # consecutive CNN speed updates rejected by the gate (rolled back with the state)
-IST_SIZE = 7
+IST_ZUPT_VETO_UNTIL = 7  # still-detector ZUPTs are skipped up to this time: a speed said "moving"
+IST_SIZE = 8
 # clone times at pi[PI_OFF_CT] (kmax entries), timeline counters at pi[PI_OFF_TC] (TC_COUNT entries)
 
 # ---- timeline counters (restored by a rollback, re-counted by the replay) ----
@@ -246,6 +255,8 @@ TC_NAMES: tuple[str, ...] = (
     "variance_ceiling_hits",
     "update_ill_conditioned",
     "speed_gate_recoveries",
+    "divergence_resets",
+    "zupt_vetoed_by_speed",
 )
 TC_STEPS = 0
 TC_GAPS = 1
@@ -269,7 +280,9 @@ TC_FLOOR = 18
 TC_CEIL = 19
 TC_UPDATE_ILL = 20
 TC_SPEED_RECOVERIES = 21
-TC_COUNT = 22
+TC_DIVERGENCE_RESETS = 22
+TC_ZUPT_VETOED = 23
+TC_COUNT = 24
 
 # ---- arrival counters (arr; never rolled back) ----
 AC_IMU_IN = 0
@@ -670,6 +683,101 @@ def update_sparse(
 
 
 @_jit
+def nullspace_init(fs: FloatArray, ist: IntArray, pi: IntArray) -> None:
+    """Set the yaw direction ``N`` (15 + 3k,) of the unobservable subspace at the current estimate.
+
+    A rotation of the whole navigation solution by ``dpsi`` about the vertical (positions, velocity,
+    attitude and clones alike; the biases live in the body frame) changes no IMU sample, speed or ZUPT.
+    In error-state terms it is ``dpsi N`` with ``N = [e_z x p, e_z x v, e_z, 0, 0, e_z x c_1, ...]``;
+    from here on :func:`_propagate` carries ``N`` with the same ``F`` as the covariance, so that the
+    linearised system keeps it unobservable (see :func:`_oc_project`)."""
+    off = pi[PI_OFF_N]
+    for i in range(pi[PI_NMAX]):
+        fs[off + i] = 0.0
+    fs[off + 0] = -fs[1]
+    fs[off + 1] = fs[0]
+    fs[off + 3] = -fs[4]
+    fs[off + 4] = fs[3]
+    fs[off + 8] = 1.0
+    off_c = pi[PI_OFF_C]
+    for j in range(ist[IST_NCLONE]):
+        fs[off + 15 + 3 * j] = -fs[off_c + 3 * j + 1]
+        fs[off + 15 + 3 * j + 1] = fs[off_c + 3 * j]
+
+
+@_jit
+def _oc_project(
+    fs: FloatArray, ist: IntArray, pi: IntArray, cols: IntArray, Hs: FloatArray, m: int
+) -> FloatArray:
+    """Observability-constrained Jacobian (Hesch et al. 2014): the dense ``H`` (m, n) of the sparse
+    ``Hs`` on ``cols`` with its component in the unobservable subspace removed,
+    ``H - H M (M^T M)^-1 M^T``, ``M`` (n, 4) = the three translations (core position and every clone)
+    and the propagated yaw direction ``N``. Speeds and ZUPTs cannot tell a rotated or shifted
+    trajectory from the true one; evaluated at changing estimates their Jacobians still would, and
+    the filter would gain yaw information no measurement holds. Fixes are not projected."""
+    n = 15 + 3 * ist[IST_NCLONE]
+    H = np.zeros((m, n))
+    for a in range(m):
+        for jc in range(cols.shape[0]):
+            H[a, cols[jc]] += Hs[a, jc]
+    M = np.zeros((n, 4))
+    off_n = pi[PI_OFF_N]
+    for i in range(3):
+        M[i, i] = 1.0
+        for j in range(ist[IST_NCLONE]):
+            M[15 + 3 * j + i, i] = 1.0
+    for i in range(n):
+        M[i, 3] = fs[off_n + i]
+    G = np.zeros((4, 4))
+    for a in range(4):
+        for b in range(4):
+            s = 0.0
+            for i in range(n):
+                s += M[i, a] * M[i, b]
+            G[a, b] = s
+    L = np.zeros((4, 4))
+    x = np.empty(4)
+    for r in range(m):
+        for a in range(4):
+            s = 0.0
+            for i in range(n):
+                s += H[r, i] * M[i, a]
+            x[a] = s
+        if not _cholesky_solve(G, 4, x, L):
+            return H
+        for i in range(n):
+            s = 0.0
+            for a in range(4):
+                s += M[i, a] * x[a]
+            H[r, i] -= s
+    return H
+
+
+@_jit
+def _update_oc(
+    fs: FloatArray,
+    ist: IntArray,
+    pf: FloatArray,
+    pi: IntArray,
+    cols: IntArray,
+    Hs: FloatArray,
+    r: FloatArray,
+    R: FloatArray,
+    m: int,
+    gate: float,
+    kind: int,
+    out: FloatArray,
+) -> int:
+    """:func:`update_sparse`, observability-constrained (:func:`_oc_project`) when ``PI_OC`` is set."""
+    if pi[PI_OC] == 0:
+        return update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+    H = _oc_project(fs, ist, pi, cols, Hs, m)
+    n = H.shape[1]
+    all_cols = np.arange(n)
+    return update_sparse(fs, ist, pf, pi, all_cols, H, r, R, m, gate, kind, out)
+
+
+@_jit
 def zupt_update(
     fs: FloatArray, ist: IntArray, pf: FloatArray, pi: IntArray, var: float, kind: int, gated: bool
 ) -> int:
@@ -916,6 +1024,11 @@ def speed_update(
     speed resets the run (``IST_SPEED_GATE_RUN``), which lives in ``ist`` so a rollback restores it.
     """
     tc = pi[PI_OFF_TC]
+    if kind == KIND_SPEED:  # an accelerometer cannot tell a ride at constant velocity from standing
+        if z[0] - 2.0 * math.sqrt(var[0]) > pf[PF_ZUPT_VETO]:
+            ist[IST_ZUPT_VETO_UNTIL] = t_end_ns + pi[PI_CLONE_NS]
+        else:
+            ist[IST_ZUPT_VETO_UNTIL] = 0
     js = _find_clone(ist, pi, t_start_ns)
     je = _find_clone(ist, pi, t_end_ns)
     const = kind == KIND_CONSTANT
@@ -934,15 +1047,15 @@ def speed_update(
     Hs = np.zeros((3, 6))
     r = np.zeros(3)
     R = np.zeros((3, 3))
+    cols = np.empty(6, dtype=np.int64)
+    for i in range(3):
+        cols[i] = 15 + 3 * js + i
+        cols[3 + i] = 15 + 3 * je + i
     m, near = _speed_rows(d, z, var, use, win, min_disp, Hs, r, R)
     if near:
         ist[tc + (TC_CONST_NEAR_ZERO if const else TC_SPEED_NEAR_ZERO)] += 1
     if m == 0:
         return SPEED_NEAR_ZERO
-    cols = np.empty(6, dtype=np.int64)
-    for i in range(3):
-        cols[i] = 15 + 3 * js + i
-        cols[3 + i] = 15 + 3 * je + i
     gate = pf[PF_GATE + m]
     recover = kind == KIND_SPEED and 0 < pi[PI_GATE_RECOVERY] <= ist[IST_SPEED_GATE_RUN]
     if recover:
@@ -954,7 +1067,7 @@ def speed_update(
         cov_view(fs, pi), cols, d, z, var, use, win, min_disp, Hs, r, R, m, gate, Hi, ri, nis_prior
     )
     if relin > 0:  # gated on the prior innovation already; NIS and statistics stay the prior's
-        res = update_sparse(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
+        res = _update_oc(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
         if res == 1:
             st = pi[PI_OFF_STATS]
             fs[st + 3 * kind + 1] += nis_prior[0] - out[0]
@@ -962,7 +1075,25 @@ def speed_update(
             fs[st + STATS_SIZE - 1] = nis_prior[0]
             out[0] = nis_prior[0]
     else:
-        res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+        res = _update_oc(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+    return _speed_result(ist, pf, pi, kind, const, recover, res, m, r, out)
+
+
+@_jit
+def _speed_result(
+    ist: IntArray,
+    pf: FloatArray,
+    pi: IntArray,
+    kind: int,
+    const: bool,
+    recover: bool,
+    res: int,
+    m: int,
+    r: FloatArray,
+    out: FloatArray,
+) -> int:
+    """Count a speed update's outcome ``res`` (:func:`update_sparse`), fill ``out`` and return its code."""
+    tc = pi[PI_OFF_TC]
     out[1] = m
     for a in range(m):
         out[2 + a] = r[a]
@@ -1034,7 +1165,73 @@ WK_BASE = 27 + 16 * 9 + 2 * 225
 @_jit
 def work_buffer(pi: IntArray) -> FloatArray:
     """The scratch :func:`_propagate` needs for this layout (one per kernel call, reused per sample)."""
-    return np.empty(WK_BASE + 15 * pi[PI_NMAX])
+    return np.empty(WK_BASE + 18 * pi[PI_NMAX] + 1)
+
+
+@_jit
+def _oc_prepare(fs: FloatArray, ist: IntArray, pi: IntArray, P: FloatArray, n: int, wk: FloatArray) -> None:
+    """Before ``P`` is propagated: ``z = P w`` and ``w^T P w`` into the work buffer, with ``w`` the yaw
+    axis of the attitude error (see :func:`_oc_transition`)."""
+    nmax = pi[PI_NMAX]
+    base = WK_BASE + 15 * nmax
+    z = wk[base : base + nmax]
+    for i in range(n):
+        z[i] = P[i, 8]
+    wk[base + 3 * nmax] = P[8, 8]
+
+
+@_jit
+def _oc_transition(
+    fs: FloatArray,
+    ist: IntArray,
+    pi: IntArray,
+    P: FloatArray,
+    n: int,
+    dt: float,
+    fvt: FloatArray,
+    fva: FloatArray,
+    fvg: FloatArray,
+    ftg: FloatArray,
+    wk: FloatArray,
+    record: bool,
+) -> None:
+    """Observability-constrained transition (Hesch et al., IEEE T-RO 2014): ``F`` is changed as little
+    as possible, ``F' = F - u w^T``, so that it maps the previous prior's nullspace ``N_old`` onto this
+    prior's ``N_new`` (:func:`nullspace_init`, both analytic). Without an update in between
+    ``F N_old = N_new`` holds exactly; after one, the estimate has jumped and the plain ``F`` would carry
+    the covariance's unobservable direction to a place the measurements then observe (the EKF's
+    spurious yaw information). ``P <- F' P F'^T = F P F^T - u y^T - y u^T + (w^T P w) u u^T`` with
+    ``y = F P w`` (``P w`` from :func:`_oc_prepare`); ``N_new`` is stored for the updates of this sample
+    and the next transition."""
+    nmax = pi[PI_NMAX]
+    base = WK_BASE + 15 * nmax
+    off_n = pi[PI_OFF_N]
+    z = wk[base : base + nmax]
+    y = wk[base + nmax : base + 2 * nmax]
+    u = wk[base + 2 * nmax : base + 3 * nmax]
+    s = wk[base + 3 * nmax]
+    src = np.empty((15, 2))
+    dst = np.empty((15, 2))
+    for i in range(15):
+        src[i, 0] = fs[off_n + i]
+        src[i, 1] = z[i]
+    _left_mul_f(dt, fvt, fva, fvg, ftg, src, 2, dst)
+    for i in range(15):
+        u[i] = dst[i, 0]
+        y[i] = dst[i, 1]
+    for i in range(15, n):
+        u[i] = fs[off_n + i]
+        y[i] = z[i]
+    nullspace_init(fs, ist, pi)
+    for i in range(n):
+        u[i] -= fs[off_n + i]
+    if record:  # the recorded core transition is F' = F - u w^T (rows 9..14 of u are zero)
+        scr = pi[PI_OFF_SCR] + SCR_F
+        for i in range(9):
+            fs[scr + 15 * i + 8] -= u[i]
+    for i in range(n):
+        for j in range(n):
+            P[i, j] += -u[i] * y[j] - y[i] * u[j] + s * u[i] * u[j]
 
 
 @_jit
@@ -1146,6 +1343,8 @@ def _propagate(
 
     P = cov_view(fs, pi)
     n = 15 + 3 * ist[IST_NCLONE]
+    if pi[PI_OC] != 0:
+        _oc_prepare(fs, ist, pi, P, n, wk)
     M = wk[WK_BASE : WK_BASE + 15 * n].reshape((15, n))
     _left_mul_f(dt, fvt, fva, fvg, ftg, P, n, M)  # F P[:15, :n]
     T = wk[171:396].reshape((15, 15))
@@ -1191,6 +1390,8 @@ def _propagate(
                 fs[scr + 15 * (3 + i) + 9 + k] = fva[i, k]
                 fs[scr + 15 * (3 + i) + 12 + k] = fvg[i, k]
                 fs[scr + 15 * (6 + i) + 12 + k] = ftg[i, k]
+    if pi[PI_OC] != 0:
+        _oc_transition(fs, ist, pi, P, n, dt, fvt, fva, fvg, ftg, wk, record)
 
 
 @_jit
@@ -1279,6 +1480,73 @@ def _still_push(
 
 
 @_jit
+def _diverged(fs: FloatArray, ist: IntArray, pf: FloatArray, pi: IntArray) -> bool:
+    """Whether the estimate has left what a handheld device can do: a non-finite state or core
+    variance, a speed above ``PF_DIV_SPEED``, or a bias component beyond ``PF_DIV_BA`` / ``PF_DIV_BG``."""
+    P = cov_view(fs, pi)
+    for i in range(16):
+        if not math.isfinite(fs[i]):
+            return True
+    for i in range(15):
+        if not math.isfinite(P[i, i]):
+            return True
+    if fs[3] * fs[3] + fs[4] * fs[4] + fs[5] * fs[5] > pf[PF_DIV_SPEED] * pf[PF_DIV_SPEED]:
+        return True
+    for i in range(3):  # noqa: SIM110 - numba compiles no generator expressions
+        if abs(fs[10 + i]) > pf[PF_DIV_BA] or abs(fs[13 + i]) > pf[PF_DIV_BG]:
+            return True
+    return False
+
+
+@_jit
+def _divergence_reset(fs: FloatArray, ist: IntArray, pf: FloatArray, pi: IntArray) -> None:
+    """Start the kinematics over where the filter has diverged (:func:`_diverged`), keeping position,
+    attitude and clones: velocity 0 with the gap's velocity variance, biases 0 with their initial
+    variances, their cross-covariances dropped. A non-finite attitude or position is replaced too
+    (identity attitude, origin) with large variances. Counted in ``TC_DIVERGENCE_RESETS``."""
+    P = cov_view(fs, pi)
+    n = 15 + 3 * ist[IST_NCLONE]
+    bad_pose = False
+    for i in range(10):
+        if not math.isfinite(fs[i]):
+            bad_pose = True
+    for i in range(15):
+        if not math.isfinite(P[i, i]):
+            bad_pose = True
+    if bad_pose:
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = 0.0
+        for i in range(3):
+            fs[i] = 0.0
+            P[i, i] = pf[PF_CEIL]
+            P[6 + i, 6 + i] = pf[PF_CEIL + 2]
+        fs[6], fs[7], fs[8], fs[9] = 1.0, 0.0, 0.0, 0.0
+        off_c = pi[PI_OFF_C]
+        for j in range(ist[IST_NCLONE]):
+            for i in range(3):
+                fs[off_c + 3 * j + i] = 0.0
+                P[15 + 3 * j + i, 15 + 3 * j + i] = pf[PF_CEIL]
+    for i in range(3, 6):
+        fs[i] = 0.0
+    for i in range(10, 16):
+        fs[i] = 0.0
+    for i in range(3, 15):
+        if 6 <= i < 9:
+            continue
+        for j in range(n):
+            P[i, j] = 0.0
+            P[j, i] = 0.0
+    for i in range(3):
+        P[3 + i, 3 + i] = pf[PF_GAP_VEL_VAR]
+        P[9 + i, 9 + i] = pf[PF_INIT_VAR_BA]
+        P[12 + i, 12 + i] = pf[PF_INIT_VAR_BG]
+    ist[IST_SPEED_GATE_RUN] = 0
+    ist[pi[PI_OFF_TC] + TC_DIVERGENCE_RESETS] += 1
+    nullspace_init(fs, ist, pi)
+
+
+@_jit
 def add_clone(fs: FloatArray, ist: IntArray, pi: IntArray, t_ns: int) -> None:
     """Drop clones older than ``t_ns - PI_KEEP_NS``, then clone the position at ``t_ns`` (newest last)."""
     P = cov_view(fs, pi)
@@ -1299,15 +1567,19 @@ def add_clone(fs: FloatArray, ist: IntArray, pi: IntArray, t_ns: int) -> None:
             for j in range(n_new):
                 oj = j if j < 15 else j + 3 * drop
                 P[i, j] = P[oi, oj]
+        off_n = pi[PI_OFF_N]
         for j in range(keep):
             ist[off_ct + j] = ist[off_ct + j + drop]
             for i in range(3):
                 fs[off_c + 3 * j + i] = fs[off_c + 3 * (j + drop) + i]
+                fs[off_n + 15 + 3 * j + i] = fs[off_n + 15 + 3 * (j + drop) + i]
         nc = keep
     n = 15 + 3 * nc
     i0 = n
+    off_n = pi[PI_OFF_N]
     for i in range(3):
         fs[off_c + 3 * nc + i] = fs[i]
+        fs[off_n + n + i] = fs[off_n + i]
     for i in range(3):
         for j in range(n):
             P[i0 + i, j] = P[i, j]
@@ -1379,14 +1651,20 @@ def _step(
     ist[IST_STILL] = 1 if still else 0
     if still:
         ist[tc + TC_STILL_SAMPLES] += 1
-        if pi[PI_ZUPT] != 0:
+        if pi[PI_ZUPT] != 0 and t_ns <= ist[IST_ZUPT_VETO_UNTIL]:
+            ist[tc + TC_ZUPT_VETOED] += 1
+        elif pi[PI_ZUPT] != 0:
             res = zupt_update(fs, ist, pf, pi, pf[PF_ZUPT_VAR], KIND_ZUPT, pi[PI_GATE_ZUPT] != 0)
             if res == 1:
                 ist[tc + TC_ZUPTS] += 1
                 status |= FLAG_ZUPT
+                if pi[PI_OC] != 0:
+                    nullspace_init(fs, ist, pi)  # see _oc_transition: a ZUPT's jump is not constrained
             elif res == 0:
                 ist[tc + TC_ZUPT_GATED] += 1
     if t_ns % pi[PI_CLONE_NS] == 0:
+        if pi[PI_MODE] != MODE_NONE and _diverged(fs, ist, pf, pi):  # mode none: the pure INS
+            _divergence_reset(fs, ist, pf, pi)
         add_clone(fs, ist, pi, t_ns)
         status |= FLAG_CLONE
         if pi[PI_MODE] == MODE_CONSTANT and not still:

@@ -168,7 +168,13 @@ def _start(
 
 def test_kernel_propagation_and_clones_match_dense_numpy() -> None:
     """Nominal step, F P F^T + Q with static clones, clone creation and dropping: kernel == numpy."""
-    cfg = EkfConfig(zupt_enabled=False, window_s=0.2, clone_interval_s=0.1, max_speed_delay_s=0.2)
+    cfg = EkfConfig(
+        zupt_enabled=False,
+        window_s=0.2,
+        clone_interval_s=0.1,
+        max_speed_delay_s=0.2,
+        divergence_speed_mps=math.inf,  # random motion far beyond a walk: no divergence reset
+    )
     rng = np.random.default_rng(6)
     f, x, P = _start(cfg, rng, T0_NS)
     times = list(f.clone_times_ns())
@@ -238,7 +244,13 @@ def _dense_iekf(
 
 
 def test_kernel_updates_match_dense_joseph() -> None:
-    cfg = EkfConfig(zupt_enabled=False, gating_probability=1.0)
+    """The Joseph update of the unconstrained EKF (test_ekf_observability covers the constraint)."""
+    cfg = EkfConfig(
+        zupt_enabled=False,
+        gating_probability=1.0,
+        observability_constrained=False,
+        divergence_speed_mps=math.inf,  # 5 m/s of random motion is no divergence here
+    )
     rng = np.random.default_rng(7)
     f, _, _ = _start(cfg, rng, T0_NS)
     for k in range(1, 251):

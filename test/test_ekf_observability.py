@@ -1,0 +1,106 @@
+"""The filter keeps what speeds cannot observe unobserved (observability-constrained EKF).
+
+A rotation of the whole navigation solution about the vertical changes no IMU sample, window speed or
+ZUPT, so a filter fed only those must not gain yaw information (``ekf_kernels.nullspace_init``,
+``_oc_transition``). These tests check the kernel's nullspace against its analytic form, that the
+constraint changes nothing when no measurement moves the estimate, and the outcome that matters: the
+yaw NEES against the simulator's truth, with the constraint (the default) and without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from deep_speed_ins import ekf_kernels as kn
+from deep_speed_ins.consistency import StudyConfig, run_study
+from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMode
+from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+
+
+@pytest.fixture(scope="module")
+def walk() -> SimRecording:
+    noise = dataclasses.replace(ImuNoiseConfig(), stamp_jitter_s=0.0, dropout_probability=0.0)
+    return simulate("walk_turns", 60.0, seed=11, config=SimConfig(noise=noise))
+
+
+def _analytic_nullspace(f: InsEkf) -> np.ndarray:
+    """``N`` at the filter's current estimate, over the core and every clone (the reference)."""
+    x = f.augmented_state()
+    k = (x.shape[0] - 16) // 3
+    n = np.zeros(15 + 3 * k)
+    n[0:2] = [-x[1], x[0]]
+    n[3:5] = [-x[4], x[3]]
+    n[8] = 1.0
+    for j in range(k):
+        c = x[16 + 3 * j : 19 + 3 * j]
+        n[15 + 3 * j : 17 + 3 * j] = [-c[1], c[0]]
+    return n
+
+
+def _yaw_nees(observability_constrained: bool) -> list[float]:
+    """Time-mean yaw NEES of five 120 s walks with turns, exact window speeds (sigma 0.1), the
+    product's still initialisation (:mod:`deep_speed_ins.consistency`)."""
+    cfg = StudyConfig(
+        scenarios=("walk_turns",),
+        seeds=tuple(range(5)),
+        speeds=("exact",),
+        ekf=EkfConfig(observability_constrained=observability_constrained),
+        workers=1,
+    )
+    return [r.nees_yaw for r in run_study(cfg)]
+
+
+def test_observability_constraint_makes_the_yaw_covariance_honest() -> None:
+    """Plain EKF: mean yaw NEES 422 over these walks (measured; 1 is consistent), because speeds seem
+    to observe yaw. Constrained: 35. It must stay far below the plain filter's and within a bound that
+    a regression to the plain behaviour breaks."""
+    constrained = _yaw_nees(True)
+    plain = _yaw_nees(False)
+    print("yaw NEES constrained", [round(x, 1) for x in constrained], "plain", [round(x, 1) for x in plain])
+    assert float(np.mean(constrained)) < 0.25 * float(np.mean(plain))
+    assert float(np.mean(constrained)) < 60.0
+    assert float(np.median(constrained)) < 45.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="known (docs/FILTER.md): the constrained filter is still overconfident in yaw on some walks "
+    "(yaw NEES 38-83 on three of these five); a consistent one averages 1",
+)
+def test_yaw_nees_is_consistent() -> None:
+    assert max(_yaw_nees(True)) < 5.0
+
+
+def test_the_kernel_nullspace_is_the_analytic_one_at_the_prior(walk: SimRecording) -> None:
+    """The stored ``N`` (``PI_OFF_N``) is the analytic nullspace of the state the last propagation
+    produced; after pure propagation (no update) the estimate is that state."""
+    cfg = EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False)
+    f = InsEkf(cfg)
+    t, g, a = walk.imu_t_ns, walk.gyro_rad_s, walk.accel_mps2
+    f.initialize(int(t[0]), walk.position_m[0], walk.velocity_mps[0], walk.orientation_wxyz[0])
+    f.on_imu_batch(t[1:777], g[1:777], a[1:777])
+    k = 15 + 3 * f.clone_times_ns().shape[0]
+    off = int(f._pi[kn.PI_OFF_N])
+    stored = f._fs[off : off + k]
+    np.testing.assert_allclose(stored, _analytic_nullspace(f), rtol=0, atol=1e-9)
+
+
+def test_without_updates_the_constraint_changes_nothing(walk: SimRecording) -> None:
+    """With no measurement the estimate never jumps, so ``F N_old = N_new`` and the constrained
+    transition is the plain one: the covariances agree to round-off."""
+    cfgs = [
+        EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False, observability_constrained=oc) for oc in (True, False)
+    ]
+    out = []
+    for cfg in cfgs:
+        f = InsEkf(cfg)
+        t, g, a = walk.imu_t_ns, walk.gyro_rad_s, walk.accel_mps2
+        f.initialize(int(t[0]), walk.position_m[0], walk.velocity_mps[0], walk.orientation_wxyz[0])
+        f.on_imu_batch(t[1:3000], g[1:3000], a[1:3000])
+        out.append(f.covariance(full=True))
+    scale = float(np.max(np.abs(out[1])))
+    np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-9 * scale)
