@@ -93,7 +93,8 @@ def test_without_updates_the_constraint_changes_nothing(walk: SimRecording) -> N
     """With no measurement the estimate never jumps, so ``F N_old = N_new`` and the constrained
     transition is the plain one: the covariances agree to round-off."""
     cfgs = [
-        EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False, observability_constrained=oc) for oc in (True, False)
+        EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False, observability_constrained=oc)
+        for oc in (True, False)
     ]
     out = []
     for cfg in cfgs:

@@ -27,7 +27,13 @@ if TYPE_CHECKING:
 
 __all__ = ["BENCHMARK_MODULES", "register", "run"]
 
-BENCHMARK_MODULES: tuple[str, ...] = ("ekf_bench", "inference_bench", "replay_bench", "node_bench")
+BENCHMARK_MODULES: tuple[str, ...] = (
+    "ekf_bench",
+    "inference_bench",
+    "replay_bench",
+    "node_bench",
+    "consistency_bench",
+)
 _NEEDS_DDS = frozenset({"node_bench"})
 
 
@@ -36,7 +42,8 @@ def register(subparsers: Subparsers) -> None:
     parser = subparsers.add_parser(
         "bench",
         help="run every benchmark and write one JSON (not a test; never fails on timing)",
-        description="Run the EKF, inference, replay and node benchmarks; write JSON and print a table.",
+        description="Run the EKF, inference, replay, node and filter-consistency benchmarks; write JSON and "
+        "print a table.",
     )
     parser.add_argument("--out", type=Path, default=Path("bench-out/bench.json"), help="JSON file to write")
     parser.add_argument(

@@ -356,6 +356,26 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
     "gate_recovery_count": FieldDoc(
         "consecutive gate-rejected CNN speeds before the next is applied ungated (0: never)", 0, 1000
     ),
+    "observability_constrained": FieldDoc(
+        "observability-constrained transition (Hesch et al. 2014): speed updates gain no yaw information"
+    ),
+    "zupt_veto_speed_mps": FieldDoc(
+        "a window speed whose 2-sigma lower bound exceeds this skips still ZUPTs until the next window "
+        "(an accelerometer cannot tell a ride at constant velocity from standing)",
+        0.0,
+        1.0e6,
+    ),
+    "divergence_speed_mps": FieldDoc(
+        "speed estimate beyond which the filter has diverged: velocity and biases start over (counted)",
+        0.1,
+        1.0e6,
+    ),
+    "divergence_accel_bias_mps2": FieldDoc(
+        "accelerometer-bias estimate beyond which the filter has diverged (per axis)", 1e-3, 1.0e6
+    ),
+    "divergence_gyro_bias_rad_s": FieldDoc(
+        "gyro-bias estimate beyond which the filter has diverged (per axis)", 1e-4, 1.0e6
+    ),
     "gap_velocity_sigma_mps": FieldDoc("velocity standard deviation added across a gap", 1e-9, 100.0),
     "gap_attitude_rate_sigma_rad_s": FieldDoc(
         "attitude standard deviation rate added across a gap", 1e-9, 100.0
