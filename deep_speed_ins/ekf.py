@@ -215,7 +215,7 @@ class EkfConfig:
     divergence_speed_mps: float = 6.0
     divergence_accel_bias_mps2: float = 1.0
     divergence_gyro_bias_rad_s: float = 0.2
-    observability_constrained: bool = True
+    observability_constrained: bool = False
     gap_velocity_sigma_mps: float = 1.0
     gap_attitude_rate_sigma_rad_s: float = 0.2
 

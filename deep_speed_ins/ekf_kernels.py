@@ -186,7 +186,7 @@ PI_GATE_ZUPT = 20
 PI_GATE_FIX = 21
 PI_GATE_RECOVERY = 22  # consecutive gated CNN speeds before the next one is forced in (0: never)
 PI_OFF_N = 23  # offset of the yaw direction of the unobservable subspace (NMAX doubles)
-PI_OC = 24  # 1: speed updates and ZUPTs are observability-constrained (see _oc_project)
+PI_OC = 24  # 1: observability-constrained transition and speed Jacobians (_oc_transition, speed_update)
 PI_SIZE = 25
 
 MODE_CNN = 0
@@ -690,7 +690,7 @@ def nullspace_init(fs: FloatArray, ist: IntArray, pi: IntArray) -> None:
     attitude and clones alike; the biases live in the body frame) changes no IMU sample, speed or ZUPT.
     In error-state terms it is ``dpsi N`` with ``N = [e_z x p, e_z x v, e_z, 0, 0, e_z x c_1, ...]``;
     from here on :func:`_propagate` carries ``N`` with the same ``F`` as the covariance, so that the
-    linearised system keeps it unobservable (see :func:`_oc_project`)."""
+    linearised system keeps it unobservable (see :func:`_oc_transition`)."""
     off = pi[PI_OFF_N]
     for i in range(pi[PI_NMAX]):
         fs[off + i] = 0.0
@@ -703,78 +703,6 @@ def nullspace_init(fs: FloatArray, ist: IntArray, pi: IntArray) -> None:
     for j in range(ist[IST_NCLONE]):
         fs[off + 15 + 3 * j] = -fs[off_c + 3 * j + 1]
         fs[off + 15 + 3 * j + 1] = fs[off_c + 3 * j]
-
-
-@_jit
-def _oc_project(
-    fs: FloatArray, ist: IntArray, pi: IntArray, cols: IntArray, Hs: FloatArray, m: int
-) -> FloatArray:
-    """Observability-constrained Jacobian (Hesch et al. 2014): the dense ``H`` (m, n) of the sparse
-    ``Hs`` on ``cols`` with its component in the unobservable subspace removed,
-    ``H - H M (M^T M)^-1 M^T``, ``M`` (n, 4) = the three translations (core position and every clone)
-    and the propagated yaw direction ``N``. Speeds and ZUPTs cannot tell a rotated or shifted
-    trajectory from the true one; evaluated at changing estimates their Jacobians still would, and
-    the filter would gain yaw information no measurement holds. Fixes are not projected."""
-    n = 15 + 3 * ist[IST_NCLONE]
-    H = np.zeros((m, n))
-    for a in range(m):
-        for jc in range(cols.shape[0]):
-            H[a, cols[jc]] += Hs[a, jc]
-    M = np.zeros((n, 4))
-    off_n = pi[PI_OFF_N]
-    for i in range(3):
-        M[i, i] = 1.0
-        for j in range(ist[IST_NCLONE]):
-            M[15 + 3 * j + i, i] = 1.0
-    for i in range(n):
-        M[i, 3] = fs[off_n + i]
-    G = np.zeros((4, 4))
-    for a in range(4):
-        for b in range(4):
-            s = 0.0
-            for i in range(n):
-                s += M[i, a] * M[i, b]
-            G[a, b] = s
-    L = np.zeros((4, 4))
-    x = np.empty(4)
-    for r in range(m):
-        for a in range(4):
-            s = 0.0
-            for i in range(n):
-                s += H[r, i] * M[i, a]
-            x[a] = s
-        if not _cholesky_solve(G, 4, x, L):
-            return H
-        for i in range(n):
-            s = 0.0
-            for a in range(4):
-                s += M[i, a] * x[a]
-            H[r, i] -= s
-    return H
-
-
-@_jit
-def _update_oc(
-    fs: FloatArray,
-    ist: IntArray,
-    pf: FloatArray,
-    pi: IntArray,
-    cols: IntArray,
-    Hs: FloatArray,
-    r: FloatArray,
-    R: FloatArray,
-    m: int,
-    gate: float,
-    kind: int,
-    out: FloatArray,
-) -> int:
-    """:func:`update_sparse`, observability-constrained (:func:`_oc_project`) when ``PI_OC`` is set."""
-    if pi[PI_OC] == 0:
-        return update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
-    H = _oc_project(fs, ist, pi, cols, Hs, m)
-    n = H.shape[1]
-    all_cols = np.arange(n)
-    return update_sparse(fs, ist, pf, pi, all_cols, H, r, R, m, gate, kind, out)
 
 
 @_jit
@@ -836,9 +764,12 @@ def _speed_rows(
     Hs: FloatArray,
     r: FloatArray,
     R: FloatArray,
+    perp: FloatArray,
 ) -> tuple[int, bool]:
     """Linearise the used speed components at the clone displacement ``d`` (3,): rows of ``Hs`` (3, 6)
     over ``[start clone, end clone]``, innovations ``r = z - h`` (3,), variances on ``R``'s diagonal.
+    ``perp`` (3,): a horizontal unit vector (or zeros) that the Jacobian's direction is kept orthogonal
+    to (the observability constraint of the iterated update, :func:`speed_update`).
     Returns the row count and whether a component was skipped as shorter than ``min_disp``."""
     m = 0
     near = False
@@ -859,8 +790,11 @@ def _speed_rows(
             continue
         for i in range(6):
             Hs[m, i] = 0.0
+        gp = 0.0
         for i in range(lo, hi):
-            g = d[i] / (rho * win)
+            gp += d[i] * perp[i]
+        for i in range(lo, hi):
+            g = (d[i] - gp * perp[i]) / (rho * win)
             Hs[m, i] = -g
             Hs[m, 3 + i] = g
         r[m] = z[comp] - rho / win
@@ -891,6 +825,7 @@ def _speed_iterate(
     Hi: FloatArray,
     ri: FloatArray,
     nis_prior: FloatArray,
+    perp: FloatArray,
 ) -> int:
     """Iterated (Gauss-Newton) linearisation point of a speed update (IEKF, Bell and Cathey 1993).
 
@@ -968,7 +903,7 @@ def _speed_iterate(
             step[j] = s
         for i in range(3):
             d[i] = d0[i] + step[3 + i] - step[i]
-        m_new, near = _speed_rows(d, z, var, use, win, min_disp, Hn, rn, Rn)
+        m_new, near = _speed_rows(d, z, var, use, win, min_disp, Hn, rn, Rn, perp)
         if near or m_new != m:
             break
         converged = True
@@ -1051,7 +986,12 @@ def speed_update(
     for i in range(3):
         cols[i] = 15 + 3 * js + i
         cols[3 + i] = 15 + 3 * je + i
-    m, near = _speed_rows(d, z, var, use, win, min_disp, Hs, r, R)
+    perp = np.zeros(3)
+    hn = math.sqrt(d[0] * d[0] + d[1] * d[1])
+    if pi[PI_OC] != 0 and hn > 0.0:  # e_z x d / |d_xy|: the yaw rotation of this displacement
+        perp[0] = -d[1] / hn
+        perp[1] = d[0] / hn
+    m, near = _speed_rows(d, z, var, use, win, min_disp, Hs, r, R, perp)
     if near:
         ist[tc + (TC_CONST_NEAR_ZERO if const else TC_SPEED_NEAR_ZERO)] += 1
     if m == 0:
@@ -1064,10 +1004,10 @@ def speed_update(
     ri = np.zeros(3)
     nis_prior = np.empty(1)
     relin = _speed_iterate(
-        cov_view(fs, pi), cols, d, z, var, use, win, min_disp, Hs, r, R, m, gate, Hi, ri, nis_prior
+        cov_view(fs, pi), cols, d, z, var, use, win, min_disp, Hs, r, R, m, gate, Hi, ri, nis_prior, perp
     )
     if relin > 0:  # gated on the prior innovation already; NIS and statistics stay the prior's
-        res = _update_oc(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
+        res = update_sparse(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
         if res == 1:
             st = pi[PI_OFF_STATS]
             fs[st + 3 * kind + 1] += nis_prior[0] - out[0]
@@ -1075,7 +1015,7 @@ def speed_update(
             fs[st + STATS_SIZE - 1] = nis_prior[0]
             out[0] = nis_prior[0]
     else:
-        res = _update_oc(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+        res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
     return _speed_result(ist, pf, pi, kind, const, recover, res, m, r, out)
 
 

@@ -54,9 +54,10 @@ def _yaw_nees(observability_constrained: bool) -> list[float]:
 
 
 def test_observability_constraint_makes_the_yaw_covariance_honest() -> None:
-    """Plain EKF: mean yaw NEES 422 over these walks (measured; 1 is consistent), because speeds seem
-    to observe yaw. Constrained: 35. It must stay far below the plain filter's and within a bound that
-    a regression to the plain behaviour breaks."""
+    """Plain EKF (the default): mean yaw NEES 422 over these walks (measured; 1 is consistent), because
+    speeds seem to observe yaw. Constrained (``observability_constrained``, opt-in: docs/FILTER.md says
+    why it is not the default): 35. It must stay far below the plain filter's and within a bound that a
+    regression to the plain behaviour breaks."""
     constrained = _yaw_nees(True)
     plain = _yaw_nees(False)
     print("yaw NEES constrained", [round(x, 1) for x in constrained], "plain", [round(x, 1) for x in plain])
@@ -78,7 +79,7 @@ def test_yaw_nees_is_consistent() -> None:
 def test_the_kernel_nullspace_is_the_analytic_one_at_the_prior(walk: SimRecording) -> None:
     """The stored ``N`` (``PI_OFF_N``) is the analytic nullspace of the state the last propagation
     produced; after pure propagation (no update) the estimate is that state."""
-    cfg = EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False)
+    cfg = EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False, observability_constrained=True)
     f = InsEkf(cfg)
     t, g, a = walk.imu_t_ns, walk.gyro_rad_s, walk.accel_mps2
     f.initialize(int(t[0]), walk.position_m[0], walk.velocity_mps[0], walk.orientation_wxyz[0])
