@@ -24,6 +24,9 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-safetensors-pip</exec_depend>
   <exec_depend>python3-numba-pip</exec_depend>
+  <!-- gtsam==4.3.0 (PyPI, requirements/base.txt): the batch smoother of the evaluation tools only,
+       never imported by the nodes. No rosdep key provides its Python bindings (ros-jazzy-gtsam is
+       the C++ library), so it is installed with pip. -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

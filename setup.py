@@ -31,6 +31,7 @@ setup(
         "numba>=0.60",
         "matplotlib>=3.7",
         "tqdm>=4.60",
+        "gtsam>=4.3",  # the batch smoother (evaluation); not imported by the nodes
     ],
     zip_safe=True,
     maintainer="deep_speed_ins maintainers",
