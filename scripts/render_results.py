@@ -134,7 +134,7 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
             f"{_f(cfg['fix_interval_s'], 'g')} s"
         ),
         (
-            f"(sigma {_f(cfg['fix_sigma_m'], 'g')} m), RTS smoother; path RMSE = RMSE of the 3-D position "
+            f"(sigma {_f(cfg['fix_sigma_m'], 'g')} m), batch smoother; path RMSE = RMSE of the 3-D position "
             "error over"
         ),
         "every 100 Hz sample with valid ground truth, pooled over all sequences (long sequences weigh more).",
@@ -335,8 +335,9 @@ def _method_notes(cfg: dict[str, Any]) -> list[str]:
             "* **Path experiment** (`smoother.reconstruct_path`): forward EKF with ZUPTs, fixes every "
             f"{cfg['fix_interval_s']:g} s at"
         ),
-        "  valid ground-truth instants (not inside ground-truth gaps or tracking-loss jumps), RTS smoother",
-        "  over the 15-state core. `none`: no speed update (ZUPTs on); `constant`: 0.75 m/s window",
+        "  valid ground-truth instants (not inside ground-truth gaps or tracking-loss jumps), the batch",
+        "  smoother (factor graph of the filter's measurement model, relinearised). `none`: no speed",
+        "  update (ZUPTs on); `constant`: 0.75 m/s window",
         (
             "  pseudo-speed (sigma 0.5 m/s) while moving; `cnn`: the fold model's speeds. `ins_only`: no "
             "speed and"
@@ -370,7 +371,7 @@ def _discussion(report: dict[str, Any]) -> list[str]:
         "  and partly the known weakness (no gait: the network predicts standing speed on escalators).",
         f"* **No-speed path {_f(path['none'], '.2f')} m vs 238 m.** Even without ZUPTs (`ins_only`) the",
         f"  smoothed no-speed path stays at {_f(path.get('ins_only'), '.2f')} m: with a 0.1 m fix every 17 s",
-        "  the RTS smoother re-estimates velocity and accelerometer bias at every fix, so the double",
+        "  the smoother re-estimates velocity and accelerometer bias at every fix, so the double",
         "  integration between fixes cannot run away. The paper's 238 m must come from a pure-INS run",
         "  without that estimation; this filter does not reproduce it (nor is it meant to).",
         (
