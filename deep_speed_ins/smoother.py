@@ -32,21 +32,28 @@ transverse uncertainty may be comparable to its length). Approximations that rem
 the nearest node's velocity (within a still run, at most a quarter hop away, where the velocity
 barely changes), the preintegration integrates the sample means piecewise-constantly (the filter adds
 a second-order coning term: 9 mm apart after 9 s of dead reckoning), the filter's variance floors
-and ceilings and its chi-square gates are not modelled (every speed and ZUPT is used; position fixes
-the filter rejected are left out), the near-zero rule is decided once on the filter's track, and the
-preintegrated IMU increments are corrected for bias changes to first order.
+and ceilings are not modelled and its chi-square gates are replaced by a robust loss (below;
+position fixes the filter rejected are left out), the near-zero rule is decided once on the
+filter's track, and the preintegrated IMU increments are corrected for bias changes to first order.
 
 Solving. Levenberg-Marquardt (:func:`_optimize`, QR elimination) from two starts, keeping the lower
 cost: the filter run without speeds, and the filter itself. With tight speeds the filter can end up
-in another basin (real advio-20 with ground-truth speeds: 1.22 m path RMSE from the filter's states,
-0.28 m from the first start; on the simulator both starts always agreed). Relinearising is what
-matters: one Gauss-Newton step from the filter's states, which is what a linear smoother about the
-filter's estimates (such as an RTS over the clone-augmented state) can do at best, gave 0.19 / 0.48
-/ 0.38 / 0.55 m on the simulated walk / walk_turns / stairs / swing (exact speeds, seed 0 and 1) and
-3.07 m on advio-20 with the CNN speeds, against 0.057 / 0.063 / 0.093 / 0.057 m and 0.32 m
-converged; the augmented state (15 + 3 x 11 clones) would also need 18 kB per step (0.7 GB for
-400 s) that the filter does not record. No robust loss (``robust_speed_k``, Huber) is used by
-default: it changed no path RMSE by more than 1 mm on the simulator or on advio-20.
+in another basin (real advio-20 with ground-truth speeds, without the robust loss: 1.22 m path RMSE
+from the filter's states, 0.28 m from the first start; on the simulator both starts always agreed).
+Relinearising is what matters: one Gauss-Newton step from the filter's states, which is what a
+linear smoother about the filter's estimates (such as an RTS over the clone-augmented state) can do
+at best, gave 0.19 / 0.48 / 0.38 / 0.23 m on the simulated walk / walk_turns / stairs / swing (exact
+speeds, seed 0) and 3.07 m on advio-20 with the CNN speeds, against 0.057 / 0.063 / 0.093 / 0.057 m
+and 0.32 m converged; the augmented state (15 + 3 x 11 clones) would also need 18 kB per step
+(0.7 GB for 400 s) that the filter does not record.
+
+Robust loss. The filter gates speeds and ZUPTs; the smoother puts a Huber loss (``robust_k``,
+default :data:`HUBER_K`, on the whitened residual) on them instead, so that a measurement the fixes
+contradict loses weight smoothly: the still detector calls most escalator rides still, and the CNN
+predicts standing there. Measured over the 19 ADVIO sequences (shipped model, path RMSE pooled
+none / constant / CNN): plain least squares 0.83 / 0.80 / 0.80 m, Huber on the speeds only
+0.83 / 0.80 / 0.71 m, on speeds and ZUPTs 0.62 / 0.58 / 0.46 m; on the simulator (18 runs) it
+changes the mean by at most 1 mm.
 
 Between nodes, every sample's state is the strapdown prediction from the smoothed node (and its bias)
 through the samples, corrected towards the next node: the position and velocity mismatch there is
@@ -71,7 +78,7 @@ the 15-dim core of the filter's record::
 It treats the core as Markov, ignoring the clone cross-covariances, so the information of the speed
 updates (which couple the present to past positions) is carried backwards wrongly: the tighter the
 speeds, the worse (real advio-20: 4.4 m path RMSE with ground-truth speeds, 0.56 m with the constant
-pseudo-speed; the batch smoother: 0.28 m and 0.40 m).
+pseudo-speed; the batch smoother: 0.23 m and 0.32 m, 0.28 m with the CNN speeds).
 
 :func:`reconstruct_path` reproduces the fix-point experiment of Cortés et al. (MLSP 2018): speeds and
 position fixes (ground truth every 17 s in the paper), then the smoother.
@@ -121,6 +128,7 @@ _MAX_ITERATIONS = 20  # per start; converging starts took 4-9 (simulator, advio-
 _RELATIVE_ERROR_TOL = 1e-6  # stop when an iteration lowers the error by less than this fraction
 _LAMBDA_INITIAL = 1e-6
 _LAMBDA_MAX = 1e10
+HUBER_K = 1.345  # the default robust_k: Huber's 95 %-efficiency threshold
 
 
 @dataclass(frozen=True, eq=False)
@@ -441,6 +449,14 @@ def _node_rows(fw: _ForwardPass, cfg: EkfConfig) -> IntArray:
     return np.unique(np.concatenate(nodes).astype(np.int64))
 
 
+def _robust(noise: Any, k: float | None) -> Any:
+    """``noise`` with a Huber loss of threshold ``k`` (whitened units), or itself for None."""
+    if k is None:
+        return noise
+    gtsam = _gtsam()
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), noise)
+
+
 def _initial_values(x_post: FloatArray, nodes: IntArray) -> Any:
     """A forward filter's posterior ``x_post`` (n, 16) at every node."""
     gtsam = _gtsam()
@@ -494,7 +510,7 @@ def _add_speed_factors(
     fw: _ForwardPass,
     cfg: EkfConfig,
     nodes: IntArray,
-    robust_speed_k: float | None,
+    robust_k: float | None,
 ) -> None:
     """Window speeds (mode ``cnn``: the given ones, with their speed-ZUPTs; ``constant``: the
     filter's constant speed at every clone instant that is not still)."""
@@ -510,14 +526,10 @@ def _add_speed_factors(
         keep = np.linalg.norm(masks * d, axis=1) >= cfg.speed_min_displacement_m  # the filter's rule
         if not keep.any():
             return
-        noise = gtsam.noiseModel.Diagonal.Variances(var[keep])
-        if robust_speed_k is not None:
-            noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(robust_speed_k), noise
-            )
+        noise = _robust(gtsam.noiseModel.Diagonal.Variances(var[keep]), robust_k)
         graph.add(_speed_factor(X(js), X(je), masks[keep], z[keep], noise, win))
 
-    speed_zupt = gtsam.noiseModel.Isotropic.Sigma(3, cfg.speed_zupt_sigma_mps)
+    speed_zupt = _robust(gtsam.noiseModel.Isotropic.Sigma(3, cfg.speed_zupt_sigma_mps), robust_k)
     for m in fw.speeds:
         if not _valid_speed(m) or m.t_end_ns - m.t_start_ns != cfg.window_ns:
             continue
@@ -538,7 +550,9 @@ def _add_speed_factors(
                 add(js, je, ones, z, var)
 
 
-def _add_fix_and_zupt_factors(graph: Any, fw: _ForwardPass, cfg: EkfConfig, nodes: IntArray) -> None:
+def _add_fix_and_zupt_factors(
+    graph: Any, fw: _ForwardPass, cfg: EkfConfig, nodes: IntArray, robust_k: float | None
+) -> None:
     """The applied position fixes on their nodes; each still sample's ZUPT on the nearest node (of
     its still run: the runs' first and last samples are nodes)."""
     gtsam = _gtsam()
@@ -555,7 +569,8 @@ def _add_fix_and_zupt_factors(graph: Any, fw: _ForwardPass, cfg: EkfConfig, node
     count = np.bincount(nearest, minlength=nodes.shape[0])
     for j in np.flatnonzero(count):
         sigma = cfg.zupt_sigma_mps / math.sqrt(float(count[j]))
-        graph.add(gtsam.PriorFactorVector(V(int(j)), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+        graph.add(gtsam.PriorFactorVector(V(int(j)), np.zeros(3), _robust(noise, robust_k)))
 
 
 def _optimize(graph: Any, values: Any, dims: Sequence[tuple[int, int]]) -> Any:
@@ -705,7 +720,7 @@ def _interpolate(
 
 
 def _batch_smooth(
-    fw: _ForwardPass, cfg: EkfConfig, robust_speed_k: float | None, starts: Sequence[FloatArray]
+    fw: _ForwardPass, cfg: EkfConfig, robust_k: float | None, starts: Sequence[FloatArray]
 ) -> SmoothedTrajectory:
     """The batch smoother over ``fw``, optimised from each of ``starts`` (forward posteriors (n, 16));
     the solution of lowest cost is kept."""
@@ -715,8 +730,8 @@ def _batch_smooth(
     nodes = _node_rows(fw, cfg)
     graph = gtsam.NonlinearFactorGraph()
     _add_motion_factors(graph, fw, cfg, nodes)
-    _add_speed_factors(graph, fw, cfg, nodes, robust_speed_k)
-    _add_fix_and_zupt_factors(graph, fw, cfg, nodes)
+    _add_speed_factors(graph, fw, cfg, nodes, robust_k)
+    _add_fix_and_zupt_factors(graph, fw, cfg, nodes, robust_k)
     X, V, B = _symbols()
     dims = [(key(j), dim) for j in range(nodes.shape[0]) for key, dim in ((X, 6), (V, 3), (B, 6))]
     results = [_optimize(graph, _initial_values(x, nodes), dims) for x in starts]
@@ -761,7 +776,7 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
     initial_orientation_wxyz: ArrayLike | None = None,
     initial_covariance: ArrayLike | None = None,
     method: Literal["batch", "rts"] = "batch",
-    robust_speed_k: float | None = None,
+    robust_k: float | None = HUBER_K,
 ) -> SmoothedTrajectory:
     """Forward pass (IMU, speeds, position fixes) plus smoothing: the fix-point experiment.
 
@@ -780,8 +795,9 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
             Without it, the filter initialises from the first still interval, in its own frame
             (``config.initial_yaw_rad``, origin at the start): the fixes must then be in that frame.
         method: ``batch`` (the exact smoother) or ``rts`` (the approximate core RTS); module docstring.
-        robust_speed_k: method ``batch``: Huber threshold (in measurement sigmas) on the speed factors;
-            None (default) for plain least squares.
+        robust_k: method ``batch``: Huber threshold (whitened residual norm) on the measurements the
+            filter gates: speeds, speed-ZUPTs and ZUPTs (default :data:`HUBER_K`); None for plain
+            least squares.
 
     Returns:
         The smoothed trajectory, one row per used IMU sample (with ``initial_orientation_wxyz`` the
@@ -805,8 +821,8 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
         raise ConfigError(f"fix_sigma_m must be positive, got {fix_sigma_m!r}")
     if method not in ("batch", "rts"):
         raise ConfigError(f"method must be batch or rts, got {method!r}")
-    if robust_speed_k is not None and not (math.isfinite(robust_speed_k) and robust_speed_k > 0.0):
-        raise ConfigError(f"robust_speed_k must be positive or None, got {robust_speed_k!r}")
+    if robust_k is not None and not (math.isfinite(robust_k) and robust_k > 0.0):
+        raise ConfigError(f"robust_k must be positive or None, got {robust_k!r}")
     cfg = replace(config if config is not None else EkfConfig(), gate_fix=gate_fixes)
     initial = None
     if initial_orientation_wxyz is not None:
@@ -838,4 +854,4 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
             starts.append(plain.record.x_post)
         del plain
     starts.append(fw.record.x_post)
-    return _batch_smooth(fw, cfg, robust_speed_k, starts)
+    return _batch_smooth(fw, cfg, robust_k, starts)

@@ -195,8 +195,8 @@ def test_exact_speeds_give_the_best_smoothed_path(scenario: str) -> None:
     """With exact window speeds (sigma 0.1 m/s, with parts) the smoothed path beats the constant
     pseudo-speed and no speed, and the old core RTS with the same speeds.
 
-    Measured (120 s, seed 0, RMSE over the whole path): walk_turns none 0.20, constant 0.22, exact
-    0.063 m (old RTS with exact speeds 0.50 m); stairs 0.26, 0.20, 0.093 m (old RTS 0.32 m).
+    Measured (120 s, seed 0, RMSE over the whole path): walk_turns none 0.15, constant 0.19, exact
+    0.053 m (old RTS with exact speeds 0.50 m); stairs 0.26, 0.20, 0.093 m (old RTS 0.32 m).
     """
     rec = _exact_noise_sim(scenario, 120.0, 0)
     exact_cfg = EkfConfig(speed_mode=SpeedMode.CNN)
@@ -211,6 +211,22 @@ def test_exact_speeds_give_the_best_smoothed_path(scenario: str) -> None:
     assert exact < 0.5 * old
     assert exact < 0.15
     assert np.all(_errors(rec, tr.t_ns[fix_idx], tr.position_m[fix_idx]) < 0.1)  # fixes honoured
+
+
+def test_robust_loss_discounts_wrong_speeds() -> None:
+    """A tenth of the windows claim standing while walking (as the CNN does on escalators): the
+    Huber loss keeps the path near the clean one (measured 0.12 m, clean 0.083 m), plain least
+    squares does not (0.61 m)."""
+    rec = _exact_noise_sim("walk_turns", 60.0, 0)
+    cfg = EkfConfig(speed_mode=SpeedMode.CNN)
+    speeds = _exact_speeds(rec, cfg)
+    bad = np.random.default_rng(0).choice(len(speeds), size=len(speeds) // 10, replace=False)
+    for i in bad:
+        speeds[i] = dataclasses.replace(speeds[i], speed_mps=0.0, horizontal_mps=0.0, vertical_mps=0.0)
+    robust = _rmse(rec, _fix_point(rec, cfg, speeds)[0])
+    plain = _rmse(rec, _fix_point(rec, cfg, speeds, robust_k=None)[0])
+    assert robust < 0.2
+    assert robust < 0.4 * plain
 
 
 def test_batch_output_grid_shapes_and_covariance(walk: SimRecording) -> None:
@@ -412,8 +428,8 @@ def test_bad_inputs_are_rejected(walk: SimRecording) -> None:
             )
     with pytest.raises(ConfigError, match="method"):
         reconstruct_path(t, g, a, [], [], np.zeros((0, 3)), method="ukf", initial_orientation_wxyz=q0)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="robust_speed_k"):
-        reconstruct_path(t, g, a, [], [], np.zeros((0, 3)), robust_speed_k=0.0, initial_orientation_wxyz=q0)
+    with pytest.raises(ConfigError, match="robust_k"):
+        reconstruct_path(t, g, a, [], [], np.zeros((0, 3)), robust_k=0.0, initial_orientation_wxyz=q0)
     moving = slice(500, 800)  # walking: no still interval to initialise from
     with pytest.raises(ConfigError, match="never initialised"):
         reconstruct_path(
