@@ -216,7 +216,7 @@ PF_DIV_BA = 32  # divergence: an accelerometer-bias component above this (m/s^2)
 PF_DIV_BG = 33  # divergence: a gyro-bias component above this (rad/s)
 PF_INIT_VAR_BA = 34  # variance an accelerometer-bias component is reset to
 PF_INIT_VAR_BG = 35  # variance a gyro-bias component is reset to
-PF_ZUPT_VETO = 36  # a window speed whose 2-sigma lower bound exceeds this (m/s) vetoes still ZUPTs
+PF_ZUPT_VETO = 36  # a vertical window speed whose 2-sigma lower bound exceeds this (m/s) vetoes still ZUPTs
 PF_SIZE = 37
 
 # ---- int state (ist) ----
@@ -706,6 +706,66 @@ def nullspace_init(fs: FloatArray, ist: IntArray, pi: IntArray) -> None:
 
 
 @_jit
+def _oc_project(
+    fs: FloatArray, ist: IntArray, pi: IntArray, cols: IntArray, Hs: FloatArray, m: int
+) -> FloatArray:
+    """Observability-constrained speed Jacobian (Hesch et al. 2014): the dense ``H`` (m, n) of the sparse
+    ``Hs`` on ``cols`` without its component along the yaw direction of the nullspace,
+    ``H - (H N~) N~^T / |N~|^2``. ``N~`` is the stored ``N`` (this sample's prior) made orthogonal to the
+    three translations (core position and every clone shifted alike; ``H`` is blind to them already), so
+    the projection is well conditioned wherever the origin is. A speed Jacobian at the prior satisfies
+    ``H N = 0`` already; the iterated update's Jacobians, evaluated at iterates, do not."""
+    n = 15 + 3 * ist[IST_NCLONE]
+    nc = ist[IST_NCLONE]
+    off_n = pi[PI_OFF_N]
+    w = np.empty(n)
+    for i in range(n):
+        w[i] = fs[off_n + i]
+    for a in range(3):
+        mean = w[a]
+        for j in range(nc):
+            mean += w[15 + 3 * j + a]
+        mean /= 1.0 + nc
+        w[a] -= mean
+        for j in range(nc):
+            w[15 + 3 * j + a] -= mean
+    nn = 0.0
+    for i in range(n):
+        nn += w[i] * w[i]
+    H = np.zeros((m, n))
+    for r in range(m):
+        hw = 0.0
+        for jc in range(cols.shape[0]):
+            H[r, cols[jc]] += Hs[r, jc]
+            hw += Hs[r, jc] * w[cols[jc]]
+        for i in range(n):
+            H[r, i] -= hw * w[i] / nn
+    return H
+
+
+@_jit
+def _update_oc(
+    fs: FloatArray,
+    ist: IntArray,
+    pf: FloatArray,
+    pi: IntArray,
+    cols: IntArray,
+    Hs: FloatArray,
+    r: FloatArray,
+    R: FloatArray,
+    m: int,
+    gate: float,
+    kind: int,
+    out: FloatArray,
+) -> int:
+    """:func:`update_sparse`, with the Jacobian projected by :func:`_oc_project` when ``PI_OC`` is set."""
+    if pi[PI_OC] == 0:
+        return update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+    H = _oc_project(fs, ist, pi, cols, Hs, m)
+    return update_sparse(fs, ist, pf, pi, np.arange(H.shape[1]), H, r, R, m, gate, kind, out)
+
+
+@_jit
 def zupt_update(
     fs: FloatArray, ist: IntArray, pf: FloatArray, pi: IntArray, var: float, kind: int, gated: bool
 ) -> int:
@@ -764,12 +824,9 @@ def _speed_rows(
     Hs: FloatArray,
     r: FloatArray,
     R: FloatArray,
-    perp: FloatArray,
 ) -> tuple[int, bool]:
     """Linearise the used speed components at the clone displacement ``d`` (3,): rows of ``Hs`` (3, 6)
     over ``[start clone, end clone]``, innovations ``r = z - h`` (3,), variances on ``R``'s diagonal.
-    ``perp`` (3,): a horizontal unit vector (or zeros) that the Jacobian's direction is kept orthogonal
-    to (the observability constraint of the iterated update, :func:`speed_update`).
     Returns the row count and whether a component was skipped as shorter than ``min_disp``."""
     m = 0
     near = False
@@ -790,11 +847,8 @@ def _speed_rows(
             continue
         for i in range(6):
             Hs[m, i] = 0.0
-        gp = 0.0
         for i in range(lo, hi):
-            gp += d[i] * perp[i]
-        for i in range(lo, hi):
-            g = (d[i] - gp * perp[i]) / (rho * win)
+            g = d[i] / (rho * win)
             Hs[m, i] = -g
             Hs[m, 3 + i] = g
         r[m] = z[comp] - rho / win
@@ -825,7 +879,6 @@ def _speed_iterate(
     Hi: FloatArray,
     ri: FloatArray,
     nis_prior: FloatArray,
-    perp: FloatArray,
 ) -> int:
     """Iterated (Gauss-Newton) linearisation point of a speed update (IEKF, Bell and Cathey 1993).
 
@@ -903,7 +956,7 @@ def _speed_iterate(
             step[j] = s
         for i in range(3):
             d[i] = d0[i] + step[3 + i] - step[i]
-        m_new, near = _speed_rows(d, z, var, use, win, min_disp, Hn, rn, Rn, perp)
+        m_new, near = _speed_rows(d, z, var, use, win, min_disp, Hn, rn, Rn)
         if near or m_new != m:
             break
         converged = True
@@ -960,7 +1013,7 @@ def speed_update(
     """
     tc = pi[PI_OFF_TC]
     if kind == KIND_SPEED:  # an accelerometer cannot tell a ride at constant velocity from standing
-        if z[0] - 2.0 * math.sqrt(var[0]) > pf[PF_ZUPT_VETO]:
+        if use[2] != 0 and z[2] - 2.0 * math.sqrt(var[2]) > pf[PF_ZUPT_VETO]:
             ist[IST_ZUPT_VETO_UNTIL] = t_end_ns + pi[PI_CLONE_NS]
         else:
             ist[IST_ZUPT_VETO_UNTIL] = 0
@@ -986,12 +1039,7 @@ def speed_update(
     for i in range(3):
         cols[i] = 15 + 3 * js + i
         cols[3 + i] = 15 + 3 * je + i
-    perp = np.zeros(3)
-    hn = math.sqrt(d[0] * d[0] + d[1] * d[1])
-    if pi[PI_OC] != 0 and hn > 0.0:  # e_z x d / |d_xy|: the yaw rotation of this displacement
-        perp[0] = -d[1] / hn
-        perp[1] = d[0] / hn
-    m, near = _speed_rows(d, z, var, use, win, min_disp, Hs, r, R, perp)
+    m, near = _speed_rows(d, z, var, use, win, min_disp, Hs, r, R)
     if near:
         ist[tc + (TC_CONST_NEAR_ZERO if const else TC_SPEED_NEAR_ZERO)] += 1
     if m == 0:
@@ -1004,10 +1052,10 @@ def speed_update(
     ri = np.zeros(3)
     nis_prior = np.empty(1)
     relin = _speed_iterate(
-        cov_view(fs, pi), cols, d, z, var, use, win, min_disp, Hs, r, R, m, gate, Hi, ri, nis_prior, perp
+        cov_view(fs, pi), cols, d, z, var, use, win, min_disp, Hs, r, R, m, gate, Hi, ri, nis_prior
     )
     if relin > 0:  # gated on the prior innovation already; NIS and statistics stay the prior's
-        res = update_sparse(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
+        res = _update_oc(fs, ist, pf, pi, cols, Hi, ri, R, m, math.inf, kind, out)
         if res == 1:
             st = pi[PI_OFF_STATS]
             fs[st + 3 * kind + 1] += nis_prior[0] - out[0]
@@ -1015,7 +1063,7 @@ def speed_update(
             fs[st + STATS_SIZE - 1] = nis_prior[0]
             out[0] = nis_prior[0]
     else:
-        res = update_sparse(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
+        res = _update_oc(fs, ist, pf, pi, cols, Hs, r, R, m, gate, kind, out)
     return _speed_result(ist, pf, pi, kind, const, recover, res, m, r, out)
 
 

@@ -337,6 +337,7 @@ def test_odometry_tracks_the_simulated_walk(ekf_run: EkfRun) -> None:
 @pytest.mark.dds
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason=(
         "known limitation (README status): a total-speed-only update cannot tell horizontal from "
         "vertical motion, and with the real-like gait the filter puts part of the walk into vertical "

@@ -360,8 +360,8 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
         "observability-constrained transition (Hesch et al. 2014): speed updates gain no yaw information"
     ),
     "zupt_veto_speed_mps": FieldDoc(
-        "a window speed whose 2-sigma lower bound exceeds this skips still ZUPTs until the next window "
-        "(an accelerometer cannot tell a ride at constant velocity from standing)",
+        "a vertical window speed whose 2-sigma lower bound exceeds this skips still ZUPTs until the next "
+        "window (an accelerometer cannot tell a lift ride at constant velocity from standing)",
         0.0,
         1.0e6,
     ),
