@@ -2,9 +2,9 @@
 good speeds, asserted against the simulator's exact truth.
 
 The subset is the first four seeds of three scenarios (120 s each, the product's still
-initialisation). Measured with the default filter (docs/FILTER.md, full study: 10 seeds x 8
-scenarios): exact speeds give final errors of 4-6 % median here against 38-231 % with the constant
-pseudo-speed; the RMS error over the whole track (not only the end point) follows.
+initialisation). Measured with the default filter (docs/FILTER.md has the full study, 10 seeds x 8
+scenarios): exact speeds give final errors of 4.5-8.0 % median here against 40-249 % with the constant
+pseudo-speed, and RMS errors over the whole track (not only the end point) of 2.7-3.7 m against 31-103 m.
 """
 
 from __future__ import annotations
