@@ -12,7 +12,8 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   truth every ``fix_interval_s`` (17 s), speeds ``none`` / ``constant`` / ``cnn`` (CNN speeds from every
   window, delivered at their ``t_end``; ``oracle``: the ground-truth window speeds), then the batch
   smoother of the filter's measurement model (:func:`deep_speed_ins.smoother.reconstruct_path`).
-  ``path_rmse_m``: RMSE of the 3-D position error of the smoothed track over every grid sample with valid ground truth. ZUPTs stay on in all three modes (they are part of the filter);
+  ``path_rmse_m``: RMSE of the 3-D position error of the smoothed track over every grid sample with
+  valid ground truth. ZUPTs stay on in all three modes (they are part of the filter);
   ``ins_only`` is mode ``none`` with the ZUPTs off as well, the paper's pure-INS baseline, and
   ``cnn_no_gate`` mode ``cnn`` with the filter's chi-square gate off (an ablation); the dead reckoning
   is also run without the gate (``dead_reckoning_no_gate``). ``oracle`` is the filter's mode ``cnn``
