@@ -16,7 +16,8 @@ import pytest
 
 from deep_speed_ins import ekf_kernels as kn
 from deep_speed_ins.consistency import StudyConfig, run_study
-from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMode
+from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul, quat_to_euler_rpy
 from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 
@@ -106,3 +107,46 @@ def test_without_updates_the_constraint_changes_nothing(walk: SimRecording) -> N
         out.append(f.covariance(full=True))
     scale = float(np.max(np.abs(out[1])))
     np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-9 * scale)
+
+
+def _noiseless_turns_heading(observability_constrained: bool) -> tuple[float, float, float]:
+    """The easiest case (the set-up of test_ekf_sim's turn test): noiseless IMU, heading from the truth,
+    true window speeds + N(0, 0.1^2). Final yaw error (rad), horizontal error (m), walked distance (m)."""
+    rec = simulate("walk_turns", 60.0, seed=41, config=SimConfig(noise=ImuNoiseConfig.noiseless()))
+    yaw0 = float(quat_to_euler_rpy(rec.orientation_wxyz[100])[2])
+    cfg = EkfConfig(initial_yaw_rad=yaw0, observability_constrained=observability_constrained)
+    f = InsEkf(cfg)
+    t = rec.imu_t_ns
+    hop, win = cfg.clone_interval_ns, cfg.window_ns
+    rng = np.random.default_rng(4)
+    i = 0
+    for te in range((int(t[0]) // hop + 1) * hop, int(t[-1]) + 1, hop):
+        j = int(np.searchsorted(t, te, side="right"))
+        f.on_imu_batch(t[i:j], rec.gyro_rad_s[i:j], rec.accel_mps2[i:j])
+        i = j
+        if f.initialized and te - win >= t[0]:
+            s = float(rec.window_speed_mps(te, cfg.window_s)[0]) + rng.normal() * 0.1
+            f.on_speed(SpeedMeasurement(te - win, te, max(s, 0.0), 0.01))
+    kt = int(np.searchsorted(rec.truth_t_ns, f.t_ns))
+    x = f.nominal_state()
+    yaw_err = float(quat_log(quat_mul(rec.orientation_wxyz[kt], quat_conj(x[6:10])))[2])
+    return yaw_err, float(np.linalg.norm(x[0:2] - rec.position_m[kt, :2])), rec.walked_distance_m()
+
+
+def test_the_constraint_keeps_the_heading_in_the_easiest_case() -> None:
+    """Measured: yaw error 0.018 rad and 3.5 m of 65 m with the constraint; without it the speed updates
+    turn the heading by 0.385 rad (7.3 m) while the gyro alone would keep it within 0.03 rad."""
+    yaw_err, horizontal_m, walked_m = _noiseless_turns_heading(True)
+    assert abs(yaw_err) < 0.05
+    assert horizontal_m < 0.08 * walked_m
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="known (docs/FILTER.md): the default, unconstrained filter's speed updates turn the heading "
+    "by 0.385 rad on this noiseless walk; the constraint that fixes it is opt-in",
+)
+def test_the_default_filter_keeps_the_heading_in_the_easiest_case() -> None:
+    yaw_err, _, _ = _noiseless_turns_heading(False)
+    assert abs(yaw_err) < 0.05
