@@ -446,7 +446,7 @@ def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_reco
 @pytest.mark.faults
 def test_1_khz_for_60_s_counts_every_drop_and_memory_stays_flat(tmp_path: Path, fault_record: Any) -> None:
     duration_s = 60.0
-    # Repeated once, like the 100 Hz run, when a node's accounting misses messages: in two of five runs
+    # Repeated once, like the 100 Hz run, when a node's accounting misses messages: in three of five runs
     # of this session one node stopped receiving for its last ~30 s ("no IMU input for 32 s") with Fast
     # DDS reporting no loss, the open problem of the README's status. Both runs are printed.
     for attempt in range(1, LOAD_ATTEMPTS + 1):
