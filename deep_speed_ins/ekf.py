@@ -155,6 +155,12 @@ class EkfConfig:
       after a straight stretch the cross-track velocity is unobserved, and at the next turn the
       first-order step on the chord norm overshoots (0.77 m/s of velocity change for a 0.2 m/s
       innovation where the iterated step is 0.16 m/s); gate and NIS use the prior innovation.
+    * ``zupt_veto_speed_mps``: a window whose vertical speed's 2-sigma lower bound exceeds it skips the
+      still ZUPTs until the next window (a lift at constant velocity looks still to the accelerometer);
+      ``divergence_*``: at a clone instant, a non-finite state, a faster speed or a larger bias restarts
+      velocity and biases from their priors (counted in ``divergence_resets``; never in mode ``none``);
+      ``observability_constrained`` (opt-in): the yaw nullspace is kept out of the speed updates
+      (Hesch et al. 2014). ``math.inf`` turns the veto or a divergence check off. See docs/FILTER.md.
     * ``speed_min_displacement_m``: a speed component whose predicted window displacement is shorter is
       skipped (its Jacobian direction is undefined near zero); ``zupt_speed_threshold_mps``: a window
       speed below it also applies a ZUPT (sigma ``speed_zupt_sigma_mps``) at ``t_end``.
