@@ -286,7 +286,10 @@ def test_live_odometry_agrees_with_the_offline_replay(run: NodesRun) -> None:
     bit: measured 0-8 cm final over this 22 m walk, 0 when the node's batches reproduce the replay's
     numbers. The last row of a hop (10 ms before the next window end) agrees to 1 mm when that hop's
     speed arrived within the hop and no decision flipped yet: measured 64-100 % of hops. In-flight rows
-    lack one update, up to about 0.5 m here (RMS over all rows 0.005-0.11 m)."""
+    lack one update, up to about 0.5 m here (RMS over all rows 0.005-0.11 m alone, 0.25 m with a max of
+    1.28 m in a loaded CI run, where speeds arrived hops late): how far they stray depends on the
+    machine's latency, so that RMS is printed, not asserted. Asserted: the runs end together, and most
+    hop ends (settled rows) agree to centimetres."""
     assert run.live_fallbacks == 0, "the speed node fell more than 10 s behind: the machine is overloaded"
     live, offline = run.live_odom, run.offline_odom
     diff = np.linalg.norm(live.position_m - offline.position_m, axis=1)
@@ -309,7 +312,8 @@ def test_live_odometry_agrees_with_the_offline_replay(run: NodesRun) -> None:
     )
     details = {k: {f: v[f] for f in wanted if f in v} for k, v in run.statuses.items()}
     assert float(diff[-1]) < 0.2, details
-    assert rms < 0.2
+    # A filter that diverged from the replay (not merely lagging it) misses this on most hop ends.
+    assert float(np.median(diff[hop_last])) < 0.05, details
 
 
 @pytest.mark.dds

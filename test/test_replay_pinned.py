@@ -1,0 +1,83 @@
+"""Replay output pinned byte for byte: the demo walk and an imported ADVIO sequence, replayed with the
+shipped model (``speed_mode`` cnn) and with the constant pseudo-speed, must write exactly the messages
+they wrote when the pins were taken. A refactor that moves code must leave these digests alone; a change
+that means to alter the filter's output re-pins them and says why in its commit.
+
+The digest covers every message's topic, receive stamp and serialized bytes (CDR), in bag order, so
+container metadata (file names, write times) does not enter it. The pins hold on the x86-64 CPU that
+runs this project's CI with the pinned torch and numba; another CPU family may round differently."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+from conftest import shared_data_dir
+from rosbags.rosbag2 import Reader
+
+from deep_speed_ins.bag_io import write_recording
+from deep_speed_ins.commands.demo import DEMO_DURATION_S, DEMO_SCENARIO
+from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.importers import import_advio
+from deep_speed_ins.model_file import default_model_path
+from deep_speed_ins.replay import ReplayOptions, replay_bag
+from deep_speed_ins.simulator import simulate
+
+DEMO_PINS = {
+    "cnn": "c2d63f4368852683b0bdce56ec54266834039a76c20de8f72048e9dcffbd9812",
+    "constant": "c49df955e95bf958f89307a0e21db1ff2a773dbb929ca287ea891cbe5ae91e95",
+}
+ADVIO_SEQUENCE = "advio-05"
+ADVIO_PINS = {
+    "cnn": "1f9002121238e47a5c7da32dcb6ac64a252265d69acddd3803392524ead93ba0",
+    "constant": "679606a44c78f6c13773fd51f6a353a07af46ef2ef4d832d07cb75af0450cdf3",
+}
+
+
+def bag_digest(bag: Path) -> str:
+    """SHA-256 over (topic, stamp, serialized bytes) of every message in ``bag``, in bag order."""
+    h = hashlib.sha256()
+    with Reader(bag) as reader:
+        for conn, stamp_ns, raw in reader.messages():
+            h.update(conn.topic.encode())
+            h.update(int(stamp_ns).to_bytes(8, "little", signed=True))
+            h.update(len(raw).to_bytes(8, "little"))
+            h.update(bytes(raw))
+    return h.hexdigest()
+
+
+def _require_model() -> None:
+    try:
+        default_model_path()
+    except ModelFileError as err:
+        pytest.skip(f"no shipped model: {err}")
+
+
+@pytest.fixture(scope="module")
+def demo_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bag = tmp_path_factory.mktemp("pinned") / "walk.mcap"
+    write_recording(bag, simulate(DEMO_SCENARIO, DEMO_DURATION_S, seed=0), storage="mcap")
+    return bag
+
+
+@pytest.mark.parametrize("mode", sorted(DEMO_PINS))
+def test_demo_replay_is_byte_identical_to_its_pin(demo_bag: Path, tmp_path: Path, mode: str) -> None:
+    _require_model()
+    replay_bag(demo_bag, tmp_path / "out", ReplayOptions(speed_mode=mode))
+    assert bag_digest(tmp_path / "out") == DEMO_PINS[mode]
+
+
+@pytest.fixture(scope="module")
+def advio_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bag = tmp_path_factory.mktemp("pinned") / f"{ADVIO_SEQUENCE}.mcap"
+    import_advio(shared_data_dir() / "advio" / ADVIO_SEQUENCE, bag)
+    return bag
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("mode", sorted(ADVIO_PINS))
+def test_advio_replay_is_byte_identical_to_its_pin(advio_bag: Path, tmp_path: Path, mode: str) -> None:
+    _require_model()
+    replay_bag(advio_bag, tmp_path / "out", ReplayOptions(speed_mode=mode))
+    assert bag_digest(tmp_path / "out") == ADVIO_PINS[mode]
