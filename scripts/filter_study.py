@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Run the filter consistency study (deep_speed_ins.consistency) and write its JSON and Markdown tables.
+"""Run the filter consistency study (deep_speed_ins.evaluation.consistency) and write its JSON and Markdown
+tables.
 
     scripts/filter_study.py [--seeds 10] [--duration-s 120] [--speeds exact cnn] [--scenarios ...]
                             [--ekf '{"field": value}'] --json OUT.json [--markdown OUT.md]
@@ -16,7 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from deep_speed_ins.consistency import (
+from deep_speed_ins.ekf.filter import EkfConfig
+from deep_speed_ins.evaluation.consistency import (
     DEFAULT_SPEED_SOURCES,
     SPEED_SOURCES,
     StudyConfig,
@@ -24,8 +26,7 @@ from deep_speed_ins.consistency import (
     run_study,
     summarize,
 )
-from deep_speed_ins.ekf import EkfConfig
-from deep_speed_ins.simulator import SCENARIOS
+from deep_speed_ins.sim.simulator import SCENARIOS
 
 
 def main() -> int:

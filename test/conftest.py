@@ -86,9 +86,9 @@ def _warm_filter_kernels(request: pytest.FixtureRequest) -> None:
         return
     if not any("dds" in item.keywords for item in request.session.items):
         return
-    from deep_speed_ins.ekf import EkfConfig
-    from deep_speed_ins.imu_stream import ImuStreamConfig
-    from deep_speed_ins.pipeline import warm_up
+    from deep_speed_ins.ekf.filter import EkfConfig
+    from deep_speed_ins.imu.stream import ImuStreamConfig
+    from deep_speed_ins.pipeline.core import warm_up
 
     warm_up(ImuStreamConfig(), EkfConfig())
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     STORAGES,
@@ -27,7 +27,7 @@ from deep_speed_ins.bag_io import (
 )
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.geometry import quat_conj, quat_rotate
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins import bag_io
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags import bag_io
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,

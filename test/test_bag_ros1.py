@@ -2,8 +2,8 @@
 
 The ROS 1 bags are written independently of the package's encoders (``rosbags.rosbag1.Writer``, messages
 built and serialised with the ROS 1 Noetic type store, ``Header.seq`` counting up:
-:func:`deep_speed_ins.fault_corpus.write_ros1_recording`); the rosbag2 twins are written with
-:class:`~deep_speed_ins.bag_io.BagWriter`. The damaged-bag corpus of the ROS 1 format is in
+:func:`support.fault_corpus.write_ros1_recording`); the rosbag2 twins are written with
+:class:`~deep_speed_ins.bags.bag_io.BagWriter`. The damaged-bag corpus of the ROS 1 format is in
 ``test_faults_bags.py``.
 """
 
@@ -16,10 +16,11 @@ import pytest
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.typesys import Stores, get_typestore
+from support.fault_corpus import write_ros1_recording
 from test_replay_harness import OraclePredictor
 
 from deep_speed_ins import cli
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_TWIST_STAMPED,
@@ -39,12 +40,11 @@ from deep_speed_ins.bag_io import (
     summarize_bag,
     write_recording,
 )
-from deep_speed_ins.datasets import load_bag
+from deep_speed_ins.data.datasets import load_bag
 from deep_speed_ins.errors import BagError
-from deep_speed_ins.evaluation import load_recording
-from deep_speed_ins.fault_corpus import write_ros1_recording
-from deep_speed_ins.replay import ReplayOptions, ReplaySummary, replay_bag
-from deep_speed_ins.simulator import SimRecording, simulate
+from deep_speed_ins.evaluation.experiments import load_recording
+from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 _UNKNOWN_TYPE = "vendor_msgs/msg/RawImu"
 _UNKNOWN_MSGDEF = "float64[6] values\n"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from deep_speed_ins import cli
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
     read_imu,
@@ -20,7 +20,7 @@ from deep_speed_ins.bag_io import (
     read_speed,
     summarize_bag,
 )
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, simulate
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,4 +1,5 @@
-"""The filter consistency study (deep_speed_ins.consistency) on a subset: what the filter must do with
+"""The filter consistency study (deep_speed_ins.evaluation.consistency) on a subset: what the filter must do
+with
 good speeds, asserted against the simulator's exact truth.
 
 The subset is the first four seeds of three scenarios (120 s each, the product's still
@@ -14,7 +15,8 @@ import math
 import numpy as np
 import pytest
 
-from deep_speed_ins.consistency import (
+from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.evaluation.consistency import (
     RunResult,
     StudyConfig,
     exact_speeds,
@@ -22,8 +24,7 @@ from deep_speed_ins.consistency import (
     run_study,
     summarize,
 )
-from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.simulator import simulate
+from deep_speed_ins.sim.simulator import simulate
 
 SCENARIOS = ("mixed", "stairs", "elevator")
 SEEDS = (0, 1, 2, 3)

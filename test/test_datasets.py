@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins.datasets import (
+from deep_speed_ins.data.datasets import (
     UNKNOWN_MODE,
     WindowingConfig,
     WindowSet,

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins import ekf_kernels as kn
-from deep_speed_ins.ekf import (
+from deep_speed_ins.ekf import kernels as kn
+from deep_speed_ins.ekf.filter import (
     EkfConfig,
     InsEkf,
     MeasurementResult,

@@ -14,11 +14,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from deep_speed_ins import ekf_kernels as kn
-from deep_speed_ins.consistency import StudyConfig, run_study
-from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf import kernels as kn
+from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.evaluation.consistency import StudyConfig, run_study
 from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul, quat_to_euler_rpy
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def _analytic_nullspace(f: InsEkf) -> np.ndarray:
 
 def _yaw_nees(observability_constrained: bool) -> list[float]:
     """Time-mean yaw NEES of five 120 s walks with turns, exact window speeds (sigma 0.1), the
-    product's still initialisation (:mod:`deep_speed_ins.consistency`)."""
+    product's still initialisation (:mod:`deep_speed_ins.evaluation.consistency`)."""
     cfg = StudyConfig(
         scenarios=("walk_turns",),
         seeds=tuple(range(5)),

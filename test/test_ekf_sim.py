@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from deep_speed_ins.ekf import (
+from deep_speed_ins.ekf.filter import (
     EkfConfig,
     InsEkf,
     SpeedMeasurement,
@@ -22,8 +22,8 @@ from deep_speed_ins.ekf import (
     chi2_quantile,
 )
 from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul, quat_to_euler_rpy
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 
 def _noise(**changes: float) -> ImuNoiseConfig:

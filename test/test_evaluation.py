@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins.datasets import mode_intervals
-from deep_speed_ins.ekf import SpeedMeasurement
+from deep_speed_ins.data.datasets import mode_intervals
+from deep_speed_ins.ekf.filter import SpeedMeasurement
 from deep_speed_ins.errors import DataError
-from deep_speed_ins.evaluation import (
+from deep_speed_ins.evaluation.experiments import (
     EXTRA_PATH_MODES,
     PATH_MODES,
     EvalConfig,
@@ -26,16 +26,16 @@ from deep_speed_ins.evaluation import (
     recording_from_arrays,
     run_evaluation,
 )
-from deep_speed_ins.geometry import quat_to_euler_rpy
-from deep_speed_ins.metrics import (
+from deep_speed_ins.evaluation.metrics import (
     absolute_trajectory_error_m,
     path_length_m,
     rotate_yaw,
     start_yaw_alignment_rad,
 )
-from deep_speed_ins.model_file import default_model_path, read_metadata
-from deep_speed_ins.simulator import MODE_NAMES, ImuNoiseConfig, SimConfig, SimRecording, simulate
-from deep_speed_ins.training import TrainConfig
+from deep_speed_ins.geometry import quat_to_euler_rpy
+from deep_speed_ins.sim.simulator import MODE_NAMES, ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.speed.model_file import default_model_path, read_metadata
+from deep_speed_ins.speed.training import TrainConfig
 
 _NS = 1_000_000_000
 SIM_START_NS = 100 * _NS
@@ -358,7 +358,7 @@ def test_cross_validation_never_evaluates_a_sequence_with_its_own_model(
 
 
 def test_cli_evaluates_a_simulated_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from deep_speed_ins.bag_io import write_recording
+    from deep_speed_ins.bags.bag_io import write_recording
     from deep_speed_ins.cli import main
 
     bag = tmp_path / "walk_bag"

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from conftest import shared_data_dir
 
-from deep_speed_ins.datasets import resolve_data_dir
-from deep_speed_ins.evaluation import EvalConfig, load_recording, run_evaluation
+from deep_speed_ins.data.datasets import resolve_data_dir
+from deep_speed_ins.evaluation.experiments import EvalConfig, load_recording, run_evaluation
 
 pytestmark = pytest.mark.shared_data
 

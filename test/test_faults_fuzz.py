@@ -1,6 +1,6 @@
 """Fault suite (issue #8): fuzzed IMU and speed streams through the core pipelines, ``replay`` and the nodes.
 
-The faulted streams come from :mod:`deep_speed_ins.fault_injection` (seeded), which also says what
+The faulted streams come from :mod:`support.fault_injection` (seeded), which also says what
 every counter must end at; the tests hold the pipelines to those numbers exactly, check that every
 output is finite, that nothing is interpolated across a gap, and that the velocity covariance grows
 over each gap and comes back down after it.
@@ -14,9 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from deep_speed_ins.ekf import EkfConfig, SpeedMeasurement, SpeedMode
-from deep_speed_ins.fault_injection import (
+from support.fault_injection import (
     FAULT_CLEAN,
     FAULT_DUPLICATE,
     FAULT_NON_FINITE,
@@ -29,10 +27,12 @@ from deep_speed_ins.fault_injection import (
     SpeedMessages,
     inject_faults,
 )
-from deep_speed_ins.imu_stream import COUNTER_NAMES
-from deep_speed_ins.pipeline import OdometryBatch, OdometryPipeline, SpeedPipeline
-from deep_speed_ins.replay import NODE_STREAM_DEFAULTS
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+
+from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
+from deep_speed_ins.imu.stream import COUNTER_NAMES
+from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline
+from deep_speed_ins.replay.bag_replay import NODE_STREAM_DEFAULTS
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 STREAM = NODE_STREAM_DEFAULTS
 EKF = EkfConfig(speed_mode=SpeedMode.CNN)
@@ -240,8 +240,8 @@ def test_fuzzed_streams_through_the_core_pipelines(faulted: FaultedStreams, faul
     assert np.count_nonzero(f.imu.orientation_fault == ORIENTATION_ZERO) > 0
     assert np.count_nonzero(f.imu.orientation_fault == ORIENTATION_GARBAGE) > 0
 
-    from deep_speed_ins.inference import SpeedEstimator
-    from deep_speed_ins.model_file import default_model_path
+    from deep_speed_ins.speed.inference import SpeedEstimator
+    from deep_speed_ins.speed.model_file import default_model_path
 
     estimator = SpeedEstimator.load(
         default_model_path(),
@@ -330,7 +330,7 @@ class FaultyModel:
 def write_imu_bag(path: Path, f: FaultedStreams, *, garbage_orientation: bool) -> None:
     """The IMU messages in delivery order (log time: the newest stamp so far, so readers keep the
     order of duplicates and swapped pairs), orientation fields as faulted or all clean."""
-    from deep_speed_ins.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, imu_message
+    from deep_speed_ins.bags.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, imu_message
 
     imu = f.imu
     log_ns = np.maximum.accumulate(imu.t_ns)
@@ -352,10 +352,10 @@ def write_imu_bag(path: Path, f: FaultedStreams, *, garbage_orientation: bool) -
 
 @pytest.mark.faults
 def test_fuzzed_bag_through_replay(faulted: FaultedStreams, tmp_path: Path, fault_record: Any) -> None:
-    from deep_speed_ins.bag_io import read_odometry, read_speed
-    from deep_speed_ins.inference import SpeedEstimator
-    from deep_speed_ins.model_file import default_model_path
-    from deep_speed_ins.replay import ReplayOptions, replay_bag
+    from deep_speed_ins.bags.bag_io import read_odometry, read_speed
+    from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+    from deep_speed_ins.speed.inference import SpeedEstimator
+    from deep_speed_ins.speed.model_file import default_model_path
 
     f = faulted
     model = SpeedEstimator.load(default_model_path(), num_threads=1)
@@ -619,7 +619,7 @@ def test_fuzzed_streams_over_dds_into_both_nodes(
 
 def test_fault_injection_is_seeded_and_validates_its_config() -> None:
     from deep_speed_ins.errors import ConfigError
-    from deep_speed_ins.imu_stream import ImuStreamConfig
+    from deep_speed_ins.imu.stream import ImuStreamConfig
 
     noise = ImuNoiseConfig(dropout_probability=0.0)  # dropouts would make rejected samples gaps
     rec = simulate("walk_stops", 60.0, seed=1, config=SimConfig(imu_rate_hz=IMU_RATE_HZ, noise=noise))

@@ -41,9 +41,9 @@ import pytest
 from test_nodes_harness import REPO_ROOT, NodeProcess, RosTester, Status, child_env, node_command, wait_until
 
 from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.model_file import default_model_path
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.nodes.conversions import stamp_to_ns
+from deep_speed_ins.speed.model_file import default_model_path
 
 FEEDER = Path(__file__).resolve()
 LOAD_ATTEMPTS = 2
@@ -60,7 +60,7 @@ RSS_GROWTH_LIMIT_MB = 20.0
 
 def walk_on_grid(rate_hz: float, duration_s: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A simulated walk (starts standing) resampled to ``rate_hz``: gyro ``(n, 3)``, accel ``(n, 3)``."""
-    from deep_speed_ins.simulator import simulate
+    from deep_speed_ins.sim.simulator import simulate
 
     rec = simulate("walk_stops", duration_s + 1.0, seed=seed)
     n = round(duration_s * rate_hz)

@@ -14,9 +14,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.fault_injection import expected_grid
 from test_replay_harness import walk, write_looped_bag
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_IMU,
     TOPIC_IMU,
     BagWriter,
@@ -26,8 +27,7 @@ from deep_speed_ins.bag_io import (
     read_odometry,
     read_speed,
 )
-from deep_speed_ins.fault_injection import expected_grid
-from deep_speed_ins.replay import NODE_STREAM_DEFAULTS, ReplayOptions, replay_bag
+from deep_speed_ins.replay.bag_replay import NODE_STREAM_DEFAULTS, ReplayOptions, replay_bag
 
 S = 1_000_000_000
 LAPS = 3

@@ -11,7 +11,8 @@ from conftest import shared_data_dir
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.gait_stats import (
+from deep_speed_ins.geometry import rotmat_exp
+from deep_speed_ins.sim.gait_stats import (
     STATISTIC_NAMES,
     Quartiles,
     frame_windows,
@@ -19,8 +20,7 @@ from deep_speed_ins.gait_stats import (
     pure_window_mask,
     window_statistics,
 )
-from deep_speed_ins.geometry import rotmat_exp
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, simulate
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 RATE_HZ = 100.0
 N = 200

@@ -12,7 +12,7 @@ from conftest import shared_data_dir
 from test_replay_harness import raw_messages
 
 from deep_speed_ins import cli
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_TWIST_STAMPED,
     TOPIC_GROUND_TRUTH,
@@ -23,13 +23,13 @@ from deep_speed_ins.bag_io import (
     summarize_bag,
     typestore,
 )
-from deep_speed_ins.datasets import WindowingConfig, load_advio_sequence
+from deep_speed_ins.data.datasets import WindowingConfig, load_advio_sequence
+from deep_speed_ins.data.importers import TOPIC_ACCEL, TOPIC_GYRO, import_advio, y_up_to_z_up
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.geometry import quat_conj, quat_mul
-from deep_speed_ins.importers import TOPIC_ACCEL, TOPIC_GYRO, import_advio, y_up_to_z_up
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.replay import ReplayOptions, replay_bag
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 _Q_X90 = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu_stream import (
+from deep_speed_ins.imu.stream import (
     COUNTER_NAMES,
     ImuSamples,
     ImuStream,

@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.inference import SpeedEstimator
-from deep_speed_ins.model_file import load_model, read_metadata, save_model, weights_sha256
-from deep_speed_ins.speed_model import DefaultSpeedNet, DefaultSpeedNetConfig, Normalization, PaperSpeedNet
+from deep_speed_ins.speed.inference import SpeedEstimator
+from deep_speed_ins.speed.model_file import load_model, read_metadata, save_model, weights_sha256
+from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig, Normalization, PaperSpeedNet
 
 HYPER = {"window_samples": 200, "width": 16, "depth": 3, "kernel": 5, "hidden": 16}
 NORM = Normalization(0.8, 5.7, 0.9, 0.6, 9.9, 1.8)
@@ -222,7 +222,7 @@ def test_predict_validates_input(tmp_path: Path) -> None:
 def test_default_model_path_search(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
 
-    from deep_speed_ins import model_file
+    from deep_speed_ins.speed import model_file
 
     checkout = tmp_path / "checkout" / "models"
     prefix = tmp_path / "prefix"

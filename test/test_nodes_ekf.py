@@ -45,11 +45,11 @@ from test_nodes_harness import (
     wait_subscribed,
 )
 
-from deep_speed_ins.ekf import EkfConfig, InsEkf, OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.nodes.conversions import ns_to_stamp, stamp_to_ns
-from deep_speed_ins.simulator import SimRecording, simulate
+from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 EKF_NODE = "deep_speed_ins.nodes.ekf_node"
 HOP_NS = 500_000_000

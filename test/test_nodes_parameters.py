@@ -11,9 +11,9 @@ import pytest
 import yaml
 from rcl_interfaces.msg import ParameterType
 
-from deep_speed_ins.ekf import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu_stream import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStreamConfig
 from deep_speed_ins.nodes.parameters import (
     EKF_DERIVED_FIELDS,
     EKF_NODE_SPECS,

@@ -42,12 +42,12 @@ from test_nodes_harness import (
     wait_until,
 )
 
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig, ImuWindow
-from deep_speed_ins.inference import SpeedEstimator, SpeedPrediction
-from deep_speed_ins.model_file import DEFAULT_MODEL_FILENAME, save_model
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig, ImuWindow
 from deep_speed_ins.nodes.conversions import stamp_to_ns
-from deep_speed_ins.simulator import SimRecording, simulate
-from deep_speed_ins.speed_model import DefaultSpeedNet, DefaultSpeedNetConfig, PaperSpeedNet
+from deep_speed_ins.sim.simulator import SimRecording, simulate
+from deep_speed_ins.speed.inference import SpeedEstimator, SpeedPrediction
+from deep_speed_ins.speed.model_file import DEFAULT_MODEL_FILENAME, save_model
+from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig, PaperSpeedNet
 
 SPEED_NODE = "deep_speed_ins.nodes.speed_node"
 HOP_NS = 500_000_000

@@ -1,4 +1,5 @@
-"""Offline replay (deep_speed_ins.replay, ``deep-speed-ins replay``): output layout, accuracy with true
+"""Offline replay (deep_speed_ins.replay.bag_replay, ``deep-speed-ins replay``): output layout, accuracy with
+true
 speeds, determinism, chunking invariance, split and looped inputs, bad and damaged bags, Ctrl-C."""
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from test_replay_harness import (
 )
 
 from deep_speed_ins import cli
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_IMU,
     STORAGES,
     TOPIC_GROUND_TRUTH,
@@ -34,12 +35,12 @@ from deep_speed_ins.bag_io import (
     read_speed,
     summarize_bag,
 )
-from deep_speed_ins.ekf import SpeedMeasurement
+from deep_speed_ins.ekf.filter import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.geometry import quat_to_rotmat
-from deep_speed_ins.pipeline import OdometryPipeline
-from deep_speed_ins.replay import ReplayOptions, replay_bag
-from deep_speed_ins.simulator import SimRecording
+from deep_speed_ins.pipeline.core import OdometryPipeline
+from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+from deep_speed_ins.sim.simulator import SimRecording
 
 HOP_NS = 500_000_000
 
@@ -395,8 +396,8 @@ def test_replay_speed_messages_are_byte_for_byte_the_speed_nodes() -> None:
     """The replay's fast encoder writes exactly what speed_node publishes for the same measurement."""
     from rclpy.serialization import serialize_message
 
-    from deep_speed_ins.bag_io import MSGTYPE_SPEED, encode_speed_batch, speed_message, typestore
-    from deep_speed_ins.ekf import SpeedMeasurement
+    from deep_speed_ins.bags.bag_io import MSGTYPE_SPEED, encode_speed_batch, speed_message, typestore
+    from deep_speed_ins.ekf.filter import SpeedMeasurement
     from deep_speed_ins.nodes.conversions import speed_measurement_to_msg
 
     t_end = np.array([1_700_000_002_000_000_000, 1_700_000_002_500_000_000], dtype=np.int64)

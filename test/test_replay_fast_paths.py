@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from test_replay_harness import OraclePredictor, walk
 
-from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.pipeline import OdometryBatch, OdometryPipeline, SpeedPipeline
-from deep_speed_ins.simulator import SimRecording
+from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline
+from deep_speed_ins.sim.simulator import SimRecording
 
 STREAM = ImuStreamConfig(max_stream_lag_s=1.0)
 FIELDS = [f.name for f in dataclasses.fields(OdometryBatch)]

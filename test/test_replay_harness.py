@@ -19,7 +19,7 @@ import pytest
 from numpy.typing import NDArray
 from rosbags.rosbag2 import Reader
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
@@ -31,15 +31,15 @@ from deep_speed_ins.bag_io import (
     encode_odometry_batch,
     encode_vector_batch,
 )
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 F32 = NDArray[np.float32]
 
 
 @dataclass(frozen=True)
 class Prediction:
-    """The fields of :class:`deep_speed_ins.inference.SpeedPrediction`."""
+    """The fields of :class:`deep_speed_ins.speed.inference.SpeedPrediction`."""
 
     speed_mps: F32
     variance_mps2: F32
@@ -102,8 +102,8 @@ def tiny_model(path: Path, seed: int = 0) -> Path:
     """A small untrained default network saved as a model file at ``path``."""
     import torch
 
-    from deep_speed_ins.model_file import save_model
-    from deep_speed_ins.speed_model import DefaultSpeedNet, DefaultSpeedNetConfig
+    from deep_speed_ins.speed.model_file import save_model
+    from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig
 
     config = DefaultSpeedNetConfig(window_samples=200, width=8, depth=2, kernel=5, hidden=8)
     torch.manual_seed(seed)
@@ -219,7 +219,7 @@ def test_oracle_predicts_the_true_window_speed() -> None:
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_bag_builders_round_trip(tmp_path: Path, storage: str) -> None:
-    from deep_speed_ins.bag_io import read_imu, read_odometry
+    from deep_speed_ins.bags.bag_io import read_imu, read_odometry
 
     rec = walk(3.0)
     bag = write_imu_bag(tmp_path / "b", rec, storage)

@@ -1,4 +1,4 @@
-"""The shared processing chains (deep_speed_ins.pipeline): equal to the filter's own API, batch = per
+"""The shared processing chains (deep_speed_ins.pipeline.core): equal to the filter's own API, batch = per
 sample, the speed latency model, the cnn fallback, clock resets, decimation, the device rotation."""
 
 from __future__ import annotations
@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 from test_replay_harness import OraclePredictor, walk
 
-from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.pipeline import (
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.pipeline.core import (
     OdometryBatch,
     OdometryPipeline,
     SpeedPipeline,
     odometry_from_states,
 )
-from deep_speed_ins.simulator import SimRecording
+from deep_speed_ins.sim.simulator import SimRecording
 
 STREAM = ImuStreamConfig(max_stream_lag_s=1.0)
 FIELDS = [f.name for f in dataclasses.fields(OdometryBatch)]

@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 from conftest import shared_data_dir
 
-from deep_speed_ins.datasets import (
+from deep_speed_ins.data.datasets import (
     WindowingConfig,
     load_aalto_sequence,
     load_advio_sequence,
     resolve_data_dir,
 )
-from deep_speed_ins.inference import SpeedEstimator
-from deep_speed_ins.metrics import rmse
-from deep_speed_ins.model_file import default_model_path
+from deep_speed_ins.evaluation.metrics import rmse
+from deep_speed_ins.speed.inference import SpeedEstimator
+from deep_speed_ins.speed.model_file import default_model_path
 
 pytestmark = pytest.mark.shared_data
 CFG = WindowingConfig(hop_s=0.5)

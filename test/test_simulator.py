@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_rotate, roll_pitch_from_accel
-from deep_speed_ins.simulator import (
+from deep_speed_ins.sim.simulator import (
     MODE_ELEVATOR,
     MODE_NAMES,
     MODE_STAIRS,
@@ -356,7 +356,7 @@ def test_other_rates_and_ten_minutes_are_fast() -> None:
 
 
 def test_stairs_have_their_own_gait_and_the_truth_stays_exact() -> None:
-    from deep_speed_ins.gait_stats import frame_windows, window_statistics
+    from deep_speed_ins.sim.gait_stats import frame_windows, window_statistics
 
     cfg = SimConfig(
         imu_rate_hz=400.0,  # finite differences of the truth: truncation error ~h^4

@@ -11,12 +11,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from deep_speed_ins import smoother
-from deep_speed_ins.ekf import EkfConfig, ForwardRecord, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf import smoother
+from deep_speed_ins.ekf.filter import EkfConfig, ForwardRecord, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.smoother import SmoothedTrajectory, reconstruct_path, rts_smooth
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_exp, quat_from_rotmat, quat_to_rotmat
-from deep_speed_ins.simulator import MODE_STANDING, ImuNoiseConfig, SimConfig, SimRecording, simulate
-from deep_speed_ins.smoother import SmoothedTrajectory, reconstruct_path, rts_smooth
+from deep_speed_ins.sim.simulator import MODE_STANDING, ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 FIX_EVERY_S = 17.0
 
@@ -406,7 +406,8 @@ def test_factor_jacobians_match_numeric(which: str) -> None:
 def test_importing_the_smoother_does_not_import_gtsam() -> None:
     code = (
         "import sys\n"
-        "import deep_speed_ins.smoother, deep_speed_ins.evaluation, deep_speed_ins.pipeline\n"
+        "import deep_speed_ins.ekf.smoother, deep_speed_ins.evaluation.experiments\n"
+        "import deep_speed_ins.pipeline.core\n"
         "assert 'gtsam' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

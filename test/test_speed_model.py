@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.speed_model import (
+from deep_speed_ins.speed.network import (
     DefaultSpeedNet,
     DefaultSpeedNetConfig,
     PaperSpeedNet,

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from support.strapdown import StrapdownResult, integrate_strapdown, strapdown_step
 
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_exp, quat_log, quat_mul, quat_rotate
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
-from deep_speed_ins.strapdown import StrapdownResult, integrate_strapdown, strapdown_step
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 
 def _noiseless(rate_hz: float = 100.0, jitter_s: float = 0.0, dropout: float = 0.0) -> SimConfig:

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from deep_speed_ins.datasets import WindowingConfig, WindowSet, concat_window_sets, load_simulation
+from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, concat_window_sets, load_simulation
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.evaluation.metrics import coverage, fit_variance_scale, regression_summary, rmse
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.inference import SpeedEstimator
-from deep_speed_ins.metrics import coverage, fit_variance_scale, regression_summary, rmse
-from deep_speed_ins.simulator import simulate
-from deep_speed_ins.training import (
+from deep_speed_ins.sim.simulator import simulate
+from deep_speed_ins.speed.inference import SpeedEstimator
+from deep_speed_ins.speed.training import (
     TrainConfig,
     augment_windows,
     compute_normalization,
@@ -46,7 +46,7 @@ def test_rotating_the_device_frame_leaves_labels_unchanged_and_rotates_windows()
     rec = simulate("walk_stops", 20.0, seed=3)
     r = quat_to_rotmat(quat_from_euler_rpy(0.7, -1.1, 2.5))
     base = load_simulation(rec, config=WIN)
-    from deep_speed_ins.datasets import windows_from_arrays
+    from deep_speed_ins.data.datasets import windows_from_arrays
 
     rotated = windows_from_arrays(
         "rot",

@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.model_file import default_model_path, save_model
-from deep_speed_ins.speed_model import DefaultSpeedNet
+from deep_speed_ins.speed.model_file import default_model_path, save_model
+from deep_speed_ins.speed.network import DefaultSpeedNet
 
 __all__ = ["bench_model_path", "save_untrained_model"]
 

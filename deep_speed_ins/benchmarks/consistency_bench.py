@@ -1,4 +1,4 @@
-"""The filter consistency study (:mod:`deep_speed_ins.consistency`) at its default size: every
+"""The filter consistency study (:mod:`deep_speed_ins.evaluation.consistency`) at its default size: every
 scenario x 10 seeds x 120 s with exact, CNN and constant speeds (about 2-3 min on 2 cores).
 
 Returns the headline numbers per speed source (``consistency_<source>_<figure>``); the full report, every
@@ -13,7 +13,7 @@ import json
 import time
 from pathlib import Path
 
-from deep_speed_ins.consistency import StudyConfig, render_markdown, run_study, summarize
+from deep_speed_ins.evaluation.consistency import StudyConfig, render_markdown, run_study, summarize
 
 __all__ = ["run"]
 

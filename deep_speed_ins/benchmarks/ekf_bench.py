@@ -27,8 +27,8 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins import ekf_kernels as kn
-from deep_speed_ins.ekf import (
+from deep_speed_ins.ekf import kernels as kn
+from deep_speed_ins.ekf.filter import (
     EkfConfig,
     InsEkf,
     SpeedMeasurement,
@@ -38,7 +38,7 @@ from deep_speed_ins.ekf import (
     propagation_jacobian,
     speed_measurement,
 )
-from deep_speed_ins.simulator import ImuNoiseConfig, SimConfig, simulate
+from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 __all__ = ["run"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from deep_speed_ins.benchmarks.bench_model import bench_model_path
-from deep_speed_ins.inference import SpeedEstimator
+from deep_speed_ins.speed.inference import SpeedEstimator
 
 __all__ = ["BATCH", "run"]
 

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from deep_speed_ins.benchmarks.bench_model import bench_model_path
-from deep_speed_ins.simulator import simulate
+from deep_speed_ins.sim.simulator import simulate
 
 __all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "run"]
 

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from deep_speed_ins.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, encode_imu_batch
+from deep_speed_ins.bags.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, encode_imu_batch
 from deep_speed_ins.benchmarks.bench_model import save_untrained_model
-from deep_speed_ins.simulator import simulate
+from deep_speed_ins.sim.simulator import simulate
 
 __all__ = ["LONG_S", "REPEATS", "SHORT_S", "replay_child", "run", "write_imu_bag"]
 
@@ -73,8 +73,8 @@ def replay_child(
 ) -> dict[str, float]:
     """In the benchmark's child process: warm up, replay ``bag`` ``repeats`` times, report the best
     time, every time and the peak memory."""
-    from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415
-    from deep_speed_ins.replay import ReplayOptions, replay_bag  # noqa: PLC0415
+    from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag  # noqa: PLC0415
+    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415
 
     estimator = SpeedEstimator.load(model, num_threads=1) if model else _untrained_estimator(out_dir)
     options = ReplayOptions(speed_mode="cnn")
@@ -100,14 +100,14 @@ def replay_child(
 
 
 def _untrained_estimator(tmp: Path) -> Any:
-    from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415
+    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415
 
     return SpeedEstimator.load(save_untrained_model(tmp), num_threads=1)
 
 
 def _shipped_model() -> str | None:
     from deep_speed_ins.errors import ModelFileError  # noqa: PLC0415
-    from deep_speed_ins.model_file import default_model_path  # noqa: PLC0415
+    from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
 
     try:
         return str(default_model_path())

@@ -12,7 +12,8 @@
 3. Runs the constant-pseudo-speed baseline (offline replay, ``speed_mode`` constant) into
    ``OUT/baseline_constant.mcap``, and the oracle (the same offline replay given the simulator's exact
    window speeds, total, horizontal and vertical, with sigma
-   :data:`~deep_speed_ins.evaluation.ORACLE_SIGMA_MPS`, at every window end the CNN run got a speed
+   :data:`~deep_speed_ins.evaluation.experiments.ORACLE_SIGMA_MPS`, at every window end the CNN run got a
+   speed
    for: the bound any speed model can give this filter) into ``OUT/baseline_oracle.mcap``.
 4. Writes ``OUT/demo.png`` (trajectory and speed against the ground truth, matplotlib Agg) and
    ``OUT/summary.json``, and prints the errors: speed RMSE of the CNN against the true window speeds,
@@ -45,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,
     TOPIC_ODOM,
@@ -60,14 +61,14 @@ from deep_speed_ins.bag_io import (
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
 from deep_speed_ins.errors import BagError, DeepSpeedInsError
-from deep_speed_ins.evaluation import ORACLE_SIGMA_MPS, oracle_measurements
+from deep_speed_ins.evaluation.experiments import ORACLE_SIGMA_MPS, oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
-from deep_speed_ins.replay import ReplayOptions, ReplaySummary, replay_bag
-from deep_speed_ins.simulator import MODE_NAMES, SimRecording, simulate
+from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
-    from deep_speed_ins.ekf import SpeedMeasurement
+    from deep_speed_ins.ekf.filter import SpeedMeasurement
 
 __all__ = [
     "BASELINE_BAG_NAME",

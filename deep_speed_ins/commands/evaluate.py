@@ -9,7 +9,7 @@ filter), and dead reckoning with the CNN and the oracle speeds.
 ``--cross-validate`` trains one model per leave-sequences-out fold (cached in ``--fold-cache``) so no
 sequence is evaluated by a model that trained on it; without it the model file is used and sequences
 of its training pool are flagged ``in_sample``. The report's keys are documented in
-:mod:`deep_speed_ins.evaluation`.
+:mod:`deep_speed_ins.evaluation.experiments`.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def register(subparsers: Subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``evaluate``; returns the process exit status."""
     from deep_speed_ins.errors import ConfigError  # noqa: PLC0415
-    from deep_speed_ins.evaluation import EvalConfig, run_evaluation  # noqa: PLC0415
+    from deep_speed_ins.evaluation.experiments import EvalConfig, run_evaluation  # noqa: PLC0415
 
     start = time.perf_counter()
 
@@ -90,8 +90,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--folds must be >= 2, got {args.folds}")
     train_config: Any = None
     if args.cross_validate and args.train_epochs is not None:
-        from deep_speed_ins.model_file import default_model_path, read_metadata  # noqa: PLC0415
-        from deep_speed_ins.training import TrainConfig  # noqa: PLC0415
+        from deep_speed_ins.speed.model_file import default_model_path, read_metadata  # noqa: PLC0415
+        from deep_speed_ins.speed.training import TrainConfig  # noqa: PLC0415
 
         stored = dict(
             read_metadata(args.model or default_model_path()).get("training", {}).get("config") or {}

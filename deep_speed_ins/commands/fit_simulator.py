@@ -1,6 +1,6 @@
 """``deep-speed-ins fit-simulator [--data DIR] [--out JSON]``: fit the simulator's gait to real walks.
 
-Measures the gait statistics of :mod:`deep_speed_ins.gait_stats` per motion mode on the real recordings
+Measures the gait statistics of :mod:`deep_speed_ins.sim.gait_stats` per motion mode on the real recordings
 (ADVIO + Aalto under ``--data``, default ``../shared/data`` or ``$DEEP_SPEED_INS_DATA``; ARKit speeds,
 2 s windows at hop 0.5 s, only windows whose start, middle and end carry the same ``labels.csv`` mode)
 and on simulated ``walk_turns`` (walking) and ``stairs`` (stairs) recordings, then fits the simulator:
@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.datasets import (
+from deep_speed_ins.data.datasets import (
     WindowingConfig,
     WindowSet,
     concat_window_sets,
@@ -46,7 +46,7 @@ from deep_speed_ins.datasets import (
     resolve_data_dir,
 )
 from deep_speed_ins.errors import ConfigError, DataError
-from deep_speed_ins.gait_stats import (
+from deep_speed_ins.sim.gait_stats import (
     STATISTIC_NAMES,
     ModeGaitStats,
     WindowStatistics,
@@ -54,7 +54,7 @@ from deep_speed_ins.gait_stats import (
     pure_window_mask,
     window_statistics,
 )
-from deep_speed_ins.simulator import SimConfig, simulate
+from deep_speed_ins.sim.simulator import SimConfig, simulate
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers

@@ -1,6 +1,6 @@
 """``deep-speed-ins import``: a real recording (ADVIO, Aalto) to a bag (``/imu``, ``/ground_truth/odom``).
 
-The conversion is :mod:`deep_speed_ins.importers` (how ADVIO's separate accelerometer and gyroscope
+The conversion is :mod:`deep_speed_ins.data.importers` (how ADVIO's separate accelerometer and gyroscope
 streams are aligned, frames, covariances). The module is ``import_cmd`` because ``import`` is a keyword.
 """
 
@@ -10,8 +10,8 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deep_speed_ins.bag_io import STORAGES
-from deep_speed_ins.importers import SOURCES, import_recording
+from deep_speed_ins.bags.bag_io import STORAGES
+from deep_speed_ins.data.importers import SOURCES, import_recording
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers

@@ -18,7 +18,7 @@ is discovered).
 
 After the last message, play waits (up to a second) for reliable subscribers to acknowledge before it
 shuts down, so the final messages are not lost at teardown. The bag is read a chunk at a time
-(:class:`~deep_speed_ins.bag_io.BagStream`). rclpy is imported only when the command runs. Ctrl-C
+(:class:`~deep_speed_ins.bags.bag_io.BagStream`). rclpy is imported only when the command runs. Ctrl-C
 (SIGINT) stops playing and exits 0. A bag that cannot be read, a topic that is not in it or a message
 type this ROS environment cannot publish exit 2 with one line.
 """
@@ -34,9 +34,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from deep_speed_ins.bag_io import BagStream
+from deep_speed_ins.bags.bag_io import BagStream
 from deep_speed_ins.commands import positive_float
 from deep_speed_ins.errors import BagError
+from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
@@ -47,7 +48,6 @@ CLOCK_TOPIC = "/clock"
 DEFAULT_CLOCK_HZ = 40.0
 _QUEUE_DEPTH = 1000
 _CHUNK = 256
-_NS_PER_S = 1_000_000_000
 _SLEEP_MAX_S = 0.05
 _LINGER_S = 1.0
 MAX_MESSAGES_PER_S = 10_000.0
@@ -267,13 +267,13 @@ def _play_once(
                     t0_wall = time.monotonic()
                     next_clock = t0_wall
                 # Never a burst: behind schedule, at most MAX_MESSAGES_PER_S (see the module docstring).
-                target = max(t0_wall + (msg.log_ns - t0_bag) / _NS_PER_S / rate, last_sent + _MIN_SPACING_S)
+                target = max(t0_wall + (msg.log_ns - t0_bag) / NS_PER_S / rate, last_sent + _MIN_SPACING_S)
                 while True:
                     now = time.monotonic()
                     if clock_pub is not None and now >= next_clock:
-                        played_ns = t0_bag + round((now - t0_wall) * rate * _NS_PER_S)
+                        played_ns = t0_bag + round((now - t0_wall) * rate * NS_PER_S)
                         clock = clock_type()
-                        clock.clock.sec, clock.clock.nanosec = divmod(min(played_ns, msg.log_ns), _NS_PER_S)
+                        clock.clock.sec, clock.clock.nanosec = divmod(min(played_ns, msg.log_ns), NS_PER_S)
                         clock_pub.publish(clock)
                         next_clock += clock_period_s
                         if next_clock < now:  # fell behind (a busy machine): no burst of clocks

@@ -1,8 +1,10 @@
-"""``deep-speed-ins replay``: run the nodes' processing (:mod:`deep_speed_ins.pipeline`) over a bag offline.
+"""``deep-speed-ins replay``: run the nodes' processing (:mod:`deep_speed_ins.pipeline.core`) over a bag
+offline.
 
 Writes ``/speed`` and ``/odom`` (and, with ``--include-inputs``, the input topics) to a new bag, as fast
 as the machine allows and deterministically, reading and writing a chunk at a time
-(:mod:`deep_speed_ins.replay`). Prints a summary (duration, distance, messages in and out, rejections
+(:mod:`deep_speed_ins.replay.bag_replay`). Prints a summary (duration, distance, messages in and out,
+rejections
 by reason, warnings) and optionally writes it as JSON.
 
 Exit status: 0 when the whole bag was replayed; 2 with one error line when the bag cannot be read
@@ -18,11 +20,16 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deep_speed_ins.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.commands import positive_float
-from deep_speed_ins.ekf import SpeedMode
+from deep_speed_ins.ekf.filter import SpeedMode
 from deep_speed_ins.errors import BagError
-from deep_speed_ins.replay import ReplayOptions, load_parameter_files, options_from_parameters, replay_bag
+from deep_speed_ins.replay.bag_replay import (
+    ReplayOptions,
+    load_parameter_files,
+    options_from_parameters,
+    replay_bag,
+)
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers

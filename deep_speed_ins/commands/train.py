@@ -84,7 +84,7 @@ def _protocols(text: str) -> list[str]:
 
 
 def _load(args: argparse.Namespace, windowing: Any) -> Any:
-    from deep_speed_ins.datasets import (  # noqa: PLC0415
+    from deep_speed_ins.data.datasets import (  # noqa: PLC0415
         WindowSet,
         concat_window_sets,
         discover_sequences,
@@ -142,8 +142,8 @@ def _command_line() -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``train``; returns the process exit status."""
-    from deep_speed_ins.datasets import WindowingConfig  # noqa: PLC0415
-    from deep_speed_ins.training import TrainConfig, run_training  # noqa: PLC0415
+    from deep_speed_ins.data.datasets import WindowingConfig  # noqa: PLC0415
+    from deep_speed_ins.speed.training import TrainConfig, run_training  # noqa: PLC0415
 
     start = time.perf_counter()
 

@@ -43,8 +43,9 @@ from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from sensor_msgs.msg import Imu
 
-from deep_speed_ins.ekf import OdometryEstimate, SpeedMeasurement
-from deep_speed_ins.imu_stream import ImuWindow
+from deep_speed_ins.ekf.filter import OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.imu.stream import ImuWindow
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "UNKNOWN_VARIANCE",
@@ -63,19 +64,18 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-_NS_PER_S = 1_000_000_000
 UNKNOWN_VARIANCE = -1.0
 """Variance written for a speed component the model does not provide (its value is NaN)."""
 
 
 def stamp_to_ns(stamp: Time) -> int:
     """``builtin_interfaces/Time`` -> integer nanoseconds."""
-    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def ns_to_stamp(t_ns: int) -> Time:
     """Integer nanoseconds -> ``builtin_interfaces/Time`` (``nanosec`` in ``[0, 1e9)``)."""
-    sec, nanosec = divmod(int(t_ns), _NS_PER_S)
+    sec, nanosec = divmod(int(t_ns), NS_PER_S)
     return Time(sec=sec, nanosec=nanosec)
 
 
@@ -151,7 +151,7 @@ def speed_to_msg(
 
 
 def speed_measurement_to_msg(measurement: SpeedMeasurement, frame_id: str) -> TwistWithCovarianceStamped:
-    """The speed message of a :class:`~deep_speed_ins.ekf.SpeedMeasurement` (what the speed pipeline
+    """The speed message of a :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` (what the speed pipeline
     produces; ``header.stamp`` = its ``t_end_ns``), the layout of :func:`speed_to_msg`."""
     m = measurement
     msg = TwistWithCovarianceStamped()
@@ -176,7 +176,8 @@ def _known(value: float, variance: float) -> bool:
 
 
 def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) -> SpeedMeasurement:
-    """A speed message -> :class:`~deep_speed_ins.ekf.SpeedMeasurement` for ``(t_end - window_ns, t_end]``.
+    """A speed message -> :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` for ``(t_end - window_ns,
+    t_end]``.
 
     A component carrying the "not provided" marker (value NaN, variance negative: -1) is None in the
     measurement. Everything else, the total speed included, is passed through as is and validated by
@@ -201,7 +202,7 @@ def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) ->
 
 
 def estimate_to_odometry(estimate: OdometryEstimate, frame_id: str, child_frame_id: str) -> Odometry:
-    """:class:`~deep_speed_ins.ekf.OdometryEstimate` -> ``nav_msgs/Odometry`` (REP-103 covariances).
+    """:class:`~deep_speed_ins.ekf.filter.OdometryEstimate` -> ``nav_msgs/Odometry`` (REP-103 covariances).
 
     Pose in ``frame_id`` (position, ``q_nb``), twist in ``child_frame_id`` (body velocity and rate).
     """

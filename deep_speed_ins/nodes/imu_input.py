@@ -4,9 +4,10 @@
 ``accel`` (``AccelStamped`` / ``Vector3Stamped``) and ``gyro`` (``TwistStamped`` / ``Vector3Stamped``),
 all with SensorDataQoS (best effort) and a configurable depth, and remappable. Each message is turned
 into arrays (header stamp, never arrival time) and pushed into the node's processing chain, a
-:class:`~deep_speed_ins.pipeline.SpeedPipeline` or :class:`~deep_speed_ins.pipeline.OdometryPipeline`
+:class:`~deep_speed_ins.pipeline.core.SpeedPipeline` or
+:class:`~deep_speed_ins.pipeline.core.OdometryPipeline`
 (the code the offline replay runs too), which applies the device-to-body rotation and feeds its
-:class:`~deep_speed_ins.imu_stream.ImuStream` (validation, resampling, counters). The owner's
+:class:`~deep_speed_ins.imu.stream.ImuStream` (validation, resampling, counters). The owner's
 ``on_output`` then processes what the chain produced. A backward stamp jump that the stream treats as a
 clock reset (a looped bag) calls ``on_time_reset`` first.
 
@@ -46,7 +47,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu
 
-from deep_speed_ins.imu_stream import ImuStream
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.nodes.conversions import accel_msg_to_arrays, gyro_msg_to_arrays, imu_msg_to_arrays
 from deep_speed_ins.nodes.diagnostics import LEVEL_OK, LEVEL_WARN, RateMeter, make_status
 from deep_speed_ins.nodes.parameters import InputConfig
@@ -200,7 +201,7 @@ class MissingCounter:
 
 
 class ImuSink(Protocol):
-    """Where the IMU goes: the push methods and the stream of a :mod:`deep_speed_ins.pipeline` chain."""
+    """Where the IMU goes: the push methods and the stream of a :mod:`deep_speed_ins.pipeline.core` chain."""
 
     @property
     def stream(self) -> ImuStream: ...

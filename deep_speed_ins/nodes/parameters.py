@@ -2,11 +2,12 @@
 
 Every ROS parameter of ``speed_node`` and ``ekf_node`` is a field of a frozen, validated dataclass:
 
-* :class:`~deep_speed_ins.imu_stream.ImuStreamConfig` (both nodes; ``rate_hz``, ``window_s``, ``hop_s``,
+* :class:`~deep_speed_ins.imu.stream.ImuStreamConfig` (both nodes; ``rate_hz``, ``window_s``, ``hop_s``,
   ``max_gap_s`` are the SHARED parameters of ``config/deep_speed_ins.yaml``),
 * :class:`InputConfig` (both nodes: input topics, message types, device-to-body rotation, diagnostics),
 * :class:`SpeedNodeConfig` (``speed_node``: model file, threads, backlog),
-* :class:`~deep_speed_ins.ekf.EkfConfig` (``ekf_node``; ``rate_hz`` and ``window_s`` come from the shared
+* :class:`~deep_speed_ins.ekf.filter.EkfConfig` (``ekf_node``; ``rate_hz`` and ``window_s`` come from the
+shared
   parameters and ``clone_interval_s`` is ``hop_s``, so they are not separate parameters),
 * :class:`EkfNodeConfig` (``ekf_node``: frames, publishing, TF, speed timeout).
 
@@ -40,10 +41,10 @@ import numpy as np
 from numpy.typing import NDArray
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
-from deep_speed_ins.ekf import EkfConfig
+from deep_speed_ins.ekf.filter import EkfConfig
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu_stream import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStreamConfig
 
 if TYPE_CHECKING:
     from rclpy.node import Node

@@ -71,7 +71,8 @@ from rosbags.typesys.store import Typestore
 
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.geometry import quat_conj, quat_rotate
-from deep_speed_ins.simulator import SimRecording
+from deep_speed_ins.sim.simulator import SimRecording
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "MSGTYPE_ACCEL_STAMPED",
@@ -133,7 +134,6 @@ _SUFFIXES = {".mcap": "mcap", ".db3": "sqlite3"}
 STORAGE_ROS1 = "rosbag1"
 """The storage name of a ROS 1 bag (read only; never an output storage)."""
 _ROS1_MAGIC = b"#ROSBAG V2.0\n"
-_NS_PER_S = 1_000_000_000
 _UNKNOWN_VARIANCE = -1.0
 
 # What a corrupt or truncated bag makes rosbags raise besides its own errors.
@@ -232,7 +232,7 @@ class BagSummary:
     @property
     def duration_s(self) -> float:
         """Time from the first to the last message."""
-        return max(0, self.end_ns - self.start_ns) / _NS_PER_S
+        return max(0, self.end_ns - self.start_ns) / NS_PER_S
 
     def count(self, topic: str) -> int:
         """Messages on ``topic`` (0 when absent)."""
@@ -246,7 +246,7 @@ class BagSummary:
 def _stamp(t_ns: int) -> Message:
     if t_ns < 0:
         raise BagError(f"stamps must be non-negative nanoseconds, got {t_ns}")
-    sec, nanosec = divmod(int(t_ns), _NS_PER_S)
+    sec, nanosec = divmod(int(t_ns), NS_PER_S)
     return typestore().types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
 
 
@@ -264,7 +264,7 @@ def _quaternion(q_wxyz: FloatArray) -> Message:
 
 
 def _stamp_ns(header: Message) -> int:
-    return int(header.stamp.sec) * _NS_PER_S + int(header.stamp.nanosec)
+    return int(header.stamp.sec) * NS_PER_S + int(header.stamp.nanosec)
 
 
 def imu_message(
@@ -748,7 +748,7 @@ def write_recording(
     *,
     ground_truth_every: int = 1,
 ) -> BagSummary:
-    """Write a :class:`deep_speed_ins.simulator.SimRecording` to a new bag and summarise it.
+    """Write a :class:`deep_speed_ins.sim.simulator.SimRecording` to a new bag and summarise it.
 
     ``/imu``: the measured samples (header stamp = ``imu_t_ns``, frame ``imu_link``, covariance diagonal
     = the white-noise variance of the noise model). ``/ground_truth/odom``: every
@@ -1609,13 +1609,13 @@ def _encode_rows(t_ns: IntArray, strings: Sequence[str], doubles: FloatArray) ->
     n, k = doubles.shape
     if t_ns.shape != (n,):
         raise BagError(f"encode: {t_ns.shape[0]} stamps for {n} messages")
-    if n and (t_ns.min() < 0 or t_ns.max() // _NS_PER_S >= 2**31):
+    if n and (t_ns.min() < 0 or t_ns.max() // NS_PER_S >= 2**31):
         raise BagError("encode: stamps must be non-negative and below 2**31 s")
     prefix, off = _strings_layout(strings)
     width = 4 + off + 8 * k
     rows = np.empty((n, width), dtype=np.uint8)  # every byte is written below
     rows[:, 0:4] = np.frombuffer(_CDR_LE, dtype=np.uint8)
-    sec, nanosec = np.divmod(t_ns, _NS_PER_S)
+    sec, nanosec = np.divmod(t_ns, NS_PER_S)
     rows[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(n, 4)
     rows[:, 8:12] = nanosec.astype("<u4").view(np.uint8).reshape(n, 4)
     rows[:, 12 : 4 + off] = np.frombuffer(prefix, dtype=np.uint8)
@@ -1676,7 +1676,7 @@ def _decode_rows(raws: Raws, n_strings: int, n_doubles: int) -> DecodedVectors |
     nanosec = np.ascontiguousarray(rows[:, 8:12]).view("<u4").reshape(n).astype(np.int64)
     values = np.ascontiguousarray(rows[:, 4 + off :]).view("<f8").reshape(n, n_doubles).astype(np.float64)
     frame = strings[0] if strings else ""
-    return DecodedVectors(sec * _NS_PER_S + nanosec, values, frame, np.arange(n, dtype=np.int64), n)
+    return DecodedVectors(sec * NS_PER_S + nanosec, values, frame, np.arange(n, dtype=np.int64), n)
 
 
 def _decode_fallback(

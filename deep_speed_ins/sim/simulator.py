@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_normalize, quat_rotate
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "HOLDING_STYLES",
@@ -115,7 +116,6 @@ _JITTER_COMPONENTS = 3
 _JITTER_FREQ_RANGE_HZ = (0.1, 1.0)
 _GAIT_VARIABILITY_FREQ_RANGE_HZ = (0.3, 1.5)
 _MAX_JITTER_FRACTION = 0.45
-_NS_PER_S = 1_000_000_000
 
 
 CADENCE_INTERCEPT_HZ = 1.091
@@ -201,7 +201,7 @@ class SimConfig:
     walking_speed_mps: float = 1.141
     step_frequency_hz: float | None = None
     holding: str = "auto"
-    start_time_ns: int = 1_700_000_000 * _NS_PER_S
+    start_time_ns: int = 1_700_000_000 * NS_PER_S
     bounce_amplitude_m: float = 0.0114
     bounce_harmonic_ratio: float = 0.048
     sway_amplitude_m: float = 0.0152
@@ -305,7 +305,7 @@ class SimSegment:
     @property
     def duration_s(self) -> float:
         """Length of the segment in seconds."""
-        return (self.end_ns - self.start_ns) / _NS_PER_S
+        return (self.end_ns - self.start_ns) / NS_PER_S
 
 
 @dataclass(frozen=True, eq=False)
@@ -377,7 +377,7 @@ class SimRecording:
     @property
     def duration_s(self) -> float:
         """Time from the first to the last truth instant."""
-        return float(self.truth_t_ns[-1] - self.truth_t_ns[0]) / _NS_PER_S
+        return float(self.truth_t_ns[-1] - self.truth_t_ns[0]) / NS_PER_S
 
     def position_at(self, t_ns: NDArray[np.int64] | int) -> FloatArray:
         """Truth position (m) at ``t_ns`` ``(k,)`` -> ``(k, 3)``; exact on truth instants, linear between.
@@ -398,7 +398,7 @@ class SimRecording:
         """``p(t_end) - p(t_end - window_s)`` for window ends ``(k,)`` -> ``(k, 3)``."""
         _check("window_s", window_s, 1e-3, 3600.0)
         t_end = np.atleast_1d(np.asarray(t_end_ns, dtype=np.int64))
-        window_ns = round(window_s * _NS_PER_S)
+        window_ns = round(window_s * NS_PER_S)
         return self.position_at(t_end) - self.position_at(t_end - window_ns)
 
     def window_speed_mps(self, t_end_ns: NDArray[np.int64] | int, window_s: float) -> FloatArray:
@@ -430,7 +430,7 @@ class SimRecording:
 
         Each truth interval ``[t_k, t_k+1)`` counts for the mode of its first sample.
         """
-        dt_s = np.diff(self.truth_t_ns).astype(np.float64) / _NS_PER_S
+        dt_s = np.diff(self.truth_t_ns).astype(np.float64) / NS_PER_S
         totals = np.bincount(self.mode[:-1], weights=dt_s, minlength=len(MODE_NAMES))
         return {name: float(totals[i]) for i, name in enumerate(MODE_NAMES)}
 
@@ -968,9 +968,9 @@ def simulate(
 
     m = round(duration_s * rate) + 1
     k = np.arange(m, dtype=np.int64)
-    rel_ns = np.round(k * (_NS_PER_S / rate)).astype(np.int64)
+    rel_ns = np.round(k * (NS_PER_S / rate)).astype(np.int64)
     truth_t_ns = cfg.start_time_ns + rel_ns
-    t_s = rel_ns.astype(np.float64) / _NS_PER_S
+    t_s = rel_ns.astype(np.float64) / NS_PER_S
     kin = motion.kinematics(t_s)
     walker = motion.walker_position(t_s)
     f_truth = _specific_force(kin.orientation_wxyz, kin.acceleration_mps2, cfg.gravity_mps2)
@@ -992,11 +992,11 @@ def simulate(
     accel_white = rng_noise.standard_normal((m, 3)) * noise.accel_noise_std_mps2(rate)
     gyro_white = rng_noise.standard_normal((m, 3)) * noise.gyro_noise_std_rad_s(rate)
 
-    meas_rel_ns = rel_ns + np.round(jitter_s * _NS_PER_S).astype(np.int64)
+    meas_rel_ns = rel_ns + np.round(jitter_s * NS_PER_S).astype(np.int64)
     if np.array_equal(meas_rel_ns, rel_ns):
         gyro_true, f_meas_true = kin.angular_rate_body_rad_s, f_truth
     else:
-        kin_meas = motion.kinematics(meas_rel_ns.astype(np.float64) / _NS_PER_S)
+        kin_meas = motion.kinematics(meas_rel_ns.astype(np.float64) / NS_PER_S)
         gyro_true = kin_meas.angular_rate_body_rad_s
         f_meas_true = _specific_force(kin_meas.orientation_wxyz, kin_meas.acceleration_mps2, cfg.gravity_mps2)
     index = np.flatnonzero(keep).astype(np.int64)
@@ -1006,10 +1006,10 @@ def simulate(
     end_ns = int(rel_ns[-1])
     segments: list[SimSegment] = []
     for i, s in enumerate(segs):
-        start = round(float(motion.bounds_s[i]) * _NS_PER_S)
+        start = round(float(motion.bounds_s[i]) * NS_PER_S)
         if start > end_ns:
             break
-        stop = min(round(float(motion.bounds_s[i + 1]) * _NS_PER_S), end_ns)
+        stop = min(round(float(motion.bounds_s[i + 1]) * NS_PER_S), end_ns)
         mode = _KIND_TABLE[s.kind][0]
         segments.append(SimSegment(s.kind, mode, cfg.start_time_ns + start, cfg.start_time_ns + stop))
 

@@ -1,6 +1,6 @@
 """``SpeedEstimator``: batched IMU windows in, speed and variance out (torch, CPU, no rclpy).
 
-The estimator loads a verified model file (:mod:`deep_speed_ins.model_file`) and runs it under
+The estimator loads a verified model file (:mod:`deep_speed_ins.speed.model_file`) and runs it under
 ``torch.inference_mode()`` on the CPU with a fixed number of intra-op threads.
 
 Batch invariance: the CPU kernels round differently for different batch sizes (a window predicted
@@ -30,8 +30,8 @@ import torch
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.model_file import load_model
-from deep_speed_ins.speed_model import NUM_CHANNELS, SpeedOutput
+from deep_speed_ins.speed.model_file import load_model
+from deep_speed_ins.speed.network import NUM_CHANNELS, SpeedOutput
 
 __all__ = ["BATCH_WINDOWS", "SpeedEstimator", "SpeedPrediction"]
 
@@ -93,7 +93,8 @@ class SpeedEstimator:
         expected_window_s: float | None = None,
         expected_rate_hz: float | None = None,
     ) -> SpeedEstimator:
-        """Load and verify the model file at ``path`` (see :func:`deep_speed_ins.model_file.load_model`)."""
+        """Load and verify the model file at ``path`` (see
+        :func:`deep_speed_ins.speed.model_file.load_model`)."""
         loaded = load_model(path, expected_window_s=expected_window_s, expected_rate_hz=expected_rate_hz)
         return cls(loaded.model, loaded.metadata, num_threads=num_threads)
 

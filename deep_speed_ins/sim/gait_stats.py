@@ -24,7 +24,7 @@ rotation of the device frame (they use only norms and the gravity-aligned decomp
 :func:`window_statistics` computes them per window; :func:`mode_statistics` summarises them per motion
 mode (median and quartiles, :class:`ModeGaitStats`). :func:`frame_windows` cuts a uniform stream with a
 per-sample mode label into windows whose samples all share one mode; :func:`pure_window_mask` does the
-same for windows that only carry the mode at their midpoint (``deep_speed_ins.datasets.WindowSet``).
+same for windows that only carry the mode at their midpoint (``deep_speed_ins.data.datasets.WindowSet``).
 """
 
 from __future__ import annotations

@@ -4,14 +4,14 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
 
 * **speed**: the model's window speeds against the ground-truth labels (windows at hop ``hop_s``
   = 0.5 s, the node's hop, labelled and screened exactly like training by
-  :func:`deep_speed_ins.datasets.windows_from_arrays`): RMSE, the baselines (constant 0.75 m/s and the
+  :func:`deep_speed_ins.data.datasets.windows_from_arrays`): RMSE, the baselines (constant 0.75 m/s and the
   training mean), RMSE per motion mode (``labels.csv``), and the share of errors within 1 and 2 sigma.
 * **path** (the fix-point experiment of Cortés et al., MLSP 2018): the IMU through
-  :class:`~deep_speed_ins.imu_stream.ImuStream` onto the 100 Hz grid, the filter started from the
+  :class:`~deep_speed_ins.imu.stream.ImuStream` onto the 100 Hz grid, the filter started from the
   ground truth at the first sample the ground truth covers, position fixes sampled from the ground
   truth every ``fix_interval_s`` (17 s), speeds ``none`` / ``constant`` / ``cnn`` (CNN speeds from every
   window, delivered at their ``t_end``; ``oracle``: the ground-truth window speeds), then the batch
-  smoother of the filter's measurement model (:func:`deep_speed_ins.smoother.reconstruct_path`).
+  smoother of the filter's measurement model (:func:`deep_speed_ins.ekf.smoother.reconstruct_path`).
   ``path_rmse_m``: RMSE of the 3-D position error of the smoothed track over every grid sample with
   valid ground truth. ZUPTs stay on in all three modes (they are part of the filter);
   ``ins_only`` is mode ``none`` with the ZUPTs off as well, the paper's pure-INS baseline, and
@@ -28,7 +28,7 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   ``dead_reckoning_oracle``: the same with the oracle speeds (its own start-yaw alignment).
 
 Initial state. The ground-truth orientations of ADVIO/Aalto are not in the IMU frame (see
-:mod:`deep_speed_ins.datasets`), so they are never used: roll and pitch come from the mean
+:mod:`deep_speed_ins.data.datasets`), so they are never used: roll and pitch come from the mean
 accelerometer over the first ``init_still_s``, the position from the ground truth, the velocity zero
 when the recording starts standing, else the ground truth's central difference over 0.5 s. "Starts
 standing" (``init_still``): the ground truth moves less than ``still_speed_mps`` * ``init_still_s``
@@ -38,10 +38,11 @@ of several ADVIO sequences start with ``walking`` while the person still stands)
 grid instant with valid ground truth (so the ARKit start-up jump of the Aalto recordings is skipped).
 The yaw is found by aligning the first ``align_distance_m`` metres of travel: a dead-reckoning pass with yaw 0
 (and zero horizontal velocity) is rotated about the vertical onto the ground truth
-(:func:`deep_speed_ins.metrics.start_yaw_alignment_rad`); every run then starts with that yaw (and the
+(:func:`deep_speed_ins.evaluation.metrics.start_yaw_alignment_rad`); every run then starts with that yaw (and
+the
 full ground-truth velocity). The dead-reckoning numbers therefore use the ground truth of the first
 ``align_distance_m`` metres for the heading, and nothing after it. The filter is the node's
-(:class:`~deep_speed_ins.ekf.EkfConfig` defaults, chi-square gating included) with the window and hop
+(:class:`~deep_speed_ins.ekf.filter.EkfConfig` defaults, chi-square gating included) with the window and hop
 of the model and ``initial_yaw_sigma_rad``.
 
 Ground truth: ADVIO ``iphone/arkit.csv`` (``ground_truth="arkit"``, the label source of the shipped
@@ -53,8 +54,8 @@ no path error is counted there.
 Models. Without cross-validation one model file is used for every sequence, and each sequence is flagged
 ``in_sample`` when the model's metadata lists it among its training sequences. With
 :func:`prepare_fold_models` (``--cross-validate``), one model per leave-sequences-out fold
-(:func:`deep_speed_ins.training.sequence_folds`) is trained like the shipped model's cross-validation
-(the same :class:`~deep_speed_ins.training.TrainConfig`, windows at hop 0.2 s, early stopping on
+(:func:`deep_speed_ins.speed.training.sequence_folds`) is trained like the shipped model's cross-validation
+(the same :class:`~deep_speed_ins.speed.training.TrainConfig`, windows at hop 0.2 s, early stopping on
 held-out training sequences, per-fold variance scale) and cached under ``fold_cache_dir`` keyed by the
 fold's sequences and the training configuration; each sequence is evaluated only with the model of the
 fold that held it out.
@@ -114,7 +115,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins import __version__
-from deep_speed_ins.datasets import (
+from deep_speed_ins.data.datasets import (
     WindowingConfig,
     WindowSet,
     concat_window_sets,
@@ -123,17 +124,18 @@ from deep_speed_ins.datasets import (
     window_speed_labels,
     windows_from_arrays,
 )
-from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import ConfigError, DataError
-from deep_speed_ins.geometry import quat_from_euler_rpy, roll_pitch_from_accel
-from deep_speed_ins.imu_stream import ImuStream
-from deep_speed_ins.metrics import (
+from deep_speed_ins.evaluation.metrics import (
     absolute_trajectory_error_m,
     coverage,
     path_length_m,
     rmse,
     start_yaw_alignment_rad,
 )
+from deep_speed_ins.geometry import quat_from_euler_rpy, roll_pitch_from_accel
+from deep_speed_ins.imu.stream import ImuStream
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "CONSTANT_BASELINE_MPS",
@@ -174,9 +176,8 @@ EXTRA_PATH_MODES: tuple[str, ...] = ("ins_only", "cnn_no_gate", "oracle")
 filter's mode ``cnn`` fed the ground-truth window speeds (:func:`oracle_speeds`), the bound any speed
 model can give this filter."""
 _FILTER_MODE = {"ins_only": "none", "cnn_no_gate": "cnn", "oracle": "cnn"}
-"""The filter's :class:`~deep_speed_ins.ekf.SpeedMode` of each path mode not named like one."""
-_NS_PER_S = 1_000_000_000
-_CHUNK_NS = 10 * _NS_PER_S
+"""The filter's :class:`~deep_speed_ins.ekf.filter.SpeedMode` of each path mode not named like one."""
+_CHUNK_NS = 10 * NS_PER_S
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -272,7 +273,7 @@ class Recording:
     @property
     def duration_s(self) -> float:
         """Span of the grid samples."""
-        return float(self.imu_t_ns[-1] - self.imu_t_ns[0]) / _NS_PER_S if self.imu_t_ns.size else 0.0
+        return float(self.imu_t_ns[-1] - self.imu_t_ns[0]) / NS_PER_S if self.imu_t_ns.size else 0.0
 
 
 # ------------------------------------------------------------------------------------------ loading
@@ -421,7 +422,7 @@ def load_recording(
     cfg = config or EvalConfig()
     root = Path(path)
     if _is_bag(root):
-        from deep_speed_ins.bag_io import read_imu, read_odometry  # noqa: PLC0415 (rosbags is heavy)
+        from deep_speed_ins.bags.bag_io import read_imu, read_odometry  # noqa: PLC0415 (rosbags is heavy)
 
         imu = read_imu(root, imu_topic)
         odom = read_odometry(root, pose_topic)
@@ -474,11 +475,11 @@ def truth_valid_mask(rec: Recording, t_ns: I64, config: EvalConfig) -> NDArray[n
     ok = (t_ns >= tt[0]) & (t_ns <= tt[-1])
     i = np.clip(np.searchsorted(tt, t_ns, side="left"), 1, tt.size - 1)
     dt_ns = np.diff(tt).astype(np.float64)
-    ok &= dt_ns[i - 1] <= config.max_truth_gap_s * _NS_PER_S
+    ok &= dt_ns[i - 1] <= config.max_truth_gap_s * NS_PER_S
     step = np.linalg.norm(np.diff(rec.truth_position_m, axis=0), axis=1)
-    bad = np.flatnonzero(step > config.max_step_speed_mps * np.maximum(dt_ns, 1.0) / _NS_PER_S)
+    bad = np.flatnonzero(step > config.max_step_speed_mps * np.maximum(dt_ns, 1.0) / NS_PER_S)
     if bad.size:
-        margin = round(config.jump_margin_s * _NS_PER_S)
+        margin = round(config.jump_margin_s * NS_PER_S)
         lo = tt[bad] - margin
         hi = tt[bad + 1] + margin
         # instants inside any [lo, hi]: more interval starts than ends at or before them
@@ -536,7 +537,7 @@ def initial_state(rec: Recording, config: EvalConfig) -> InitialState:
         stop = min(
             stop, int(np.searchsorted(rec.imu_t_ns, rec.imu_t_ns[start] + round(config.max_path_s * 1e9)))
         )
-    if (rec.imu_t_ns[stop - 1] - rec.imu_t_ns[start]) < 10 * _NS_PER_S:
+    if (rec.imu_t_ns[stop - 1] - rec.imu_t_ns[start]) < 10 * NS_PER_S:
         raise DataError(f"{rec.name}: less than 10 s of IMU with ground truth")
     n_still = max(2, round(config.init_still_s * 100.0))
     acc = rec.accel_mps2[start : start + n_still]
@@ -555,7 +556,7 @@ def initial_state(rec: Recording, config: EvalConfig) -> InitialState:
     lo = max(t0 - half, int(rec.truth_t_ns[0]))
     hi = min(t0 + half, int(rec.truth_t_ns[-1]))
     pl, ph = _truth_at(rec, np.array([lo, hi], dtype=np.int64))
-    v = (ph - pl) / max((hi - lo) / _NS_PER_S, 1e-3)
+    v = (ph - pl) / max((hi - lo) / NS_PER_S, 1e-3)
     if still:
         v = np.zeros(3)  # standing: the difference of the ground truth is its jitter
     return InitialState(
@@ -620,7 +621,7 @@ def speed_metrics(
 
 def _cnn_measurements(rec: Recording, model: Any, window_ns: int) -> tuple[list[SpeedMeasurement], Any]:
     """Speed measurements of every window (the node's), and the raw prediction (for the metrics)."""
-    from deep_speed_ins.pipeline import speed_measurements_from_prediction  # noqa: PLC0415
+    from deep_speed_ins.pipeline.core import speed_measurements_from_prediction  # noqa: PLC0415
 
     if rec.window_data.shape[0] == 0:
         return [], None
@@ -660,7 +661,7 @@ def oracle_measurements(
 
 def oracle_speeds(rec: Recording, config: EvalConfig, window_s: float) -> list[SpeedMeasurement]:
     """The ground-truth speed of every window the stream emitted (``rec.window_end_ns``, ``t_start =
-    t_end - window_s``): exactly the training label (:func:`deep_speed_ins.datasets.window_speed_labels`:
+    t_end - window_s``): exactly the training label (:func:`deep_speed_ins.data.datasets.window_speed_labels`:
     total, horizontal and vertical), sigma ``config.oracle_sigma_mps``. Windows whose ground truth is
     invalid at either end (:func:`truth_valid_mask`: uncovered, a gap, or within ``jump_margin_s`` of
     a tracking-loss step) get none; a list in window order, possibly empty.
@@ -670,7 +671,7 @@ def oracle_speeds(rec: Recording, config: EvalConfig, window_s: float) -> list[S
     """
     if rec.truth_t_ns.size < 2:
         raise DataError(f"{rec.name}: no ground truth, so no oracle speeds (mode oracle needs one)")
-    window_ns = round(window_s * _NS_PER_S)
+    window_ns = round(window_s * NS_PER_S)
     ends = rec.window_end_ns
     ok = truth_valid_mask(rec, ends, config) & truth_valid_mask(rec, ends - window_ns, config)
     speed, horizontal, vertical = window_speed_labels(
@@ -825,7 +826,7 @@ def path_experiment(
 ) -> PathResult:
     """The fix-point experiment for one speed ``mode`` (:data:`PATH_MODES`, :data:`EXTRA_PATH_MODES`);
     ``speeds`` are used by the modes the filter runs as ``cnn`` (``cnn``, ``cnn_no_gate``, ``oracle``)."""
-    from deep_speed_ins.smoother import reconstruct_path  # noqa: PLC0415
+    from deep_speed_ins.ekf.smoother import reconstruct_path  # noqa: PLC0415
 
     if mode not in PATH_MODES + EXTRA_PATH_MODES:
         raise ConfigError(f"mode must be one of {PATH_MODES + EXTRA_PATH_MODES}, got {mode!r}")
@@ -881,7 +882,7 @@ def evaluate_recording(
     arrays before they are dropped.
     """
     window_s = float(model.window_s)
-    window_ns = round(window_s * _NS_PER_S)
+    window_ns = round(window_s * NS_PER_S)
     t_start = time.perf_counter()
     speeds, pred = _cnn_measurements(rec, model, window_ns)
     ws = rec.labelled
@@ -924,7 +925,7 @@ def evaluate_recording(
         "speed": speed,
         "path_rmse_m": {m: paths[m].rmse_m for m in PATH_MODES + EXTRA_PATH_MODES},
         "path": {
-            "duration_s": float(rec.imu_t_ns[init.stop - 1] - rec.imu_t_ns[init.start]) / _NS_PER_S,
+            "duration_s": float(rec.imu_t_ns[init.stop - 1] - rec.imu_t_ns[init.start]) / NS_PER_S,
             "n_samples": int(init.stop - init.start),
             "n_valid_truth": int(ok_all.sum()),
             "n_fixes": int(paths["cnn"].fix_t_ns.size),
@@ -1129,7 +1130,7 @@ def fold_key(
 
 def _val_sequences(names: Sequence[str], seed: int) -> list[str]:
     """Held-out training sequences for early stopping, as :func:`training.cross_validate` picks them."""
-    from deep_speed_ins.training import sequence_folds  # noqa: PLC0415
+    from deep_speed_ins.speed.training import sequence_folds  # noqa: PLC0415
 
     if len(names) < 3:
         return []
@@ -1149,13 +1150,13 @@ def prepare_fold_models(
 ) -> list[FoldModel]:
     """Train (or reuse from ``cache_dir``) one model per leave-sequences-out fold of ``data``.
 
-    Folds: :func:`deep_speed_ins.training.sequence_folds` (sorted names dealt round-robin). Fold ``k``
+    Folds: :func:`deep_speed_ins.speed.training.sequence_folds` (sorted names dealt round-robin). Fold ``k``
     trains with seed ``seed + 1000 k`` and stops early on held-out training sequences (seed
     ``seed + k``), its variance scale fitted there, exactly like the LSO cross-validation of
-    :func:`deep_speed_ins.training.cross_validate` that the shipped model's card reports.
+    :func:`deep_speed_ins.speed.training.cross_validate` that the shipped model's card reports.
     """
-    from deep_speed_ins.model_file import save_model  # noqa: PLC0415
-    from deep_speed_ins.training import random_window_folds, sequence_folds, train_model  # noqa: PLC0415
+    from deep_speed_ins.speed.model_file import save_model  # noqa: PLC0415
+    from deep_speed_ins.speed.training import random_window_folds, sequence_folds, train_model  # noqa: PLC0415
 
     names = data.sequence_names()
     groups = sequence_folds(names, folds)
@@ -1268,8 +1269,8 @@ def run_evaluation(
     windows at hop 0.2 s and cached in ``fold_cache_dir``. ``plot_sequences``: names whose per-sequence
     figures go to ``plots_dir`` (default: the first two); pooled figures always go there when given.
     """
-    from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415
-    from deep_speed_ins.model_file import default_model_path, read_metadata  # noqa: PLC0415
+    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415
+    from deep_speed_ins.speed.model_file import default_model_path, read_metadata  # noqa: PLC0415
 
     started = time.perf_counter()
     paths = discover_inputs(inputs)
@@ -1284,7 +1285,7 @@ def run_evaluation(
     }
     fold_of: dict[str, FoldModel] = {}
     if cross_validate:
-        from deep_speed_ins.training import TrainConfig  # noqa: PLC0415
+        from deep_speed_ins.speed.training import TrainConfig  # noqa: PLC0415
 
         if train_config is None:
             stored = dict(shipped_meta.get("training", {}).get("config") or {})
@@ -1312,7 +1313,7 @@ def run_evaluation(
     wanted = list(plot_sequences) if plot_sequences is not None else [p.name for p in paths[:2]]
     plotter: Callable[[Recording, dict[str, Any]], None] | None = None
     if plots_dir is not None:
-        from deep_speed_ins import plots  # noqa: PLC0415
+        from deep_speed_ins.evaluation import plots  # noqa: PLC0415
 
         plots_dir.mkdir(parents=True, exist_ok=True)
         out_dir = plots_dir
@@ -1372,7 +1373,7 @@ def run_evaluation(
         del rec
     pooled = pool_results(state.entries, state.arrays)
     if plots_dir is not None:
-        from deep_speed_ins import plots  # noqa: PLC0415
+        from deep_speed_ins.evaluation import plots  # noqa: PLC0415
 
         plots.plot_pooled(plots_dir, state.arrays)
     report = {

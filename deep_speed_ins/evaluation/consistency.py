@@ -1,10 +1,11 @@
 """Filter consistency study on the simulator: NEES, divergence and final error against exact truth.
 
-Every run simulates one scenario (:data:`deep_speed_ins.simulator.SCENARIOS`) for ``duration_s``
-with the simulator's phone-grade IMU (:class:`~deep_speed_ins.simulator.ImuNoiseConfig` defaults:
+Every run simulates one scenario (:data:`deep_speed_ins.sim.simulator.SCENARIOS`) for ``duration_s``
+with the simulator's phone-grade IMU (:class:`~deep_speed_ins.sim.simulator.ImuNoiseConfig` defaults:
 stamp jitter and dropouts included), puts the IMU on the 100 Hz grid through the same
-:class:`~deep_speed_ins.imu_stream.ImuStream` path as replay and evaluation
-(:func:`deep_speed_ins.evaluation.recording_from_arrays`), and runs :class:`~deep_speed_ins.ekf.InsEkf`
+:class:`~deep_speed_ins.imu.stream.ImuStream` path as replay and evaluation
+(:func:`deep_speed_ins.evaluation.experiments.recording_from_arrays`), and runs
+:class:`~deep_speed_ins.ekf.filter.InsEkf`
 as the product does: it initialises itself from the first still second (roll and pitch from the
 accelerometer, gyro bias from the still mean, the yaw set to the truth's so that errors are
 comparable), then every window speed is applied at its window end. Two speed sources:
@@ -43,10 +44,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode, chi2_quantile
+from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode, chi2_quantile
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_to_euler_rpy
-from deep_speed_ins.simulator import SCENARIOS, SimConfig, SimRecording, simulate
+from deep_speed_ins.sim.simulator import SCENARIOS, SimConfig, SimRecording, simulate
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "DEFAULT_SPEED_SOURCES",
@@ -62,7 +64,6 @@ __all__ = [
 
 SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant", "none")
 DEFAULT_SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant")
-_NS_PER_S = 1_000_000_000
 _NEES_EVERY = 10
 
 F64 = NDArray[np.float64]
@@ -136,7 +137,7 @@ def exact_speeds(
     """The simulator's window speeds (total, horizontal, vertical) at ``t_end_ns`` (k,), each with
     variance ``sigma_mps^2``: what a perfect speed model would publish."""
     ends = np.asarray(t_end_ns, dtype=np.int64)
-    window_ns = round(window_s * _NS_PER_S)
+    window_ns = round(window_s * NS_PER_S)
     total, horizontal, vertical = rec.window_speed_parts_mps(ends, window_s)
     var = sigma_mps * sigma_mps
     return [
@@ -161,16 +162,16 @@ def _cnn_speeds(
     window_data: NDArray[np.float32], ends: I64, model_path: str | None
 ) -> list[SpeedMeasurement]:
     global _MODEL  # noqa: PLW0603 - one model per worker process, loaded on first use
-    from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415 (torch only for this source)
-    from deep_speed_ins.model_file import default_model_path  # noqa: PLC0415
-    from deep_speed_ins.pipeline import speed_measurements_from_prediction  # noqa: PLC0415
+    from deep_speed_ins.pipeline.core import speed_measurements_from_prediction  # noqa: PLC0415
+    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415 (torch only for this source)
+    from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
 
     if _MODEL is None:
         _MODEL = SpeedEstimator.load(model_path or default_model_path())
     if window_data.shape[0] == 0:
         return []
     pred = _MODEL.predict(window_data)
-    return speed_measurements_from_prediction(ends.tolist(), round(_MODEL.window_s * _NS_PER_S), pred)
+    return speed_measurements_from_prediction(ends.tolist(), round(_MODEL.window_s * NS_PER_S), pred)
 
 
 def _nees(e: F64, P: F64) -> F64:
@@ -180,7 +181,7 @@ def _nees(e: F64, P: F64) -> F64:
 
 def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunResult:
     """One run of the study (see the module docstring)."""
-    from deep_speed_ins.evaluation import recording_from_arrays  # noqa: PLC0415 (avoid an import cycle)
+    from deep_speed_ins.evaluation.experiments import recording_from_arrays  # noqa: PLC0415 (avoid an import cycle)
 
     cfg = config.ekf
     if speeds in ("constant", "none"):

@@ -1,6 +1,6 @@
 """Smoothing of a recorded IMU pass with window speeds, ZUPTs and position fixes: the fix-point experiment.
 
-:func:`reconstruct_path` runs the forward :class:`~deep_speed_ins.ekf.InsEkf` (its states are the
+:func:`reconstruct_path` runs the forward :class:`~deep_speed_ins.ekf.filter.InsEkf` (its states are the
 ``filtered_*`` fields and the starting point), then smooths with one of two methods:
 
 ``batch`` (default): the maximum a-posteriori trajectory of the filter's measurement model, a
@@ -94,7 +94,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from deep_speed_ins.ekf import (
+from deep_speed_ins.ekf.filter import (
     EkfConfig,
     ForwardRecord,
     InsEkf,
@@ -114,6 +114,7 @@ from deep_speed_ins.geometry import (
     quat_to_rotmat,
     skew,
 )
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = ["SmoothedTrajectory", "reconstruct_path", "rts_smooth"]
 
@@ -121,7 +122,6 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-_NS_PER_S = 1_000_000_000
 _INTEGRATION_VARIANCE = 1e-10  # m^2/s: gtsam's (continuous) integration uncertainty, negligible
 _BIAS_RW_VARIANCE_MIN = 1e-16  # a zero bias random walk would make gtsam's bias noise singular
 _MAX_ITERATIONS = 20  # per start; converging starts took 4-9 (simulator, advio-20)
@@ -440,7 +440,7 @@ def _node_rows(fw: _ForwardPass, cfg: EkfConfig) -> IntArray:
     """Steps that get a node (module docstring), sorted."""
     t = fw.record.t_ns
     n = t.shape[0]
-    gap = np.flatnonzero(np.diff(t) > round(cfg.max_dt_s * _NS_PER_S)) + 1
+    gap = np.flatnonzero(np.diff(t) > round(cfg.max_dt_s * NS_PER_S)) + 1
     fixes = np.array([f[0] for f in fw.fixes], dtype=np.int64)
     clones = np.flatnonzero(t % cfg.clone_interval_ns == 0)
     nodes = [np.array([0, n - 1]), clones, gap - 1, gap, fixes]
@@ -487,7 +487,7 @@ def _add_motion_factors(graph: Any, fw: _ForwardPass, cfg: EkfConfig, nodes: Int
     params.setIntegrationCovariance(eye * _INTEGRATION_VARIANCE)
     params.setBiasAccCovariance(eye * rw_a)
     params.setBiasOmegaCovariance(eye * rw_g)
-    max_dt_ns = round(cfg.max_dt_s * _NS_PER_S)
+    max_dt_ns = round(cfg.max_dt_s * NS_PER_S)
     mid = 0.5 * (fw.imu[1:] + fw.imu[:-1])  # mid[r - 1]: the mean sample of step r
     dt = np.diff(t) * 1e-9
     for j in range(nodes.shape[0] - 1):
@@ -519,7 +519,7 @@ def _add_speed_factors(
     t = fw.record.t_ns
     x_post = fw.record.x_post
     node_of_time = {int(t[r]): j for j, r in enumerate(nodes) if t[r] % cfg.clone_interval_ns == 0}
-    win = cfg.window_ns / _NS_PER_S
+    win = cfg.window_ns / NS_PER_S
 
     def add(js: int, je: int, masks: FloatArray, z: FloatArray, var: FloatArray) -> None:
         d = x_post[nodes[je], 0:3] - x_post[nodes[js], 0:3]
@@ -664,7 +664,7 @@ def _interpolate(
     nodes: IntArray, states: FloatArray, t: IntArray, imu: FloatArray, gravity_mps2: float
 ) -> FloatArray:
     """States ``[p, v, q, ba, bg]`` (n, 16) at every step: from each node, the filter's midpoint
-    mechanization (:func:`deep_speed_ins.ekf.propagate_nominal`) with the node's bias through the
+    mechanization (:func:`deep_speed_ins.ekf.filter.propagate_nominal`) with the node's bias through the
     samples up to the next node, corrected to meet it (module docstring)."""
     n = t.shape[0]
     out = np.empty((n, 16))

@@ -4,9 +4,9 @@
 offline and the same bag played into the nodes are processed by the same code:
 
 * :class:`SpeedPipeline`: IMU in (per sample or batch, one combined stream or split gyro/accel) ->
-  :class:`~deep_speed_ins.imu_stream.ImuStream` windows -> batched ``predictor.predict`` ->
-  :class:`~deep_speed_ins.ekf.SpeedMeasurement` s for ``(t_start_ns, t_end_ns]``.
-* :class:`OdometryPipeline`: IMU in -> ImuStream grid samples -> :class:`~deep_speed_ins.ekf.InsEkf`;
+  :class:`~deep_speed_ins.imu.stream.ImuStream` windows -> batched ``predictor.predict`` ->
+  :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` s for ``(t_start_ns, t_end_ns]``.
+* :class:`OdometryPipeline`: IMU in -> ImuStream grid samples -> :class:`~deep_speed_ins.ekf.filter.InsEkf`;
   speed measurements in; :class:`OdometryBatch` es out.
 
 Inputs (both chains)
@@ -30,7 +30,7 @@ Fallback pseudo-speed (``speed_mode`` cnn)
     does not depend on inference latency and is the same live and offline. When an initialised grid
     sample is more than ``speed_timeout_s`` after the reference, the fallback starts: at every clone
     instant at which the still detector does not fire, the constant window speed ``constant_speed_mps``
-    +- ``constant_speed_sigma_mps`` of the :class:`~deep_speed_ins.ekf.EkfConfig` (the measurement of
+    +- ``constant_speed_sigma_mps`` of the :class:`~deep_speed_ins.ekf.filter.EkfConfig` (the measurement of
     ``speed_mode`` constant) is applied, before that instant's odometry. A finite speed that brings the
     reference back within the timeout ends the fallback (late speeds of a backlog are applied but do not
     end it one by one). Both transitions are events.
@@ -49,7 +49,7 @@ Odometry
     One :class:`OdometryBatch` row per processed grid sample once the filter is initialised, or, with
     ``publish_rate_hz > 0``, for the first processed sample in each ``round(1e9 / publish_rate_hz)`` ns
     bucket of absolute time. Rows are computed from the filter's state and covariance by
-    :func:`odometry_from_states`, which gives what :meth:`~deep_speed_ins.ekf.InsEkf.estimate` gives at
+    :func:`odometry_from_states`, which gives what :meth:`~deep_speed_ins.ekf.filter.InsEkf.estimate` gives at
     that sample (tested to 1e-12), for a whole batch at once.
 
 Neither class is thread-safe; call each from one thread (or one single-threaded executor).
@@ -67,7 +67,7 @@ from typing import TYPE_CHECKING, Final, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from deep_speed_ins.ekf import (
+from deep_speed_ins.ekf.filter import (
     EkfConfig,
     InsEkf,
     MeasurementResult,
@@ -77,7 +77,7 @@ from deep_speed_ins.ekf import (
 )
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu_stream import ImuSamples, ImuStream, ImuStreamConfig, ImuWindow
+from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig, ImuWindow
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -198,7 +198,7 @@ class _Input:
 
 
 class SpeedPredictionLike(Protocol):
-    """What :meth:`SpeedPredictor.predict` returns (:class:`deep_speed_ins.inference.SpeedPrediction`):
+    """What :meth:`SpeedPredictor.predict` returns (:class:`deep_speed_ins.speed.inference.SpeedPrediction`):
     ``(B,)`` arrays, components None when the model has none."""
 
     @property
@@ -216,7 +216,7 @@ class SpeedPredictionLike(Protocol):
 
 
 class SpeedPredictor(Protocol):
-    """A speed model (:class:`deep_speed_ins.inference.SpeedEstimator`): windows ``(B, N, 6)`` in."""
+    """A speed model (:class:`deep_speed_ins.speed.inference.SpeedEstimator`): windows ``(B, N, 6)`` in."""
 
     @property
     def window_s(self) -> float: ...
@@ -428,7 +428,7 @@ class OdometryBatch:
         return cls(np.zeros(0, np.int64), z3, np.zeros((0, 4)), z3, z3, z3, z66, z66)
 
     def estimate(self, i: int) -> OdometryEstimate:
-        """Row ``i`` as the EKF's :class:`~deep_speed_ins.ekf.OdometryEstimate`."""
+        """Row ``i`` as the EKF's :class:`~deep_speed_ins.ekf.filter.OdometryEstimate`."""
         return OdometryEstimate(
             t_ns=int(self.t_ns[i]),
             position_m=self.position_m[i].copy(),
@@ -441,7 +441,7 @@ class OdometryBatch:
         )
 
     def rows(self) -> Iterator[OdometryEstimate]:
-        """Every row as an :class:`~deep_speed_ins.ekf.OdometryEstimate`."""
+        """Every row as an :class:`~deep_speed_ins.ekf.filter.OdometryEstimate`."""
         for i in range(len(self)):
             yield self.estimate(i)
 
@@ -521,7 +521,7 @@ class OdometryPipeline(_Input):
     ``speeds_in``, ``speeds_held``, ``speeds_dropped_stale`` (an old epoch's, after a clock reset),
     ``speeds_dropped_overflow``, ``speeds_rejected_duplicate`` (a valid speed for a window end already
     received in this epoch: one window, one measurement), ``speed_<reason>`` per
-    :class:`~deep_speed_ins.ekf.MeasurementResult` reason (``speed_applied``, ``speed_rejected_gate``,
+    :class:`~deep_speed_ins.ekf.filter.MeasurementResult` reason (``speed_applied``, ``speed_rejected_gate``,
     ``speed_too_late``, ...), ``fallback_activations``, ``fallback_recoveries``,
     ``fallback_speeds_applied``, ``fallback_speeds_rejected``; the stream's counters prefixed
     ``stream_`` and the filter's prefixed ``ekf_`` (summed over resets).

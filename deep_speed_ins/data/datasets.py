@@ -1,6 +1,6 @@
 """Real-data loaders: ADVIO, the Aalto merged recordings, and rosbag2/ROS 1 bags -> windows + labels.
 
-Every loader resamples and windows the IMU through :class:`deep_speed_ins.imu_stream.ImuStream`
+Every loader resamples and windows the IMU through :class:`deep_speed_ins.imu.stream.ImuStream`
 (the same code the speed node runs), so training sees exactly what the node sees, and returns a
 :class:`WindowSet`: windows ``(B, N, 6)`` float32 ``[gx gy gz ax ay az]`` (rad/s, m/s^2, REP-145),
 speed labels, window end times, sequence name and motion mode per window.
@@ -37,7 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import BagError, ConfigError, DataError
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "DATA_ENV_VAR",
@@ -69,8 +70,7 @@ __all__ = [
 DATA_ENV_VAR = "DEEP_SPEED_INS_DATA"
 UNKNOWN_MODE = "unknown"
 GRAVITY_MPS2 = 9.81
-_NS_PER_S = 1_000_000_000
-_CHUNK_NS = _NS_PER_S
+_CHUNK_NS = NS_PER_S
 _AALTO_IMU_KIND = 34
 _AALTO_POSE_KIND = 7
 
@@ -116,7 +116,7 @@ class WindowingConfig:
 
     @property
     def window_ns(self) -> int:
-        return round(self.window_s * _NS_PER_S)
+        return round(self.window_s * NS_PER_S)
 
     def stream_config(self) -> ImuStreamConfig:
         return ImuStreamConfig(
@@ -277,7 +277,7 @@ def resolve_data_dir(path: str | os.PathLike[str] | None = None) -> Path:
 
 def seconds_to_ns(t_s: F64) -> I64:
     """Seconds ``(n,)`` to integer nanoseconds, rounded to the nearest ns."""
-    return np.round(t_s * _NS_PER_S).astype(np.int64)
+    return np.round(t_s * NS_PER_S).astype(np.int64)
 
 
 def load_csv(path: Path, min_columns: int) -> F64:
@@ -377,7 +377,7 @@ def window_speed_labels(
     ``dp = p(t_end) - p(t_end - window_s)`` is linearly interpolated in the ground truth ``truth_t_ns``
     ``(k,)``, ``position_m`` ``(k, 3)`` (axis ``up_axis`` vertical). No screening: see
     :func:`windows_from_arrays` for which windows training keeps."""
-    t_start_ns = t_end_ns - round(window_s * _NS_PER_S)
+    t_start_ns = t_end_ns - round(window_s * NS_PER_S)
     tt = (truth_t_ns - truth_t_ns[0]).astype(np.float64)
     ts = (t_start_ns - truth_t_ns[0]).astype(np.float64)
     te = (t_end_ns - truth_t_ns[0]).astype(np.float64)
@@ -401,7 +401,7 @@ def _labels(
     """Speed, horizontal, vertical ``(B,)`` and masks ``covered``, ``clean`` ``(B,)``."""
     t_start_ns = t_end_ns - cfg.window_ns
     covered = (t_start_ns >= truth_t_ns[0]) & (t_end_ns <= truth_t_ns[-1])
-    gap_ns = cfg.max_truth_gap_s * _NS_PER_S
+    gap_ns = cfg.max_truth_gap_s * NS_PER_S
     if truth_t_ns.size >= 2:
         steps = np.diff(truth_t_ns)
         for t in (t_start_ns, t_end_ns):
@@ -413,7 +413,7 @@ def _labels(
     clean = speed <= cfg.max_speed_mps
     if truth_t_ns.size >= 2:
         step_speed = np.linalg.norm(np.diff(position_m, axis=0), axis=1) / np.maximum(
-            np.diff(truth_t_ns).astype(np.float64) / _NS_PER_S, 1e-9
+            np.diff(truth_t_ns).astype(np.float64) / NS_PER_S, 1e-9
         )
         bad = step_speed > cfg.max_step_speed_mps
         seg_a = truth_t_ns[:-1][bad]
@@ -446,7 +446,7 @@ def check_accel_convention(
     else:
         energy = np.sum(gyro_rad_s**2, axis=1)
         csum = np.concatenate([[0.0], np.cumsum(energy)])
-        j = np.searchsorted(gyro_t_ns, gyro_t_ns + 2 * _NS_PER_S, side="right")
+        j = np.searchsorted(gyro_t_ns, gyro_t_ns + 2 * NS_PER_S, side="right")
         valid = j < gyro_t_ns.size
         if not np.any(valid):
             start, end = int(gyro_t_ns[0]), int(gyro_t_ns[-1])
@@ -454,7 +454,7 @@ def check_accel_convention(
             i_idx = np.flatnonzero(valid)
             mean_e = (csum[j[i_idx]] - csum[i_idx]) / np.maximum(j[i_idx] - i_idx, 1)
             best = int(i_idx[np.argmin(mean_e)])
-            start, end = int(gyro_t_ns[best]), int(gyro_t_ns[best]) + 2 * _NS_PER_S
+            start, end = int(gyro_t_ns[best]), int(gyro_t_ns[best]) + 2 * NS_PER_S
     sel = (accel_t_ns >= start) & (accel_t_ns <= end)
     if not np.any(sel):
         sel = np.ones(accel_t_ns.shape, dtype=bool)
@@ -469,7 +469,7 @@ def check_accel_convention(
         dominant_axis=axis,
         dominant_sign=sign,
         rep145=bool(rep145),
-        still_interval_s=(start / _NS_PER_S, end / _NS_PER_S),
+        still_interval_s=(start / NS_PER_S, end / NS_PER_S),
         applied_sign=applied_sign,
     )
 
@@ -512,7 +512,7 @@ def windows_from_arrays(
     if merged and accel_t_ns.shape != gyro_t_ns.shape:
         raise DataError(f"{name}: merged IMU needs one time column for gyro and accel")
     still = [
-        (round(a * _NS_PER_S), round(b * _NS_PER_S))
+        (round(a * NS_PER_S), round(b * NS_PER_S))
         for a, b, mode in labels
         if mode == "standing" and b - a >= 1.0
     ]
@@ -524,7 +524,7 @@ def windows_from_arrays(
     windows, t_end_ns = _stream_windows(cfg, gyro_t_ns, gyro_rad_s, accel_t_ns, accel, merged=merged)
     speed, horizontal, vertical, covered, clean = _labels(cfg, t_end_ns, truth_t_ns, position_m, up_axis)
     keep = covered & clean
-    mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / _NS_PER_S
+    mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / NS_PER_S
     modes = _modes_at(mid_s, labels)
     b = int(keep.sum())
     report = SequenceReport(
@@ -535,7 +535,7 @@ def windows_from_arrays(
         n_screened=int((covered & ~clean).sum()),
         n_uncovered=int((~covered).sum()),
         accel_check=check,
-        duration_s=float(max(gyro_t_ns[-1], accel_t_ns[-1]) - min(gyro_t_ns[0], accel_t_ns[0])) / _NS_PER_S,
+        duration_s=float(max(gyro_t_ns[-1], accel_t_ns[-1]) - min(gyro_t_ns[0], accel_t_ns[0])) / NS_PER_S,
     )
     return WindowSet(
         windows=np.ascontiguousarray(windows[keep]),
@@ -706,7 +706,7 @@ _POSE_TYPES = (
 
 
 def _stamp_ns(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * _NS_PER_S + int(msg.header.stamp.nanosec)
+    return int(msg.header.stamp.sec) * NS_PER_S + int(msg.header.stamp.nanosec)
 
 
 def _position_of(msg: Any) -> Any:
@@ -802,7 +802,7 @@ def mode_intervals(
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [t_ns.size - 1]])
     return [
-        (float(t_ns[a]) / _NS_PER_S, float(t_ns[b]) / _NS_PER_S + 1e-9, str(names[int(mode_index[a])]))
+        (float(t_ns[a]) / NS_PER_S, float(t_ns[b]) / NS_PER_S + 1e-9, str(names[int(mode_index[a])]))
         for a, b in zip(starts, ends, strict=True)
     ]
 
@@ -810,8 +810,8 @@ def mode_intervals(
 def load_simulation(
     recording: Any, *, config: WindowingConfig | None = None, name: str | None = None
 ) -> WindowSet:
-    """Windows and labels of a :class:`deep_speed_ins.simulator.SimRecording` (ENU, z up)."""
-    from deep_speed_ins.simulator import MODE_NAMES  # noqa: PLC0415
+    """Windows and labels of a :class:`deep_speed_ins.sim.simulator.SimRecording` (ENU, z up)."""
+    from deep_speed_ins.sim.simulator import MODE_NAMES  # noqa: PLC0415
 
     return windows_from_arrays(
         name or f"sim-{recording.scenario}-{recording.seed}",

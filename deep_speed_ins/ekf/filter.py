@@ -13,7 +13,7 @@ Inputs, all fed the same way by the ROS node, the replay tool and the evaluation
 
 * :meth:`InsEkf.on_imu` / :meth:`InsEkf.on_imu_batch` / :meth:`InsEkf.on_imu_batch_states` (the batch
   that also returns every sample's state and covariance): samples on the absolute-time grid. Each step is
-  the midpoint mechanization of :func:`deep_speed_ins.strapdown.strapdown_step` on the means of two
+  the midpoint mechanization of :func:`support.strapdown.strapdown_step` on the means of two
   consecutive bias-corrected samples, with process noise from the IMU noise densities and bias random
   walks. ``dt <= 0`` is rejected and counted; ``dt > max_dt_s`` is a gap: nothing is integrated, the
   covariance is inflated, the gap is counted. The quaternion is normalised every step, ``P`` is
@@ -33,7 +33,7 @@ applied in Joseph form; rejections are counted and the NIS is kept (:meth:`InsEk
 
 Ordering rule (it defines "the same as on time"): a measurement for time ``t`` is applied right after
 the first IMU sample at or after ``t`` (speeds: the sample at ``t_end``), after the measurements already
-applied at that sample. The heavy lifting is in :mod:`deep_speed_ins.ekf_kernels` (numba).
+applied at that sample. The heavy lifting is in :mod:`deep_speed_ins.ekf.kernels` (numba).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from deep_speed_ins import ekf_kernels as kn
+from deep_speed_ins.ekf import kernels as kn
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
     quat_exp,
@@ -58,6 +58,7 @@ from deep_speed_ins.geometry import (
     roll_pitch_from_accel,
     skew,
 )
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "EkfConfig",
@@ -82,7 +83,6 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-_NS_PER_S = 1_000_000_000
 _INT64_MIN = int(np.iinfo(np.int64).min)
 _INT64_MAX = int(np.iinfo(np.int64).max)
 _CORE = 15
@@ -116,14 +116,14 @@ def _finite_positive(name: str, value: float, allow_zero: bool = False) -> None:
 
 
 def _to_ns(seconds: float) -> int:
-    return round(seconds * _NS_PER_S)
+    return round(seconds * NS_PER_S)
 
 
 @dataclass(frozen=True)
 class EkfConfig:
     """Configuration of :class:`InsEkf`; every value is SI with its unit in the name.
 
-    Noise densities default to the simulator's phone-grade IMU (:class:`~deep_speed_ins.simulator.
+    Noise densities default to the simulator's phone-grade IMU (:class:`~deep_speed_ins.sim.simulator.
     ImuNoiseConfig`). Variance floors/ceilings are given as standard deviations per block of the
     15-dim core. ``window_s`` and ``clone_interval_s`` (the hop) must be whole multiples of the grid
     period ``1 / rate_hz``, and ``window_s`` a whole multiple of ``clone_interval_s``.
@@ -146,12 +146,12 @@ class EkfConfig:
       directions (tried: fading-memory scaling to the gate made swing-01 diverge, DR 2.5e5 %).
     * The still detector's accelerometer statistic (``still_accel_std_max_mps2``) is the spread plus
       the change of the mean between the window's older and newer half
-      (:func:`deep_speed_ins.ekf_kernels._still_push`): with the spread alone, smooth starts of the
+      (:func:`deep_speed_ins.ekf.kernels._still_push`): with the spread alone, smooth starts of the
       fitted simulator's walks were called still for up to ~0.6 s at up to 0.85 m/s, and those ZUPTs
       pulled 3-4 sigma of gyro bias into the filter. On the real recordings (0.5 s windows) it calls
       0.8 % of walking and 1.6 % of stairs still (1.4, 1.9 % before), 58 % of standing (67 %),
       62 % of escalator rides (74 %). The still initialisation keeps the spread alone.
-    * Speed updates are iterated (Gauss-Newton, :func:`deep_speed_ins.ekf_kernels._speed_iterate`):
+    * Speed updates are iterated (Gauss-Newton, :func:`deep_speed_ins.ekf.kernels._speed_iterate`):
       after a straight stretch the cross-track velocity is unobserved, and at the next turn the
       first-order step on the chord norm overshoots (0.77 m/s of velocity change for a 0.2 m/s
       innovation where the iterated step is 0.16 m/s); gate and NIS use the prior innovation.
@@ -265,13 +265,13 @@ class EkfConfig:
             raise ConfigError(
                 f"EkfConfig.gating_probability must be in (0, 1], got {self.gating_probability!r}"
             )
-        period_ns = _NS_PER_S / self.rate_hz
+        period_ns = NS_PER_S / self.rate_hz
         if abs(period_ns - round(period_ns)) > 1e-6:
             raise ConfigError(
                 f"EkfConfig.rate_hz must give an integer-nanosecond period, got {self.rate_hz!r}"
             )
         for name in ("window_s", "clone_interval_s"):
-            value_ns = getattr(self, name) * _NS_PER_S
+            value_ns = getattr(self, name) * NS_PER_S
             if abs(value_ns - round(value_ns)) > 1e-3 or round(value_ns) % round(period_ns) != 0:
                 raise ConfigError(
                     f"EkfConfig.{name} must be a whole number of grid periods, got {getattr(self, name)!r}"
@@ -302,7 +302,7 @@ class EkfConfig:
     @property
     def period_ns(self) -> int:
         """Grid period (ns)."""
-        return round(_NS_PER_S / self.rate_hz)
+        return round(NS_PER_S / self.rate_hz)
 
     @property
     def window_ns(self) -> int:
@@ -464,7 +464,7 @@ def propagate_nominal(  # noqa: PLR0917 - state, two (gyro, accel) samples, dt: 
 ) -> FloatArray:
     """One nominal step of the core ``(16,)`` between two samples (3,); biases stay constant.
 
-    The midpoint mechanization of :func:`~deep_speed_ins.strapdown.strapdown_step` on the
+    The midpoint mechanization of :func:`~support.strapdown.strapdown_step` on the
     bias-corrected samples ``w0, w1, f0, f1``, plus the coning term of a linearly changing rate::
 
         phi_h = wm dt/2 + (w0 x wm) dt^2/48      phi_1 = wm dt + (w0 x w1) dt^2/12
@@ -895,7 +895,7 @@ class InsEkf:
         pi[kn.PI_ZUPT] = int(cfg.zupt_enabled)
         pi[kn.PI_PERIOD_NS] = cfg.period_ns
         pi[kn.PI_RECORD] = int(self._record_enabled)
-        samples_kept = (cfg.max_speed_delay_ns + 2 * cfg.clone_interval_ns) * cfg.rate_hz / _NS_PER_S
+        samples_kept = (cfg.max_speed_delay_ns + 2 * cfg.clone_interval_ns) * cfg.rate_hz / NS_PER_S
         pi[kn.PI_LOG_CAP] = 2 * math.ceil(samples_kept) + 64
         pi[kn.PI_OFF_CT] = kn.IST_SIZE
         pi[kn.PI_OFF_TC] = kn.IST_SIZE + kmax
@@ -915,7 +915,7 @@ class InsEkf:
         pf[kn.PF_STILL_GYRO] = cfg.still_gyro_norm_max_rad_s
         pf[kn.PF_CONST_SPEED] = cfg.constant_speed_mps
         pf[kn.PF_CONST_VAR] = cfg.constant_speed_sigma_mps**2
-        pf[kn.PF_WINDOW_S] = cfg.window_ns / _NS_PER_S
+        pf[kn.PF_WINDOW_S] = cfg.window_ns / NS_PER_S
         pf[kn.PF_MIN_DISP] = cfg.speed_min_displacement_m
         pf[kn.PF_GAP_VEL_VAR] = cfg.gap_velocity_sigma_mps**2
         pf[kn.PF_GAP_ATT_RATE_VAR] = cfg.gap_attitude_rate_sigma_rad_s**2
@@ -1284,7 +1284,7 @@ class InsEkf:
         and :meth:`covariance` (15, 15) would return right after the per-sample :meth:`on_imu` call:
         ``used`` (n,), ``states`` (n, 16) and ``covariances`` (n, 15, 15), the rows of samples not used
         or before initialisation left NaN. Bit-identical to n calls of :meth:`on_imu` (the odometry
-        pipeline's batch path, :mod:`deep_speed_ins.pipeline`)."""
+        pipeline's batch path, :mod:`deep_speed_ins.pipeline.core`)."""
         t = np.asarray(t_ns)
         if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
             raise ConfigError(f"t_ns must be a 1-D integer array, got {t.dtype} {t.shape}")

@@ -207,7 +207,7 @@ def strapdown_step(  # noqa: PLR0917  (positional, like the EKF kernel it mirror
         q_h = q ⊗ exp(w_m dt / 2)                  (attitude at the midpoint)
         a_m = R(q_h) f_m + g_n,   v1 = v + a_m dt,   p1 = p + v dt + a_m dt^2 / 2
 
-    (``deep_speed_ins.ekf_kernels`` mirrors exactly these formulas and their Jacobian; change both or
+    (``deep_speed_ins.ekf.kernels`` mirrors exactly these formulas and their Jacobian; change both or
     neither.)
 
     Accuracy: local error O(dt^3), global O(dt^2): halving dt divides the drift by about 4. It omits

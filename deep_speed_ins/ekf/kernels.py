@@ -1,4 +1,4 @@
-"""Numba kernels of the error-state EKF; :mod:`deep_speed_ins.ekf` is the public interface.
+"""Numba kernels of the error-state EKF; :mod:`deep_speed_ins.ekf.filter` is the public interface.
 
 The whole filter state lives in two flat buffers so that a snapshot is two ``copy()`` calls and a
 kernel call unboxes few arguments:
@@ -17,7 +17,7 @@ rotation about the navigation axes, ``q_true = exp(dtheta) ⊗ q``. The quaterni
 scalar re-implementations of :mod:`deep_speed_ins.geometry` (numba cannot call the numpy versions);
 the tests check them against geometry.py.
 
-Nominal propagation is the midpoint step of :func:`deep_speed_ins.strapdown.strapdown_step` with the
+Nominal propagation is the midpoint step of :func:`support.strapdown.strapdown_step` with the
 bias-corrected means of two consecutive samples; ``F`` is its exact Jacobian (tested against finite
 differences through boxplus).
 """

@@ -3,8 +3,8 @@
 Nothing here is random at run time: every generator takes a seed, and the same inputs give the same
 files byte for byte. The corpora are built from clean files written by the package itself:
 
-* :func:`write_clean_bag`: a short simulated walk (:func:`deep_speed_ins.simulator.simulate`) written
-  with :class:`deep_speed_ins.bag_io.BagWriter` (``/imu`` and ``/ground_truth/odom``, mcap or sqlite3).
+* :func:`write_clean_bag`: a short simulated walk (:func:`deep_speed_ins.sim.simulator.simulate`) written
+  with :class:`deep_speed_ins.bags.bag_io.BagWriter` (``/imu`` and ``/ground_truth/odom``, mcap or sqlite3).
 * :func:`bag_corpus`: damaged copies of a clean bag, each a :class:`BagCase` with a name, a fault class
   and the outcome classes ``deep-speed-ins replay`` may give it (:class:`Outcome`): truncation at many
   offsets (file header, mid-chunk / mid-page, index, summary, footer), bit flips in headers, record or
@@ -26,7 +26,7 @@ files byte for byte. The corpora are built from clean files written by the packa
   recomputed, valid hash, so that the check itself is what refuses them), a wrong rate and a wrong window
   (valid hash), an unsupported format version, truncated and empty files, and a directory.
 
-ROS 1 bags are an input format of ``replay`` (:mod:`deep_speed_ins.bag_io` converts their messages to
+ROS 1 bags are an input format of ``replay`` (:mod:`deep_speed_ins.bags.bag_io` converts their messages to
 ROS 2 CDR on reading), so they have a corpus of their own.
 """
 
@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
@@ -61,7 +61,7 @@ from deep_speed_ins.bag_io import (
 )
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_rotate
-from deep_speed_ins.simulator import SimRecording, simulate
+from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 __all__ = [
     "MCAP_MAGIC",
@@ -177,18 +177,18 @@ def write_ros1_recording(
     split: tuple[str, str] | None = None,
     chunk_bytes: int = 64 * 1024,
 ) -> Path:
-    """A :class:`~deep_speed_ins.simulator.SimRecording` as a new ROS 1 bag file, written independently
+    """A :class:`~deep_speed_ins.sim.simulator.SimRecording` as a new ROS 1 bag file, written independently
     of this package's encoders (``rosbags.rosbag1.Writer``, messages built and serialised with the
     ROS 1 Noetic type store, ``Header.seq`` counting up): the same data as
-    :func:`deep_speed_ins.bag_io.write_recording` writes, ``/imu`` and ``/ground_truth/odom``.
+    :func:`deep_speed_ins.bags.bag_io.write_recording` writes, ``/imu`` and ``/ground_truth/odom``.
 
     ``split`` = ``(accel_type, gyro_type)`` writes ``/accel`` (``AccelStamped`` or ``Vector3Stamped``)
     and ``/gyro`` (``TwistStamped`` or ``Vector3Stamped``) instead of ``/imu``. ``chunk_bytes`` is the
     writer's chunk threshold (small, so that a short bag has several chunks to damage). Messages are
     written in stamp order, ties in the order IMU, ground truth (the order ``write_recording`` keeps).
     """
-    from rosbags.rosbag1 import Writer, WriterError  # noqa: PLC0415  (only where ROS 1 bags are made)
-    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+    from rosbags.rosbag1 import Writer, WriterError
+    from rosbags.typesys import Stores, get_typestore
 
     out = Path(path)
     if out.exists():
@@ -520,8 +520,8 @@ def _unindexed(data: bytes) -> bytes:
 
 def _ros1_bag_bytes(root: Path) -> bytes:
     """A small valid ROS 1 bag (sensor_msgs/Imu), as bytes."""
-    from rosbags.rosbag1 import Writer  # noqa: PLC0415  (only for this case)
-    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
     imu = store.types["sensor_msgs/msg/Imu"]
@@ -694,9 +694,9 @@ def _rebuild(
     """A new bag written with rosbags from the clean one's messages: ``/imu`` declared as ``imu_type``,
     the ``/imu`` messages at positions ``cut_imu`` cut to ``keep_bytes``, and ``extra_unknown`` messages
     on an extra topic of a type no type store knows. Every length and index of the file stays valid."""
-    from rosbags.rosbag2 import Reader, StoragePlugin, Writer  # noqa: PLC0415
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-    from deep_speed_ins.bag_io import typestore  # noqa: PLC0415
+    from deep_speed_ins.bags.bag_io import typestore
 
     path = b._case_dir(name)
     with Reader(b.clean) as reader:
@@ -1064,8 +1064,8 @@ def _ros1_rebuild(
     messages at positions ``cut_imu`` cut to ``keep_bytes``, ``extra_unknown`` messages on an extra
     topic of a type no type store knows, chunks compressed with ``compression`` (bz2, lz4). Every
     length and index of the file stays valid."""
-    from rosbags.rosbag1 import Reader, Writer  # noqa: PLC0415
-    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+    from rosbags.rosbag1 import Reader, Writer
+    from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
     path = b._case_dir(name)
@@ -1379,11 +1379,11 @@ def _rewritten(blob: bytes, change: Callable[[dict[str, Any]], None]) -> bytes:
 
 def _retensored(blob: bytes, change: Callable[[dict[str, Any]], None]) -> bytes:
     """The model file with its tensors changed and the hash recomputed, so the hash stays valid."""
-    import torch  # noqa: PLC0415  (model files only)
-    from safetensors.torch import load as st_load  # noqa: PLC0415
-    from safetensors.torch import save as st_save  # noqa: PLC0415
+    import torch
+    from safetensors.torch import load as st_load
+    from safetensors.torch import save as st_save
 
-    from deep_speed_ins.model_file import METADATA_KEY, weights_sha256  # noqa: PLC0415
+    from deep_speed_ins.speed.model_file import METADATA_KEY, weights_sha256
 
     header, _ = _split_model(blob)
     tensors: dict[str, torch.Tensor] = dict(st_load(blob))
@@ -1396,7 +1396,7 @@ def _retensored(blob: bytes, change: Callable[[dict[str, Any]], None]) -> bytes:
 def model_corpus(model: str | Path, root: str | Path, sentinel: str | Path) -> list[ModelCase]:
     """Attacked copies of the model file ``model`` under ``root``; ``sentinel`` is the file the pickle
     payloads would create (it must not exist afterwards)."""
-    import torch  # noqa: PLC0415  (model files only)
+    import torch
 
     src, out, mark = Path(model), Path(root), Path(sentinel)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,15 +1,15 @@
 """Real recordings -> rosbag2 bags: ADVIO and Aalto folders to ``/imu`` and ``/ground_truth/odom``.
 
-The CSV files are read with the loaders' readers of :mod:`deep_speed_ins.datasets` (seconds ->
+The CSV files are read with the loaders' readers of :mod:`deep_speed_ins.data.datasets` (seconds ->
 integer nanoseconds by rounding, rows sorted by time), and the accelerometer is taken as it is there:
-already m/s^2 specific force with the REP-145 sign (the check :func:`~deep_speed_ins.datasets.
+already m/s^2 specific force with the REP-145 sign (the check :func:`~deep_speed_ins.data.datasets.
 check_accel_convention` is run and reported, nothing is flipped).
 
 IMU (``sensor_msgs/Imu``, ``frame_id`` ``imu_link``, no orientation: ``orientation_covariance[0] = -1``,
 the other covariances zero = unknown, REP-145):
 
 * ADVIO records accelerometer (~102 Hz) and gyroscope (100 Hz) at different instants. By default they
-  are aligned by :class:`~deep_speed_ins.imu_stream.ImuStream` onto its absolute-time 100 Hz grid (the
+  are aligned by :class:`~deep_speed_ins.imu.stream.ImuStream` onto its absolute-time 100 Hz grid (the
   resampling the nodes, the replay and training all use) and ``/imu`` carries the grid samples,
   stamped with the grid instants of the recording clock. Replaying such a bag therefore reproduces the
   training loader's windows bit for bit (the stream copies on-grid samples exactly); gaps longer than
@@ -23,7 +23,7 @@ Ground truth (``nav_msgs/Odometry`` on ``/ground_truth/odom``, ``frame_id`` ``ma
 ``ground_truth``): the dataset's position turned from its y-up frame into a z-up one (``x, y, z ->
 x, -z, y``, a rotation of +90 degrees about x, so the frame stays right-handed; the heading is the
 dataset's, not the filter's). The ADVIO orientation is rotated the same way; it is the reference's
-orientation, not the IMU's (see :mod:`deep_speed_ins.datasets`). The Aalto ARKit rows carry no usable
+orientation, not the IMU's (see :mod:`deep_speed_ins.data.datasets`). The Aalto ARKit rows carry no usable
 orientation: identity with the rotation variances -1 (unknown). The twist is not provided: zeros with
 twist variances -1. Stamps are the recording clock (seconds since the start of the sequence).
 
@@ -40,7 +40,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
@@ -53,10 +53,10 @@ from deep_speed_ins.bag_io import (
     encode_odometry_batch,
     encode_vector_batch,
 )
-from deep_speed_ins.datasets import check_accel_convention, read_raw_sequence
+from deep_speed_ins.data.datasets import check_accel_convention, read_raw_sequence
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 from deep_speed_ins.geometry import quat_mul, quat_normalize
-from deep_speed_ins.imu_stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
 
 __all__ = [
     "GROUND_TRUTH_CHILD_FRAME",

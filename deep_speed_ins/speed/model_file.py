@@ -34,7 +34,7 @@ from torch import nn
 
 from deep_speed_ins import __version__
 from deep_speed_ins.errors import ConfigError, ModelFileError
-from deep_speed_ins.speed_model import ARCHITECTURES, Normalization, build_model
+from deep_speed_ins.speed.network import ARCHITECTURES, Normalization, build_model
 
 __all__ = [
     "CHANNELS",
@@ -268,7 +268,7 @@ def load_model(
 
 
 def _source_checkout_models() -> Path:
-    return Path(__file__).resolve().parent.parent / "models"
+    return Path(__file__).resolve().parents[2] / "models"
 
 
 def default_model_path() -> Path:

@@ -1,10 +1,10 @@
-"""Offline bag replay: the nodes' processing chains (:mod:`deep_speed_ins.pipeline`) over a bag, as fast
+"""Offline bag replay: the nodes' processing chains (:mod:`deep_speed_ins.pipeline.core`) over a bag, as fast
 as the machine allows, deterministically and streaming (no rclpy).
 
-:func:`replay_bag` reads the input bag a chunk at a time (:class:`~deep_speed_ins.bag_io.BagStream`),
+:func:`replay_bag` reads the input bag a chunk at a time (:class:`~deep_speed_ins.bags.bag_io.BagStream`),
 decodes the IMU messages of a chunk in one vectorised pass, pushes them as batches into a
-:class:`~deep_speed_ins.pipeline.SpeedPipeline` (``speed_mode`` cnn) and an
-:class:`~deep_speed_ins.pipeline.OdometryPipeline` (each with its own IMU stream, as the two nodes
+:class:`~deep_speed_ins.pipeline.core.SpeedPipeline` (``speed_mode`` cnn) and an
+:class:`~deep_speed_ins.pipeline.core.OdometryPipeline` (each with its own IMU stream, as the two nodes
 have), and writes what they produce before reading on, so memory stays flat however long the bag is:
 
 * ``/speed`` (``geometry_msgs/TwistWithCovarianceStamped``): one message per window end, byte for byte
@@ -13,7 +13,7 @@ have), and writes what they produce before reading on, so memory stays flat howe
 * with ``include_inputs``, every input topic copied unchanged (except input topics named like an output).
 
 Given speeds: ``replay_bag(..., speeds=...)`` replaces the speed chain (``speed_mode`` cnn, no model
-loaded) with a list of :class:`~deep_speed_ins.ekf.SpeedMeasurement` s made elsewhere (the demo's
+loaded) with a list of :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` s made elsewhere (the demo's
 ground-truth oracle speeds): each is pushed to the odometry pipeline with the chunk whose IMU stamps
 reach its ``t_end`` and written to ``/speed``, so the filter applies it exactly when it would apply a
 CNN speed of that window. They are for one clock epoch (a bag without clock resets).
@@ -37,7 +37,7 @@ Determinism: the same input and options give byte-identical outputs (no wall clo
 torch thread; batches fixed by the chunking).
 
 Input: a rosbag2 bag (mcap or sqlite3) or a ROS 1 ``.bag`` file, whose messages
-:class:`~deep_speed_ins.bag_io.BagStream` converts to ROS 2 CDR as they are read, so a ROS 1 bag gives
+:class:`~deep_speed_ins.bags.bag_io.BagStream` converts to ROS 2 CDR as they are read, so a ROS 1 bag gives
 byte for byte the outputs of a rosbag2 bag with the same messages. Output is always rosbag2.
 
 Damage: a bag that cannot be opened raises :class:`~deep_speed_ins.errors.BagError`; one damaged
@@ -63,7 +63,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bag_io import (
+from deep_speed_ins.bags.bag_io import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
@@ -83,10 +83,10 @@ from deep_speed_ins.bag_io import (
     encode_speed_batch,
     typestore,
 )
-from deep_speed_ins.ekf import EkfConfig, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import BagError, ConfigError
-from deep_speed_ins.imu_stream import ImuStreamConfig
-from deep_speed_ins.pipeline import OdometryBatch, OdometryPipeline, SpeedPipeline, SpeedPredictor
+from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline, SpeedPredictor
 
 __all__ = [
     "ACCEL_TYPES",
@@ -132,7 +132,7 @@ def _ekf_for(
 class ReplayOptions:
     """What :func:`replay_bag` runs; the defaults are the nodes' defaults.
 
-    ``ekf`` None: :class:`~deep_speed_ins.ekf.EkfConfig` defaults with ``speed_mode`` and the rate,
+    ``ekf`` None: :class:`~deep_speed_ins.ekf.filter.EkfConfig` defaults with ``speed_mode`` and the rate,
     window and clone interval of ``stream`` (as ``ekf_node`` derives them). ``model_path`` None: the
     shipped default model (``speed_mode`` cnn only). ``chunk_messages``: messages read and processed at
     a time (memory is proportional to it, not to the bag).
@@ -762,8 +762,8 @@ def replay_bag(
             else:
                 copied.append(name)
     if cnn and predictor is None and speeds is None:
-        from deep_speed_ins.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
-        from deep_speed_ins.model_file import default_model_path  # noqa: PLC0415
+        from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
+        from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
 
         predictor = SpeedEstimator.load(
             opts.model_path if opts.model_path is not None else default_model_path(),

@@ -18,8 +18,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deep_speed_ins.units import NS_PER_S
+
 if TYPE_CHECKING:
-    from deep_speed_ins.evaluation import Recording
+    from deep_speed_ins.evaluation.experiments import Recording
 
 __all__ = ["MODE_COLOURS", "plot_pooled", "plot_sequence"]
 
@@ -33,7 +35,6 @@ MODE_COLOURS: dict[str, str] = {
 }
 _PATH_COLOURS = {"none": "#c44e52", "constant": "#dd8452", "cnn": "#4c72b0"}
 _DPI = 80
-_NS_PER_S = 1_000_000_000
 
 
 def _pyplot() -> Any:
@@ -50,7 +51,8 @@ def _colour(mode: str) -> str:
 
 
 def plot_pooled(out_dir: Path, arrays: list[dict[str, Any]]) -> list[Path]:
-    """The pooled scatter and histograms from :func:`deep_speed_ins.evaluation.evaluate_recording`'s
+    """The pooled scatter and histograms from
+    :func:`deep_speed_ins.evaluation.experiments.evaluate_recording`'s
     arrays; returns the files written."""
     plt = _pyplot()
     written: list[Path] = []
@@ -113,14 +115,14 @@ def plot_pooled(out_dir: Path, arrays: list[dict[str, Any]]) -> list[Path]:
 
 def plot_sequence(out_dir: Path, rec: Recording, data: dict[str, Any]) -> list[Path]:
     """Speed-over-time and path figures of one sequence (``data`` as passed by
-    :func:`deep_speed_ins.evaluation.evaluate_recording` to its ``plot`` callback)."""
+    :func:`deep_speed_ins.evaluation.experiments.evaluate_recording` to its ``plot`` callback)."""
     plt = _pyplot()
     written: list[Path] = []
     t0 = int(rec.imu_t_ns[0])
     fig, ax = plt.subplots(figsize=(9.0, 3.2))
     for start, end, mode in rec.labels:
-        ax.axvspan(start - t0 / _NS_PER_S, end - t0 / _NS_PER_S, color=_colour(mode), alpha=0.15, lw=0)
-    ends_s = (np.asarray(data["window_end_ns"]) - t0) / _NS_PER_S
+        ax.axvspan(start - t0 / NS_PER_S, end - t0 / NS_PER_S, color=_colour(mode), alpha=0.15, lw=0)
+    ends_s = (np.asarray(data["window_end_ns"]) - t0) / NS_PER_S
     if ends_s.size:
         sigma = np.sqrt(np.asarray(data["speed_var"]))
         pred = np.asarray(data["speed_pred"])

@@ -1,11 +1,11 @@
 """Seeded fault injection for the fault-tolerance suite (numpy only, no rclpy).
 
-:func:`inject_faults` takes a clean simulated recording (:func:`deep_speed_ins.simulator.simulate`) and
+:func:`inject_faults` takes a clean simulated recording (:func:`deep_speed_ins.sim.simulator.simulate`) and
 returns the IMU message stream and the speed message stream a faulty phone and a faulty speed source
 would deliver, in delivery order, each message tagged with the fault it carries, together with the
 **exact** final value of every counter the pipeline keeps for those faults. The expectation is derived
-from the injected faults and the counting rules documented in :mod:`deep_speed_ins.imu_stream` and
-:meth:`deep_speed_ins.pipeline.OdometryPipeline.push_speed`, never by running the pipeline.
+from the injected faults and the counting rules documented in :mod:`deep_speed_ins.imu.stream` and
+:meth:`deep_speed_ins.pipeline.core.OdometryPipeline.push_speed`, never by running the pipeline.
 
 IMU fault classes (each message carries at most one stamp/value fault; faults are at least
 ``separation`` messages apart and from a gap, so each has one unambiguous effect):
@@ -50,8 +50,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu_stream import ImuStreamConfig
-from deep_speed_ins.simulator import SimRecording
+from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.sim.simulator import SimRecording
 
 __all__ = [
     "FAULT_CLEAN",
@@ -212,7 +212,7 @@ class SpeedMessages:
 class ExpectedCounters:
     """Final counter values the faults imply (names as the pipelines report them).
 
-    ``stream``: every :data:`deep_speed_ins.imu_stream.COUNTER_NAMES` counter of a stream fed the IMU
+    ``stream``: every :data:`deep_speed_ins.imu.stream.COUNTER_NAMES` counter of a stream fed the IMU
     messages with ``push_imu`` (both pipelines' streams). ``speed``: the odometry pipeline's speed
     counters (``speeds_in``, ``speed_non_finite``, ``speeds_rejected_duplicate``,
     ``speeds_dropped_stale``, ``speeds_dropped_overflow``). ``filter_gaps``: gaps the filter sees after
@@ -240,7 +240,7 @@ class FaultedStreams:
 
 def expected_grid(accepted_ns: IntArray, config: ImuStreamConfig) -> tuple[IntArray, int, int]:
     """Produced grid instants ``(k,)``, ``grid_lost`` and ``gaps`` of one epoch's accepted stamps (strictly
-    increasing, one combined stream), by the rules of :mod:`deep_speed_ins.imu_stream`: instants from the
+    increasing, one combined stream), by the rules of :mod:`deep_speed_ins.imu.stream`: instants from the
     first to the last accepted stamp; one is produced when a sample lies on it or its bracketing pair
     spans at most ``max_gap_ns``; each maximal run of lost instants is one gap."""
     a = np.asarray(accepted_ns, dtype=np.int64)

@@ -1,0 +1,1 @@
+"""IMU handling: the regular-grid stream (resampling, gaps, clock resets) and its feeding; no rclpy."""

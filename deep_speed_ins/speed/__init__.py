@@ -1,0 +1,1 @@
+"""The speed model: network, model file, batched inference (torch, CPU) and training."""

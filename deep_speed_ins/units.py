@@ -1,0 +1,13 @@
+"""Units and physical constants shared by every module (names carry their unit, as everywhere here)."""
+
+from __future__ import annotations
+
+from typing import Final
+
+__all__ = ["GRAVITY_MPS2", "NS_PER_S"]
+
+NS_PER_S: Final = 1_000_000_000
+"""Nanoseconds per second: stamps are int64 ns, durations in the filter float seconds."""
+
+GRAVITY_MPS2: Final = 9.81
+"""The local gravity the filter, the simulator and the speed network's input scaling assume by default."""
