@@ -57,6 +57,7 @@ from deep_speed_ins.data.datasets import check_accel_convention, read_raw_sequen
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 from deep_speed_ins.geometry import quat_mul, quat_normalize
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "GROUND_TRUTH_CHILD_FRAME",
@@ -84,7 +85,6 @@ GROUND_TRUTH_CHILD_FRAME: Final = "ground_truth"
 _AALTO_IMU_KIND: Final = 34
 _AALTO_POSE_KIND: Final = 7
 _CHUNK_NS: Final = 10 * 1_000_000_000
-_NS_PER_S: Final = 1_000_000_000
 # +90 degrees about x: (x, y, z)_y-up -> (x, -z, y)_z-up.
 _Q_Y_UP_TO_Z_UP: Final = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
 
@@ -147,7 +147,7 @@ def _accel_report(
     t_a: IntArray, a: FloatArray, t_g: IntArray, g: FloatArray, labels: list[tuple[float, float, str]]
 ) -> dict[str, Any]:
     still = [
-        (round(s * _NS_PER_S), round(e * _NS_PER_S))
+        (round(s * NS_PER_S), round(e * NS_PER_S))
         for s, e, mode in labels
         if mode == "standing" and e - s >= 1.0
     ]
@@ -225,7 +225,7 @@ def import_advio(
     t_truth, (p_yup, q_yup) = _strictly_increasing(
         raw.truth_t_ns, raw.truth_position_yup_m, raw.truth_orientation_wxyz
     )
-    t0_s, t1_s = float(min(t_a[0], t_g[0])) / _NS_PER_S, float(max(t_a[-1], t_g[-1])) / _NS_PER_S
+    t0_s, t1_s = float(min(t_a[0], t_g[0])) / NS_PER_S, float(max(t_a[-1], t_g[-1])) / NS_PER_S
     truth_file = Path("ground-truth/pose.csv") if ground_truth == "pose" else Path("iphone/arkit.csv")
     labels = raw.labels
     check = _accel_report(t_a, a, t_g, g, labels)
@@ -271,7 +271,7 @@ def import_advio(
             )
         )
         layout = "grid"
-        start_s, end_s = float(t_i[0]) / _NS_PER_S, float(t_i[-1]) / _NS_PER_S
+        start_s, end_s = float(t_i[0]) / NS_PER_S, float(t_i[-1]) / NS_PER_S
     with BagWriter(outp, storage) as writer:
         _write_in_chunks(writer, streams)
     return ImportSummary(
@@ -295,7 +295,7 @@ def import_aalto(folder: str | Path, out: str | Path, *, storage: str = "mcap") 
     raw = read_raw_sequence(root, source="aalto")
     t_i, (w, f) = _strictly_increasing(raw.gyro_t_ns, raw.gyro_rad_s, raw.accel_mps2)
     t_p, (p_yup,) = _strictly_increasing(raw.truth_t_ns, raw.truth_position_yup_m)
-    t0_s, t1_s = float(t_i[0]) / _NS_PER_S, float(t_i[-1]) / _NS_PER_S
+    t0_s, t1_s = float(t_i[0]) / NS_PER_S, float(t_i[-1]) / NS_PER_S
     labels = raw.labels
     check = _accel_report(t_i, f, t_i, w, labels)
     p, _ = y_up_to_z_up(p_yup)

@@ -99,6 +99,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "COUNTER_NAMES",
@@ -113,7 +114,6 @@ IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 CodeArray = NDArray[np.int8]
 
-_NS_PER_S: Final = 1_000_000_000
 MAX_STAMP_NS: Final = 2**62  # larger stamps are rejected (keeps all grid arithmetic inside int64)
 _MAX_FLOAT_STAMP: Final = float(2**53)  # a float stamp beyond this cannot hold an exact nanosecond count
 _MIN_RATE_HZ: Final = 20.0
@@ -161,7 +161,7 @@ def _as_integral(x: float) -> int | None:
 
 
 def _period_ns(rate_hz: float) -> int:
-    period = _as_integral(_NS_PER_S / rate_hz)
+    period = _as_integral(NS_PER_S / rate_hz)
     if period is None:
         raise ConfigError(f"ImuStreamConfig.rate_hz={rate_hz} gives a non-integer grid period of 1e9/rate ns")
     return period
@@ -213,7 +213,7 @@ class ImuStreamConfig:
         if hop_samples > window_samples:
             raise ConfigError(f"ImuStreamConfig.hop_s={hop_s} must not exceed window_s={window_s}")
         max_gap_s = _positive_real("max_gap_s", self.max_gap_s)
-        if round(max_gap_s * _NS_PER_S) < period_ns:
+        if round(max_gap_s * NS_PER_S) < period_ns:
             raise ConfigError(
                 f"ImuStreamConfig.max_gap_s={max_gap_s} must be at least one grid period ({1.0 / rate} s)"
             )
@@ -258,19 +258,19 @@ class ImuStreamConfig:
     @property
     def max_gap_ns(self) -> int:
         """Longest input spacing that is interpolated across."""
-        return round(float(self.max_gap_s) * _NS_PER_S)
+        return round(float(self.max_gap_s) * NS_PER_S)
 
     @property
     def backward_jump_reset_ns(self) -> int:
         """A stamp more than this behind its stream's last accepted stamp is a clock reset."""
-        return round(float(self.backward_jump_reset_s) * _NS_PER_S)
+        return round(float(self.backward_jump_reset_s) * NS_PER_S)
 
     @property
     def max_stream_lag_ns(self) -> int | None:
         """How far one stream may lag the other before grid instants are given up (None: no bound)."""
         if self.max_stream_lag_s is None:
             return None
-        return round(float(self.max_stream_lag_s) * _NS_PER_S)
+        return round(float(self.max_stream_lag_s) * NS_PER_S)
 
 
 class ImuSamples(NamedTuple):

@@ -78,6 +78,7 @@ from deep_speed_ins.ekf.filter import (
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig, ImuWindow
+from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -100,7 +101,6 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 F32 = NDArray[np.float32]
 
-_NS_PER_S: Final = 1_000_000_000
 _NOMINAL: Final = 16
 _CORE: Final = 15
 _POSE_INDEX: Final = np.array([0, 1, 2, 6, 7, 8])
@@ -578,8 +578,8 @@ class OdometryPipeline(_Input):
         self._ekf_config = ekf_config
         self._ekf = InsEkf(ekf_config)
         self._cnn = ekf_config.speed_mode == SpeedMode.CNN
-        self._timeout_ns = round(float(speed_timeout_s) * _NS_PER_S)
-        self._publish_period_ns = round(_NS_PER_S / publish_rate_hz) if publish_rate_hz > 0 else 0
+        self._timeout_ns = round(float(speed_timeout_s) * NS_PER_S)
+        self._publish_period_ns = round(NS_PER_S / publish_rate_hz) if publish_rate_hz > 0 else 0
         self._last_bucket = -1
         self._hop_ns = stream_config.hop_ns
         self._window_ns = stream_config.window_ns
@@ -637,7 +637,7 @@ class OdometryPipeline(_Input):
         """Data time since the last speed arrived (or since initialisation); NaN before initialisation."""
         if self._speed_ref_ns is None or self._t_last < 0:
             return math.nan
-        return (self._t_last - self._speed_ref_ns) / _NS_PER_S
+        return (self._t_last - self._speed_ref_ns) / NS_PER_S
 
     @property
     def held_speeds(self) -> int:
@@ -785,7 +785,7 @@ class OdometryPipeline(_Input):
                 return
             self._fallback = True
             self._counts["fallback_activations"] += 1
-            age_s = (t_ns - self._speed_ref_ns) / _NS_PER_S
+            age_s = (t_ns - self._speed_ref_ns) / NS_PER_S
             detail = (
                 f"no speed for {age_s:.1f} s: constant pseudo-speed {cfg.constant_speed_mps:g} m/s "
                 "until speeds resume"
@@ -951,7 +951,7 @@ def warm_up(stream_config: ImuStreamConfig, ekf_config: EkfConfig) -> None:
     overflow its IMU queue)."""
     pipe = OdometryPipeline(stream_config, ekf_config)
     period = stream_config.period_ns
-    t = np.arange(1, round(3 * _NS_PER_S / period) + 1, dtype=np.int64) * period + 1_000_000 * _NS_PER_S
+    t = np.arange(1, round(3 * NS_PER_S / period) + 1, dtype=np.int64) * period + 1_000_000 * NS_PER_S
     accel = np.zeros((t.shape[0], 3))
     accel[:, 2] = ekf_config.gravity_mps2
     half = t.shape[0] // 2

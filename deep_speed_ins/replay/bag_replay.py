@@ -87,6 +87,7 @@ from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.imu.stream import ImuStreamConfig
 from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline, SpeedPredictor
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "ACCEL_TYPES",
@@ -105,7 +106,6 @@ __all__ = [
 IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
-_NS_PER_S: Final = 1_000_000_000
 SPLIT_SLICE_S: Final = 0.5
 """Longest stamp span of one gyro/accel batch pair when the input is split (below the lag bound)."""
 ACCEL_TYPES: Final[tuple[str, ...]] = (MSGTYPE_ACCEL_STAMPED, MSGTYPE_VECTOR3_STAMPED)
@@ -557,7 +557,7 @@ class _Replayer:
         self.given_ends = [] if self.given is None else [m.t_end_ns for m in self.given]
         self.given_next = 0
         self.reset_ns = stream.backward_jump_reset_ns
-        self.slice_ns = round(SPLIT_SLICE_S * _NS_PER_S)
+        self.slice_ns = round(SPLIT_SLICE_S * NS_PER_S)
         self.newest_ns = -1
         self.epoch_start_ns = -1
         self.duration_ns = 0
@@ -696,7 +696,7 @@ class _Replayer:
         total = self.duration_ns
         if self.newest_ns >= 0:
             total += max(0, self.newest_ns - self.epoch_start_ns)
-        return total / _NS_PER_S
+        return total / NS_PER_S
 
 
 def _progress_bar(total: int, enabled: bool) -> Any:
@@ -960,7 +960,7 @@ def _summary(
         warnings.append(f"the filter state became non-finite {counters['non_finite_resets']} time(s): reset")
     if interrupted:
         warnings.append("interrupted: the output holds what was processed until then")
-    events = tuple(f"{e.t_ns / _NS_PER_S:.3f} s {e.kind}: {e.detail}" for e in odo.pop_events())
+    events = tuple(f"{e.t_ns / NS_PER_S:.3f} s {e.kind}: {e.detail}" for e in odo.pop_events())
     return ReplaySummary(
         input_path=str(inp),
         output_path=str(outp),

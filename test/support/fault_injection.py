@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.stream import ImuStreamConfig
 from deep_speed_ins.sim.simulator import SimRecording
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "FAULT_CLEAN",
@@ -88,7 +89,6 @@ ORIENTATION_NONE: Final = 0  # identity, orientation_covariance[0] = -1 (REP-145
 ORIENTATION_ZERO: Final = 1  # quaternion and covariance all zero
 ORIENTATION_GARBAGE: Final = 2  # huge, NaN and Inf numbers
 
-_NS_PER_S: Final = 1_000_000_000
 _STANDARD_G: Final = 9.80665
 
 
@@ -329,17 +329,17 @@ def inject_faults(
             "sample never makes a gap"
         )
     t0 = int(t_all[0])
-    start_ns = t0 + round(cfg.clean_start_s * _NS_PER_S)
+    start_ns = t0 + round(cfg.clean_start_s * NS_PER_S)
 
     # Gaps: remove whole intervals, spaced gap_spacing_s apart, after the clean start.
     keep = np.ones(t_all.shape[0], dtype=bool)
     gap_lengths = _gap_lengths_s(rng, cfg)
-    cursor = start_ns + round(cfg.gap_spacing_s * _NS_PER_S)
+    cursor = start_ns + round(cfg.gap_spacing_s * NS_PER_S)
     for length_s in gap_lengths:
-        length_ns = round(length_s * _NS_PER_S)
-        begin = cursor + int(rng.integers(0, round(cfg.gap_spacing_s * _NS_PER_S)))
+        length_ns = round(length_s * NS_PER_S)
+        begin = cursor + int(rng.integers(0, round(cfg.gap_spacing_s * NS_PER_S)))
         keep &= ~((t_all >= begin) & (t_all < begin + length_ns))
-        cursor = begin + length_ns + round(cfg.gap_spacing_s * _NS_PER_S)
+        cursor = begin + length_ns + round(cfg.gap_spacing_s * NS_PER_S)
     if gap_lengths and cursor > int(t_all[-1]):
         raise ConfigError("fault_injection: the recording is too short for the gaps; simulate longer")
     src = np.flatnonzero(keep)
@@ -516,7 +516,7 @@ def _speeds(
         target, column = fields[k % len(fields)]
         target[i, column] = bad_values[int(rng.integers(0, 3))]
         tag[i] = FAULT_NON_FINITE
-    latency_ns = round(cfg.speed_latency_s * _NS_PER_S)
+    latency_ns = round(cfg.speed_latency_s * NS_PER_S)
     # Delivery order is the window order, so the IMU stamps searched must be non-decreasing: use the
     # running maximum (an out-of-order IMU message does not move a speed earlier).
     running = np.maximum.accumulate(imu_t_ns)
