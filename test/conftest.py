@@ -88,7 +88,7 @@ def _warm_filter_kernels(request: pytest.FixtureRequest) -> None:
         return
     from deep_speed_ins.ekf.filter import EkfConfig
     from deep_speed_ins.imu.stream import ImuStreamConfig
-    from deep_speed_ins.pipeline.core import warm_up
+    from deep_speed_ins.pipeline.odometry import warm_up
 
     warm_up(ImuStreamConfig(), EkfConfig())
 

@@ -1,6 +1,6 @@
 """A simulated walk bag played over DDS (``deep-speed-ins play``, with /clock) into speed_node and ekf_node
 running as processes, recorded, and checked: against the simulator's ground truth, and against the
-offline ``replay`` of the same bag (the same core, deep_speed_ins.pipeline.core, so they must agree).
+offline ``replay`` of the same bag (the same core, deep_speed_ins.pipeline, so they must agree).
 
 Agreement: the nodes apply each speed when it arrives (inference and DDS latency) by the filter's
 rollback, the replay right after the sample at its window end; both reach the same state once a speed is
@@ -27,7 +27,9 @@ from deep_speed_ins.bags.bag_io import OdometryArrays, SpeedArrays, read_odometr
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.geometry import quat_to_rotmat
 from deep_speed_ins.nodes.conversions import stamp_to_ns
-from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
+from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.sim.simulator import SimRecording
 from deep_speed_ins.speed.model_file import default_model_path
 

@@ -43,7 +43,9 @@ from deep_speed_ins.bags.bag_io import (
 from deep_speed_ins.data.datasets import load_bag
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.evaluation.experiments import load_recording
-from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
+from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 _UNKNOWN_TYPE = "vendor_msgs/msg/RawImu"

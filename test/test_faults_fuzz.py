@@ -30,8 +30,9 @@ from support.fault_injection import (
 
 from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
 from deep_speed_ins.imu.stream import COUNTER_NAMES
-from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline
-from deep_speed_ins.replay.bag_replay import NODE_STREAM_DEFAULTS
+from deep_speed_ins.pipeline.config import NODE_STREAM_DEFAULTS
+from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
+from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 STREAM = NODE_STREAM_DEFAULTS
@@ -353,7 +354,8 @@ def write_imu_bag(path: Path, f: FaultedStreams, *, garbage_orientation: bool) -
 @pytest.mark.faults
 def test_fuzzed_bag_through_replay(faulted: FaultedStreams, tmp_path: Path, fault_record: Any) -> None:
     from deep_speed_ins.bags.bag_io import read_odometry, read_speed
-    from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+    from deep_speed_ins.replay.bag_replay import replay_bag
+    from deep_speed_ins.replay.options import ReplayOptions
     from deep_speed_ins.speed.inference import SpeedEstimator
     from deep_speed_ins.speed.model_file import default_model_path
 

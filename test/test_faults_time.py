@@ -27,7 +27,9 @@ from deep_speed_ins.bags.bag_io import (
     read_odometry,
     read_speed,
 )
-from deep_speed_ins.replay.bag_replay import NODE_STREAM_DEFAULTS, ReplayOptions, replay_bag
+from deep_speed_ins.pipeline.config import NODE_STREAM_DEFAULTS
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
 
 S = 1_000_000_000
 LAPS = 3

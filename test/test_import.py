@@ -28,7 +28,8 @@ from deep_speed_ins.data.importers import TOPIC_ACCEL, TOPIC_GYRO, import_advio,
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.geometry import quat_conj, quat_mul
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 _Q_X90 = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])

@@ -15,7 +15,6 @@ from deep_speed_ins.ekf.filter import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.stream import ImuStreamConfig
 from deep_speed_ins.nodes.parameters import (
-    EKF_DERIVED_FIELDS,
     EKF_NODE_SPECS,
     SHARED_PARAMETERS,
     SPEED_NODE_SPECS,
@@ -29,6 +28,7 @@ from deep_speed_ins.nodes.parameters import (
     ekf_node_parameters,
     speed_node_parameters,
 )
+from deep_speed_ins.pipeline.config import EKF_DERIVED_FIELDS
 
 CONFIG = Path(__file__).resolve().parent.parent / "config"
 

@@ -38,8 +38,9 @@ from deep_speed_ins.bags.bag_io import (
 from deep_speed_ins.ekf.filter import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.geometry import quat_to_rotmat
-from deep_speed_ins.pipeline.core import OdometryPipeline
-from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+from deep_speed_ins.pipeline.odometry import OdometryPipeline
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.sim.simulator import SimRecording
 
 HOP_NS = 500_000_000

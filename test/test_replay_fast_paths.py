@@ -1,5 +1,5 @@
 """The replay's fast paths pinned to their reference paths: the batch filter path of the odometry
-pipeline (InsEkf.on_imu_batch_states, OdometryPipeline._run_batch) equals the per-sample loop bit for
+pipeline (InsEkf.on_imu_batch_states, OdometryPipeline._process_batch_run) equals the per-sample loop bit for
 bit, speeds, fallback, decimation and clock resets included."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from test_replay_harness import OraclePredictor, walk
 
 from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline
+from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
+from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.sim.simulator import SimRecording
 
 STREAM = ImuStreamConfig(max_stream_lag_s=1.0)
@@ -87,7 +88,7 @@ def test_on_imu_batch_states_equals_per_sample_on_imu(rec: SimRecording) -> None
 
 
 def _per_sample_only(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(OdometryPipeline, "_batch_stop", lambda self, i, t_ns, breaks: i)
+    monkeypatch.setattr(OdometryPipeline, "_batch_run_end", lambda self, i, t_ns, breaks: i)
 
 
 def _drive(

@@ -20,7 +20,8 @@ from deep_speed_ins.bags.bag_io import write_recording
 from deep_speed_ins.commands.demo import DEMO_DURATION_S, DEMO_SCENARIO
 from deep_speed_ins.data.importers import import_advio
 from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.speed.model_file import default_model_path
 

@@ -1,4 +1,4 @@
-"""The shared processing chains (deep_speed_ins.pipeline.core): equal to the filter's own API, batch = per
+"""The shared processing chains (deep_speed_ins.pipeline): equal to the filter's own API, batch = per
 sample, the speed latency model, the cnn fallback, clock resets, decimation, the device rotation."""
 
 from __future__ import annotations
@@ -15,12 +15,8 @@ from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, Speed
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
-from deep_speed_ins.pipeline.core import (
-    OdometryBatch,
-    OdometryPipeline,
-    SpeedPipeline,
-    odometry_from_states,
-)
+from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline, odometry_from_states
+from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.sim.simulator import SimRecording
 
 STREAM = ImuStreamConfig(max_stream_lag_s=1.0)

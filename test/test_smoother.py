@@ -407,7 +407,7 @@ def test_importing_the_smoother_does_not_import_gtsam() -> None:
     code = (
         "import sys\n"
         "import deep_speed_ins.ekf.smoother, deep_speed_ins.evaluation.experiments\n"
-        "import deep_speed_ins.pipeline.core\n"
+        "import deep_speed_ins.pipeline.odometry, deep_speed_ins.pipeline.speed\n"
         "assert 'gtsam' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

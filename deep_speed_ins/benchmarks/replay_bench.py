@@ -73,7 +73,8 @@ def replay_child(
 ) -> dict[str, float]:
     """In the benchmark's child process: warm up, replay ``bag`` ``repeats`` times, report the best
     time, every time and the peak memory."""
-    from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag  # noqa: PLC0415
+    from deep_speed_ins.replay.bag_replay import replay_bag  # noqa: PLC0415
+    from deep_speed_ins.replay.options import ReplayOptions  # noqa: PLC0415
     from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415
 
     estimator = SpeedEstimator.load(model, num_threads=1) if model else _untrained_estimator(out_dir)

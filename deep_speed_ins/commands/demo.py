@@ -63,7 +63,9 @@ from deep_speed_ins.commands.simulate import describe_recording
 from deep_speed_ins.errors import BagError, DeepSpeedInsError
 from deep_speed_ins.evaluation.experiments import ORACLE_SIGMA_MPS, oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
-from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions
+from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
 
 if TYPE_CHECKING:

@@ -1,4 +1,4 @@
-"""``deep-speed-ins replay``: run the nodes' processing (:mod:`deep_speed_ins.pipeline.core`) over a bag
+"""``deep-speed-ins replay``: run the nodes' processing (:mod:`deep_speed_ins.pipeline`) over a bag
 offline.
 
 Writes ``/speed`` and ``/odom`` (and, with ``--include-inputs``, the input topics) to a new bag, as fast
@@ -24,12 +24,8 @@ from deep_speed_ins.bags.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.commands import positive_float
 from deep_speed_ins.ekf.filter import SpeedMode
 from deep_speed_ins.errors import BagError
-from deep_speed_ins.replay.bag_replay import (
-    ReplayOptions,
-    load_parameter_files,
-    options_from_parameters,
-    replay_bag,
-)
+from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.options import ReplayOptions, load_parameter_files, options_from_parameters
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers

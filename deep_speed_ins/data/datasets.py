@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import BagError, ConfigError, DataError
+from deep_speed_ins.imu.feeding import stream_recording
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.units import NS_PER_S
 
@@ -71,6 +72,7 @@ DATA_ENV_VAR = "DEEP_SPEED_INS_DATA"
 UNKNOWN_MODE = "unknown"
 GRAVITY_MPS2 = 9.81
 _CHUNK_NS = NS_PER_S
+"""Stamps pushed to the stream at a time when windowing a recording."""
 _AALTO_IMU_KIND = 34
 _AALTO_POSE_KIND = 7
 
@@ -326,45 +328,6 @@ def _modes_at(t_s: F64, labels: Sequence[tuple[float, float, str]]) -> NDArray[n
 # ------------------------------------------------------------------------------------ windowing core
 
 
-def _stream_windows(
-    cfg: WindowingConfig,
-    gyro_t_ns: I64,
-    gyro: F64,
-    accel_t_ns: I64,
-    accel: F64,
-    *,
-    merged: bool,
-) -> tuple[F32, I64]:
-    """Windows ``(B, N, 6)`` and their end times ``(B,)`` from the IMU stream, fed in 1 s chunks."""
-    stream = ImuStream(cfg.stream_config(), emit_samples=False, emit_windows=True)
-    t_first = int(min(gyro_t_ns[0], accel_t_ns[0]))
-    t_last = int(max(gyro_t_ns[-1], accel_t_ns[-1]))
-    chunks: list[F32] = []
-    ends: list[I64] = []
-    g0 = a0 = 0
-    for bound in range(t_first + _CHUNK_NS, t_last + _CHUNK_NS + 1, _CHUNK_NS):
-        g1 = int(np.searchsorted(gyro_t_ns, bound, side="left"))
-        if merged:
-            if g1 > g0:
-                stream.push_imu_batch(gyro_t_ns[g0:g1], gyro[g0:g1], accel[g0:g1])
-            g0 = g1
-        else:
-            a1 = int(np.searchsorted(accel_t_ns, bound, side="left"))
-            if g1 > g0:
-                stream.push_gyro_batch(gyro_t_ns[g0:g1], gyro[g0:g1])
-            if a1 > a0:
-                stream.push_accel_batch(accel_t_ns[a0:a1], accel[a0:a1])
-            g0, a0 = g1, a1
-        popped = stream.pop_windows()
-        if popped:
-            chunks.append(np.stack([w.data for w in popped]).astype(np.float32, copy=False))
-            ends.append(np.array([w.t_end_ns for w in popped], dtype=np.int64))
-    n = cfg.window_samples
-    if not chunks:
-        return np.zeros((0, n, 6), dtype=np.float32), np.zeros(0, dtype=np.int64)
-    return np.concatenate(chunks), np.concatenate(ends)
-
-
 def window_speed_labels(
     t_end_ns: I64,
     window_s: float,
@@ -521,7 +484,11 @@ def windows_from_arrays(
     check = check_accel_convention(
         accel_t_ns, accel, gyro_t_ns, gyro_rad_s, still_intervals_ns=still, applied_sign=sign
     )
-    windows, t_end_ns = _stream_windows(cfg, gyro_t_ns, gyro_rad_s, accel_t_ns, accel, merged=merged)
+    stream = ImuStream(cfg.stream_config(), emit_samples=False, emit_windows=True)
+    streamed = stream_recording(
+        stream, gyro_t_ns, gyro_rad_s, accel_t_ns, accel, merged=merged, chunk_ns=_CHUNK_NS
+    )
+    windows, t_end_ns = streamed.windows, streamed.window_end_ns
     speed, horizontal, vertical, covered, clean = _labels(cfg, t_end_ns, truth_t_ns, position_m, up_axis)
     keep = covered & clean
     mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / NS_PER_S

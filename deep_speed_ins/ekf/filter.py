@@ -71,6 +71,7 @@ __all__ = [
     "boxminus",
     "boxplus",
     "chi2_quantile",
+    "odometry_covariances",
     "position_measurement",
     "process_noise",
     "propagate_nominal",
@@ -370,6 +371,29 @@ class SpeedMeasurement:
             if value is not None:
                 object.__setattr__(self, name, float(value))
 
+    def is_finite(self) -> bool:
+        """Every value and variance given is finite (the filter rejects others as ``non_finite``)."""
+        return all(v is None or math.isfinite(v) for v in self._values())
+
+    def is_valid(self) -> bool:
+        """Finite, no negative value or variance and a positive total variance: what
+        :meth:`InsEkf.on_speed` judges on its merits (others: ``non_finite`` / ``invalid``)."""
+        return (
+            self.is_finite()
+            and self.variance_mps2 > 0.0
+            and all(v is None or v >= 0.0 for v in self._values())
+        )
+
+    def _values(self) -> tuple[float | None, ...]:
+        return (
+            self.speed_mps,
+            self.variance_mps2,
+            self.horizontal_mps,
+            self.horizontal_variance_mps2,
+            self.vertical_mps,
+            self.vertical_variance_mps2,
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class OdometryEstimate:
@@ -389,6 +413,35 @@ class OdometryEstimate:
     angular_rate_body_rad_s: FloatArray
     pose_covariance: FloatArray
     twist_covariance: FloatArray
+
+
+def odometry_covariances(
+    states: FloatArray, covariances: FloatArray, config: EkfConfig
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Body velocity (n, 3), pose covariance (n, 6, 6) and twist covariance (n, 6, 6) of ``n`` filter
+    states (n, 16) with core covariances (n, 15, 15): what :class:`OdometryEstimate` carries beside
+    the state itself. The one implementation, used by :meth:`InsEkf.estimate` (n = 1) and the odometry
+    pipeline (a whole batch)."""
+    n = states.shape[0]
+    v = states[:, 3:6]
+    rot = quat_to_rotmat(states[:, 6:10])
+    rot_t = np.ascontiguousarray(np.transpose(rot, (0, 2, 1)))
+    velocity_body = np.einsum("nij,nj->ni", rot_t, v)
+    pose_index = np.array([0, 1, 2, 6, 7, 8])
+    pose_cov = np.ascontiguousarray(covariances[:, pose_index][:, :, pose_index])
+    skew_v = np.zeros((n, 3, 3))
+    skew_v[:, 0, 1], skew_v[:, 0, 2] = -v[:, 2], v[:, 1]
+    skew_v[:, 1, 0], skew_v[:, 1, 2] = v[:, 2], -v[:, 0]
+    skew_v[:, 2, 0], skew_v[:, 2, 1] = -v[:, 1], v[:, 0]
+    jac = np.zeros((n, 6, _CORE))
+    jac[:, 0:3, 3:6] = rot_t
+    jac[:, 0:3, 6:9] = rot_t @ skew_v
+    jac[:, 3:6, 12:15] = -np.eye(3)
+    twist_cov = jac @ covariances @ np.transpose(jac, (0, 2, 1))
+    white = config.gyro_noise_density_rad_s_rthz**2 * config.rate_hz
+    twist_cov[:, 3:6, 3:6] += np.eye(3) * white
+    twist_cov = 0.5 * (twist_cov + np.transpose(twist_cov, (0, 2, 1)))
+    return velocity_body, pose_cov, twist_cov
 
 
 @dataclass(frozen=True)
@@ -1284,7 +1337,7 @@ class InsEkf:
         and :meth:`covariance` (15, 15) would return right after the per-sample :meth:`on_imu` call:
         ``used`` (n,), ``states`` (n, 16) and ``covariances`` (n, 15, 15), the rows of samples not used
         or before initialisation left NaN. Bit-identical to n calls of :meth:`on_imu` (the odometry
-        pipeline's batch path, :mod:`deep_speed_ins.pipeline.core`)."""
+        pipeline's batch path, :mod:`deep_speed_ins.pipeline.odometry`)."""
         t = np.asarray(t_ns)
         if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
             raise ConfigError(f"t_ns must be a 1-D integer array, got {t.dtype} {t.shape}")
@@ -1584,16 +1637,10 @@ class InsEkf:
             raise ConfigError(f"on_speed needs a SpeedMeasurement, got {type(m).__name__}")
         cfg = self._cfg
         self._py["speed_in"] += 1
-        values = [m.speed_mps, m.variance_mps2]
-        values += [
-            v
-            for v in (m.horizontal_mps, m.horizontal_variance_mps2, m.vertical_mps, m.vertical_variance_mps2)
-            if v is not None
-        ]
-        if not all(math.isfinite(v) for v in values):
+        if not m.is_finite():
             self._py["speed_rejected_non_finite"] += 1
             return MeasurementResult(False, "non_finite")
-        if min(values) < 0.0 or m.variance_mps2 <= 0.0:
+        if not m.is_valid():
             self._py["speed_rejected_invalid"] += 1
             return MeasurementResult(False, "invalid")
         if cfg.speed_mode != SpeedMode.CNN:
@@ -1676,33 +1723,23 @@ class InsEkf:
     # ---- output ----
 
     def estimate(self) -> OdometryEstimate:
-        """Pose, body twist and their REP-103 covariances at the newest sample."""
+        """Pose, body twist and their REP-103 covariances at the newest sample
+        (:func:`odometry_covariances`)."""
         if not self._initialized:
             raise ConfigError("estimate() before the filter is initialised")
         x = self._fs
-        P = self._core_cov()
-        p = x[0:3].copy()
-        v = x[3:6].copy()
-        q = x[6:10].copy()
-        rot = quat_to_rotmat(q)
         off_prev = int(self._pi[kn.PI_OFF_PREV])
         w_b = x[off_prev : off_prev + 3] - x[13:16] if self._ist[kn.IST_HAVE_PREV] else np.zeros(3)
-        idx = np.array([0, 1, 2, 6, 7, 8])
-        pose_cov = P[np.ix_(idx, idx)]
-        J = np.zeros((6, _CORE))
-        J[0:3, 3:6] = rot.T
-        J[0:3, 6:9] = rot.T @ skew(v)
-        J[3:6, 12:15] = -np.eye(3)
-        twist_cov = J @ P @ J.T
-        twist_cov[3:6, 3:6] += np.eye(3) * self._cfg.gyro_noise_density_rad_s_rthz**2 * self._cfg.rate_hz
-        twist_cov = 0.5 * (twist_cov + twist_cov.T)
+        velocity_body, pose_cov, twist_cov = odometry_covariances(
+            x[None, :_NOMINAL], self._core_cov()[None], self._cfg
+        )
         return OdometryEstimate(
             t_ns=int(self._ist[kn.IST_T]),
-            position_m=p,
-            orientation_wxyz=q,
-            velocity_nav_mps=v,
-            velocity_body_mps=rot.T @ v,
+            position_m=x[0:3].copy(),
+            orientation_wxyz=x[6:10].copy(),
+            velocity_nav_mps=x[3:6].copy(),
+            velocity_body_mps=velocity_body[0],
             angular_rate_body_rad_s=np.asarray(w_b, dtype=np.float64),
-            pose_covariance=np.ascontiguousarray(pose_cov),
-            twist_covariance=twist_cov,
+            pose_covariance=pose_cov[0],
+            twist_covariance=twist_cov[0],
         )

@@ -162,7 +162,7 @@ def _cnn_speeds(
     window_data: NDArray[np.float32], ends: I64, model_path: str | None
 ) -> list[SpeedMeasurement]:
     global _MODEL  # noqa: PLW0603 - one model per worker process, loaded on first use
-    from deep_speed_ins.pipeline.core import speed_measurements_from_prediction  # noqa: PLC0415
+    from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction  # noqa: PLC0415
     from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415 (torch only for this source)
     from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
 

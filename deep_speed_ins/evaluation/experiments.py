@@ -621,7 +621,7 @@ def speed_metrics(
 
 def _cnn_measurements(rec: Recording, model: Any, window_ns: int) -> tuple[list[SpeedMeasurement], Any]:
     """Speed measurements of every window (the node's), and the raw prediction (for the metrics)."""
-    from deep_speed_ins.pipeline.core import speed_measurements_from_prediction  # noqa: PLC0415
+    from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction  # noqa: PLC0415
 
     if rec.window_data.shape[0] == 0:
         return [], None

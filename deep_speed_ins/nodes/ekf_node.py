@@ -21,7 +21,7 @@ the filter and is logged and counted; a forward jump is a gap (the stream restar
 filter inflates its covariance). This module never imports torch.
 
 The node is a shell: everything above except the ROS plumbing is
-:class:`~deep_speed_ins.pipeline.core.OdometryPipeline`, the code ``deep-speed-ins replay`` runs offline.
+:class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline`, the code ``deep-speed-ins replay`` runs offline.
 A speed received before the filter reached its window end waits in the pipeline and is applied right
 after the sample at that end, one received later is applied by the filter's rollback.
 """
@@ -54,7 +54,7 @@ from deep_speed_ins.nodes.diagnostics import (
 from deep_speed_ins.nodes.imu_input import ImuInput
 from deep_speed_ins.nodes.node_main import EXIT_CONFIG_ERROR, run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import EKF_NODE_SPECS, declare_and_read, ekf_node_parameters
-from deep_speed_ins.pipeline.core import OdometryPipeline, warm_up
+from deep_speed_ins.pipeline.odometry import OdometryPipeline, warm_up
 
 __all__ = ["EXIT_CONFIG_ERROR", "EkfNode", "main"]
 

@@ -4,8 +4,8 @@
 ``accel`` (``AccelStamped`` / ``Vector3Stamped``) and ``gyro`` (``TwistStamped`` / ``Vector3Stamped``),
 all with SensorDataQoS (best effort) and a configurable depth, and remappable. Each message is turned
 into arrays (header stamp, never arrival time) and pushed into the node's processing chain, a
-:class:`~deep_speed_ins.pipeline.core.SpeedPipeline` or
-:class:`~deep_speed_ins.pipeline.core.OdometryPipeline`
+:class:`~deep_speed_ins.pipeline.speed.SpeedPipeline` or
+:class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline`
 (the code the offline replay runs too), which applies the device-to-body rotation and feeds its
 :class:`~deep_speed_ins.imu.stream.ImuStream` (validation, resampling, counters). The owner's
 ``on_output`` then processes what the chain produced. A backward stamp jump that the stream treats as a
@@ -201,7 +201,7 @@ class MissingCounter:
 
 
 class ImuSink(Protocol):
-    """Where the IMU goes: the push methods and the stream of a :mod:`deep_speed_ins.pipeline.core` chain."""
+    """Where the IMU goes: the push methods and the stream of a :mod:`deep_speed_ins.pipeline` chain."""
 
     @property
     def stream(self) -> ImuStream: ...

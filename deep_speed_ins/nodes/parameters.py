@@ -7,8 +7,8 @@ Every ROS parameter of ``speed_node`` and ``ekf_node`` is a field of a frozen, v
 * :class:`InputConfig` (both nodes: input topics, message types, device-to-body rotation, diagnostics),
 * :class:`SpeedNodeConfig` (``speed_node``: model file, threads, backlog),
 * :class:`~deep_speed_ins.ekf.filter.EkfConfig` (``ekf_node``; ``rate_hz`` and ``window_s`` come from the
-shared
-  parameters and ``clone_interval_s`` is ``hop_s``, so they are not separate parameters),
+  shared parameters and ``clone_interval_s`` is ``hop_s``, so they are not separate parameters:
+  :data:`~deep_speed_ins.pipeline.config.EKF_DERIVED_FIELDS`, the derivation replay and evaluation use),
 * :class:`EkfNodeConfig` (``ekf_node``: frames, publishing, TF, speed timeout).
 
 :func:`specs_for` turns a dataclass into :class:`ParamSpec` s (name, ROS type, default, description,
@@ -45,15 +45,14 @@ from deep_speed_ins.ekf.filter import EkfConfig
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.pipeline.config import EKF_DERIVED_FIELDS, NODE_STREAM_OVERRIDES, ekf_fields_from_stream
 
 if TYPE_CHECKING:
     from rclpy.node import Node
 
 __all__ = [
     "CORE_FIELD_DOCS",
-    "EKF_DERIVED_FIELDS",
     "EKF_NODE_SPECS",
-    "NODE_DEFAULT_OVERRIDES",
     "SHARED_PARAMETERS",
     "SPEED_NODE_SPECS",
     "EkfNodeConfig",
@@ -76,12 +75,6 @@ FloatArray = NDArray[np.float64]
 
 SHARED_PARAMETERS: tuple[str, ...] = ("rate_hz", "window_s", "hop_s", "max_gap_s")
 """Parameters both nodes read from ``config/deep_speed_ins.yaml`` (they define every window boundary)."""
-
-EKF_DERIVED_FIELDS: tuple[str, ...] = ("rate_hz", "window_s", "clone_interval_s")
-"""``EkfConfig`` fields set from the shared parameters (``clone_interval_s = hop_s``), not declared."""
-
-NODE_DEFAULT_OVERRIDES: Mapping[str, ParamValue] = {"max_stream_lag_s": 1.0}
-"""Defaults that differ from the core's for a live node (a dead topic must not buffer forever)."""
 
 
 @dataclass(frozen=True)
@@ -477,7 +470,7 @@ def specs_for(
     ``none_when`` value), description and range come from ``field.metadata["doc"]`` or ``docs``
     (default :data:`CORE_FIELD_DOCS`).
     """
-    overrides = {**NODE_DEFAULT_OVERRIDES, **(defaults or {})}
+    overrides = {**NODE_STREAM_OVERRIDES, **(defaults or {})}
     table = CORE_FIELD_DOCS if docs is None else docs
     hints = typing.get_type_hints(cls)
     out: list[ParamSpec] = []
@@ -639,10 +632,9 @@ def speed_node_parameters(values: Mapping[str, ParamValue]) -> SpeedNodeParamete
 def ekf_node_parameters(values: Mapping[str, ParamValue]) -> EkfNodeParameters:
     """The ``ekf_node`` configs from its parameter values (see :data:`EKF_NODE_SPECS`)."""
     stream: ImuStreamConfig = build_config(ImuStreamConfig, values, specs=EKF_NODE_SPECS)
-    derived = {"rate_hz": stream.rate_hz, "window_s": stream.window_s, "clone_interval_s": stream.hop_s}
     return EkfNodeParameters(
         stream=stream,
         inputs=build_config(InputConfig, values),
-        ekf=build_config(EkfConfig, values, derived=derived),
+        ekf=build_config(EkfConfig, values, derived=ekf_fields_from_stream(stream)),
         node=build_config(EkfNodeConfig, values),
     )

@@ -16,7 +16,7 @@ are dropped and counted.
 Start-up refuses (one line on stderr, exit status 2) bad parameters and a model whose window length or
 rate differs from the shared ``window_s`` / ``rate_hz``.
 
-The node is a shell around :class:`~deep_speed_ins.pipeline.core.SpeedPipeline` (the code ``deep-speed-ins
+The node is a shell around :class:`~deep_speed_ins.pipeline.speed.SpeedPipeline` (the code ``deep-speed-ins
 replay`` runs offline): the intake takes its windows, the inference thread has it predict them. A model
 output that is not finite is not published (counted as ``speeds_non_finite``).
 """
@@ -45,7 +45,7 @@ from deep_speed_ins.nodes.diagnostics import (
 from deep_speed_ins.nodes.imu_input import ImuInput
 from deep_speed_ins.nodes.node_main import EXIT_CONFIG_ERROR, run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
-from deep_speed_ins.pipeline.core import SpeedPipeline
+from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.model_file import default_model_path
 

@@ -1,10 +1,10 @@
-"""Offline bag replay: the nodes' processing chains (:mod:`deep_speed_ins.pipeline.core`) over a bag, as fast
-as the machine allows, deterministically and streaming (no rclpy).
+"""Offline bag replay: the nodes' processing chains (:mod:`deep_speed_ins.pipeline`) over a bag, as fast as
+the machine allows, deterministically and streaming (no rclpy).
 
 :func:`replay_bag` reads the input bag a chunk at a time (:class:`~deep_speed_ins.bags.bag_io.BagStream`),
 decodes the IMU messages of a chunk in one vectorised pass, pushes them as batches into a
-:class:`~deep_speed_ins.pipeline.core.SpeedPipeline` (``speed_mode`` cnn) and an
-:class:`~deep_speed_ins.pipeline.core.OdometryPipeline` (each with its own IMU stream, as the two nodes
+:class:`~deep_speed_ins.pipeline.speed.SpeedPipeline` (``speed_mode`` cnn) and an
+:class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline` (each with its own IMU stream, as the two nodes
 have), and writes what they produce before reading on, so memory stays flat however long the bag is:
 
 * ``/speed`` (``geometry_msgs/TwistWithCovarianceStamped``): one message per window end, byte for byte
@@ -24,13 +24,13 @@ ending at ``t_end`` reaches the filter right after the IMU grid sample at ``t_en
 module: zero inference latency, which a live run with latency reproduces exactly after each speed's
 arrival).
 
-Input topics: ``imu_topic`` (``sensor_msgs/Imu``), found automatically when the bag has exactly one Imu
-topic; or split ``accel_topic`` (``AccelStamped`` / ``Vector3Stamped``) and ``gyro_topic``
-(``TwistStamped`` / ``Vector3Stamped``), found automatically when the bag has no Imu topic and exactly
-one candidate of each (a ``Vector3Stamped`` topic is a candidate when its name contains ``acc`` /
-``gyr``). Split topics are pushed in slices of at most :data:`SPLIT_SLICE_S` of stamps (gyro then
-accel), below the stream's lag bound, so no grid instant is lost to the order of the two pushes.
-A backward jump of the stamps (a looped bag) splits the pushes there, so every speed is held in its
+Options: :class:`~deep_speed_ins.replay.options.ReplayOptions`; what happened:
+:class:`~deep_speed_ins.replay.summary.ReplaySummary`.
+
+Input topics: ``imu_topic`` (``sensor_msgs/Imu``) or split ``accel_topic`` and ``gyro_topic``, named or
+found automatically (:func:`~deep_speed_ins.replay.topics.find_imu_topics`). Split topics are pushed in
+slices of at most :data:`SPLIT_SLICE_S` of stamps (gyro then accel), below the stream's lag bound, so no
+grid instant is lost to the order of the two pushes. A backward jump of the stamps (a looped bag) splits the pushes there, so every speed is held in its
 own epoch.
 
 Determinism: the same input and options give byte-identical outputs (no wall clock, no threads; one
@@ -51,12 +51,10 @@ from __future__ import annotations
 import bisect
 import gc
 import itertools
-import json
-import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, Final
 
@@ -64,15 +62,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.bags.bag_io import (
-    MSGTYPE_ACCEL_STAMPED,
-    MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,
-    MSGTYPE_TWIST_STAMPED,
-    MSGTYPE_VECTOR3_STAMPED,
-    STORAGES,
-    TOPIC_ODOM,
-    TOPIC_SPEED,
     BagStream,
     BagWriter,
     RawBatch,
@@ -83,385 +74,23 @@ from deep_speed_ins.bags.bag_io import (
     encode_speed_batch,
     typestore,
 )
-from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.filter import SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import BagError, ConfigError
-from deep_speed_ins.imu.stream import ImuStreamConfig
-from deep_speed_ins.pipeline.core import OdometryBatch, OdometryPipeline, SpeedPipeline, SpeedPredictor
+from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
+from deep_speed_ins.pipeline.speed import SpeedPipeline, SpeedPredictor
+from deep_speed_ins.replay.options import ReplayOptions
+from deep_speed_ins.replay.summary import ReplaySummary
+from deep_speed_ins.replay.topics import ImuTopics, find_imu_topics
 from deep_speed_ins.units import NS_PER_S
 
-__all__ = [
-    "ACCEL_TYPES",
-    "GYRO_TYPES",
-    "NODE_STREAM_DEFAULTS",
-    "SPLIT_SLICE_S",
-    "ImuTopics",
-    "ReplayOptions",
-    "ReplaySummary",
-    "find_imu_topics",
-    "load_parameter_files",
-    "options_from_parameters",
-    "replay_bag",
-]
+__all__ = ["SPLIT_SLICE_S", "replay_bag"]
 
 IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
 SPLIT_SLICE_S: Final = 0.5
 """Longest stamp span of one gyro/accel batch pair when the input is split (below the lag bound)."""
-ACCEL_TYPES: Final[tuple[str, ...]] = (MSGTYPE_ACCEL_STAMPED, MSGTYPE_VECTOR3_STAMPED)
-GYRO_TYPES: Final[tuple[str, ...]] = (MSGTYPE_TWIST_STAMPED, MSGTYPE_VECTOR3_STAMPED)
-NODE_STREAM_DEFAULTS: Final = ImuStreamConfig(max_stream_lag_s=1.0)
-"""The stream the nodes run by default (their ``max_stream_lag_s`` override of the core default)."""
 _KIND_IMU, _KIND_ACCEL, _KIND_GYRO = 0, 1, 2
-
-
-def _ekf_for(
-    stream: ImuStreamConfig, speed_mode: str | SpeedMode, base: EkfConfig | None = None
-) -> EkfConfig:
-    """The filter config the nodes derive: rate, window and clone interval from the stream."""
-    return replace(
-        base if base is not None else EkfConfig(),
-        rate_hz=stream.rate_hz,
-        window_s=stream.window_s,
-        clone_interval_s=stream.hop_s,
-        speed_mode=SpeedMode(speed_mode),
-    )
-
-
-@dataclass(frozen=True)
-class ReplayOptions:
-    """What :func:`replay_bag` runs; the defaults are the nodes' defaults.
-
-    ``ekf`` None: :class:`~deep_speed_ins.ekf.filter.EkfConfig` defaults with ``speed_mode`` and the rate,
-    window and clone interval of ``stream`` (as ``ekf_node`` derives them). ``model_path`` None: the
-    shipped default model (``speed_mode`` cnn only). ``chunk_messages``: messages read and processed at
-    a time (memory is proportional to it, not to the bag).
-    """
-
-    speed_mode: str = "cnn"
-    model_path: Path | None = None
-    imu_topic: str | None = None
-    accel_topic: str | None = None
-    gyro_topic: str | None = None
-    storage: str = "mcap"
-    include_inputs: bool = False
-    stream: ImuStreamConfig = NODE_STREAM_DEFAULTS
-    ekf: EkfConfig | None = None
-    speed_timeout_s: float = 2.0
-    publish_rate_hz: float = 0.0
-    odom_frame_id: str = "odom"
-    base_frame_id: str = "base_link"
-    device_to_body_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    speed_topic: str = TOPIC_SPEED
-    odom_topic: str = TOPIC_ODOM
-    chunk_messages: int = 4096
-    num_threads: int = 1
-
-    def __post_init__(self) -> None:
-        try:
-            mode = SpeedMode(self.speed_mode)
-        except ValueError as err:
-            choices = ", ".join(m.value for m in SpeedMode)
-            raise ConfigError(f"speed_mode must be one of {choices}, got {self.speed_mode!r}") from err
-        object.__setattr__(self, "speed_mode", mode.value)
-        if self.storage not in STORAGES:
-            raise ConfigError(f"storage must be one of {', '.join(STORAGES)}, got {self.storage!r}")
-        if not isinstance(self.stream, ImuStreamConfig):
-            raise ConfigError(f"stream must be an ImuStreamConfig, got {type(self.stream).__name__}")
-        ekf = _ekf_for(self.stream, mode, self.ekf)
-        if self.ekf is not None and ekf != self.ekf:
-            raise ConfigError(
-                "ekf must have the stream's rate_hz, window_s, clone_interval_s = hop_s and speed_mode "
-                f"{mode.value} (or be None)"
-            )
-        object.__setattr__(self, "ekf", ekf)
-        if self.imu_topic is not None and (self.accel_topic is not None or self.gyro_topic is not None):
-            raise ConfigError("give either imu_topic or accel_topic and gyro_topic, not both")
-        if (self.accel_topic is None) != (self.gyro_topic is None):
-            raise ConfigError("split input needs both accel_topic and gyro_topic")
-        for name in ("odom_frame_id", "base_frame_id", "speed_topic", "odom_topic"):
-            value = getattr(self, name)
-            if not isinstance(value, str) or not value or " " in value:
-                raise ConfigError(f"{name} must be a non-empty name without spaces, got {value!r}")
-        if self.odom_frame_id == self.base_frame_id:
-            raise ConfigError(f"odom_frame_id and base_frame_id must differ, both are {self.odom_frame_id!r}")
-        if self.speed_topic == self.odom_topic:
-            raise ConfigError(f"speed_topic and odom_topic must differ, both are {self.speed_topic!r}")
-        for name in ("chunk_messages", "num_threads"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"{name} must be an int >= 1, got {value!r}")
-        rpy = tuple(float(a) for a in self.device_to_body_rpy_rad)
-        if len(rpy) != 3 or not all(math.isfinite(a) for a in rpy):
-            raise ConfigError(f"device_to_body_rpy_rad must be three finite angles, got {rpy!r}")
-        object.__setattr__(self, "device_to_body_rpy_rad", rpy)
-        # The pipelines validate the rest (timeout, publish rate) with the same messages as the nodes.
-        OdometryPipeline(
-            self.stream,
-            ekf,
-            speed_timeout_s=self.speed_timeout_s,
-            publish_rate_hz=self.publish_rate_hz,
-            device_to_body_rpy_rad=rpy,
-        )
-
-    @property
-    def ekf_config(self) -> EkfConfig:
-        """The filter configuration (never None after construction)."""
-        assert self.ekf is not None
-        return self.ekf
-
-
-# ------------------------------------------------------------------------------------------ parameters
-
-
-def load_parameter_files(
-    paths: Sequence[Path], node_names: Sequence[str] = ("speed_node", "ekf_node")
-) -> dict[str, Any]:
-    """Parameter values from ROS 2 params files (``/**`` and ``node_names`` sections, later files win).
-
-    The files the nodes are started with, so that replay runs with the same settings.
-    """
-    import yaml  # noqa: PLC0415  (only needed with --params-file)
-
-    values: dict[str, Any] = {}
-    for path in paths:
-        try:
-            doc = yaml.safe_load(Path(path).read_text())
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read parameters file {path}: {' '.join(str(err).split())}") from err
-        if not isinstance(doc, dict):
-            raise ConfigError(f"parameters file {path} is not a mapping of node names")
-        for key, section in doc.items():
-            name = str(key).lstrip("/")
-            if name != "**" and name not in node_names:
-                continue
-            params = section.get("ros__parameters") if isinstance(section, dict) else None
-            if not isinstance(params, dict):
-                raise ConfigError(f"parameters file {path}: section {key!r} has no ros__parameters mapping")
-            values.update(params)
-    return values
-
-
-def options_from_parameters(values: Mapping[str, Any], **overrides: Any) -> ReplayOptions:
-    """:class:`ReplayOptions` from node parameter values (names as in ``nodes/parameters.py``).
-
-    Stream fields (``max_stream_lag_s`` 0 = None), filter fields, ``speed_timeout_s``,
-    ``publish_rate_hz``, ``odom_frame_id``, ``base_frame_id``, ``device_to_body_rpy_rad`` and
-    ``model_path`` are used; other node parameters (topics, queue depths, diagnostics) do not apply
-    offline and are ignored. ``overrides`` are :class:`ReplayOptions` fields and win.
-    """
-    stream_names = {f.name for f in fields(ImuStreamConfig)}
-    ekf_names = {f.name for f in fields(EkfConfig)} - {
-        "rate_hz",
-        "window_s",
-        "clone_interval_s",
-        "speed_mode",
-    }
-    stream_kw = {k: v for k, v in values.items() if k in stream_names}
-    if stream_kw.get("max_stream_lag_s") == 0:
-        stream_kw["max_stream_lag_s"] = None
-    ekf_kw = {k: v for k, v in values.items() if k in ekf_names}
-    try:
-        stream = replace(NODE_STREAM_DEFAULTS, **stream_kw)
-        speed_mode = str(overrides.pop("speed_mode", values.get("speed_mode", "cnn")))
-        ekf = _ekf_for(stream, speed_mode, EkfConfig(**ekf_kw))
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"invalid parameters: {' '.join(str(err).split())}") from err
-    kw: dict[str, Any] = {"stream": stream, "ekf": ekf, "speed_mode": speed_mode}
-    for name in ("speed_timeout_s", "publish_rate_hz", "odom_frame_id", "base_frame_id"):
-        if name in values:
-            kw[name] = values[name]
-    if "device_to_body_rpy_rad" in values:
-        kw["device_to_body_rpy_rad"] = tuple(values["device_to_body_rpy_rad"])
-    if values.get("model_path"):
-        kw["model_path"] = Path(str(values["model_path"]))
-    kw.update(overrides)
-    return ReplayOptions(**kw)
-
-
-# -------------------------------------------------------------------------------------------- topics
-
-
-@dataclass(frozen=True)
-class ImuTopics:
-    """The IMU input of a bag: one Imu topic, or split accel and gyro topics (with their types)."""
-
-    imu: str | None = None
-    accel: str | None = None
-    accel_type: str | None = None
-    gyro: str | None = None
-    gyro_type: str | None = None
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        """The topic names read."""
-        return tuple(t for t in (self.imu, self.accel, self.gyro) if t is not None)
-
-    @property
-    def split(self) -> bool:
-        """Whether the input is split into accel and gyro topics."""
-        return self.imu is None
-
-
-def _listing(types: Mapping[str, str]) -> str:
-    return ", ".join(f"{name} ({kind})" for name, kind in sorted(types.items())) or "none"
-
-
-def find_imu_topics(
-    types: Mapping[str, str],
-    *,
-    imu_topic: str | None = None,
-    accel_topic: str | None = None,
-    gyro_topic: str | None = None,
-) -> ImuTopics:
-    """The IMU topics of a bag with topic -> type ``types`` (module docstring); BagError when unclear."""
-
-    def need(topic: str, allowed: Sequence[str], what: str) -> str:
-        if topic not in types:
-            raise BagError(f"the bag has no topic {topic} (topics: {_listing(types)})")
-        if types[topic] not in allowed:
-            raise BagError(
-                f"topic {topic} holds {types[topic]}, which is not {what} ({' or '.join(allowed)})"
-            )
-        return types[topic]
-
-    if imu_topic is not None:
-        need(imu_topic, (MSGTYPE_IMU,), "an IMU message")
-        return ImuTopics(imu=imu_topic)
-    if accel_topic is not None and gyro_topic is not None:
-        return ImuTopics(
-            accel=accel_topic,
-            accel_type=need(accel_topic, ACCEL_TYPES, "an accelerometer message"),
-            gyro=gyro_topic,
-            gyro_type=need(gyro_topic, GYRO_TYPES, "a gyroscope message"),
-        )
-    imus = sorted(t for t, k in types.items() if k == MSGTYPE_IMU)
-    if len(imus) == 1:
-        return ImuTopics(imu=imus[0])
-    if len(imus) > 1:
-        raise BagError(
-            f"the bag has {len(imus)} sensor_msgs/msg/Imu topics ({', '.join(imus)}); "
-            "name one with --imu-topic"
-        )
-    accels = sorted(
-        t
-        for t, k in types.items()
-        if k == MSGTYPE_ACCEL_STAMPED or (k == MSGTYPE_VECTOR3_STAMPED and "acc" in t.lower())
-    )
-    gyros = sorted(
-        t
-        for t, k in types.items()
-        if k == MSGTYPE_TWIST_STAMPED or (k == MSGTYPE_VECTOR3_STAMPED and "gyr" in t.lower())
-    )
-    if len(accels) == 1 and len(gyros) == 1 and accels[0] != gyros[0]:
-        return ImuTopics(
-            accel=accels[0], accel_type=types[accels[0]], gyro=gyros[0], gyro_type=types[gyros[0]]
-        )
-    raise BagError(
-        f"cannot tell the IMU input of the bag (topics: {_listing(types)}); name it with --imu-topic or "
-        "--accel-topic and --gyro-topic"
-    )
-
-
-# ----------------------------------------------------------------------------------------- summary
-
-
-@dataclass(frozen=True)
-class ReplaySummary:
-    """What a replay did. Times are data time (IMU stamps) unless named ``wall``."""
-
-    input_path: str
-    output_path: str
-    storage: str
-    speed_mode: str
-    imu_topics: tuple[str, ...]
-    duration_s: float
-    wall_s: float
-    distance_m: float
-    final_position_m: tuple[float, float, float] | None
-    messages_in: dict[str, int]
-    messages_out: dict[str, int]
-    rejected: dict[str, int]
-    warnings: tuple[str, ...]
-    counters: dict[str, int]
-    damage: str | None = None
-    interrupted: bool = False
-    events: tuple[str, ...] = field(default=())
-
-    @property
-    def realtime_factor(self) -> float:
-        """Data time per wall time."""
-        return self.duration_s / self.wall_s if self.wall_s > 0 else math.inf
-
-    @property
-    def complete(self) -> bool:
-        """The whole bag was read and processed."""
-        return self.damage is None and not self.interrupted
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready (the ``--summary-json`` content)."""
-        return {
-            "input": self.input_path,
-            "output": self.output_path,
-            "storage": self.storage,
-            "speed_mode": self.speed_mode,
-            "imu_topics": list(self.imu_topics),
-            "duration_s": round(self.duration_s, 6),
-            "wall_s": round(self.wall_s, 3),
-            "realtime_factor": round(self.realtime_factor, 1)
-            if math.isfinite(self.realtime_factor)
-            else None,
-            "distance_m": round(self.distance_m, 6),
-            "final_position_m": None
-            if self.final_position_m is None
-            else [round(v, 6) for v in self.final_position_m],
-            "messages_in": dict(sorted(self.messages_in.items())),
-            "messages_out": dict(sorted(self.messages_out.items())),
-            "rejected": dict(sorted(self.rejected.items())),
-            "warnings": list(self.warnings),
-            "events": list(self.events),
-            "damage": self.damage,
-            "interrupted": self.interrupted,
-            "complete": self.complete,
-            "counters": dict(sorted(self.counters.items())),
-        }
-
-    def to_json(self) -> str:
-        """:meth:`as_dict` as indented JSON."""
-        return json.dumps(self.as_dict(), indent=2, sort_keys=False) + "\n"
-
-    def format(self) -> str:
-        """A few human-readable lines."""
-        ins = ", ".join(f"{t} {n}" for t, n in sorted(self.messages_in.items())) or "none"
-        outs = ", ".join(f"{t} {n}" for t, n in sorted(self.messages_out.items())) or "none"
-        rejected = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items()) if v) or "none"
-        final = (
-            "n/a"
-            if self.final_position_m is None
-            else "[" + ", ".join(f"{v:.2f}" for v in self.final_position_m) + "] m"
-        )
-        status = (
-            "complete"
-            if self.complete
-            else ("INTERRUPTED" if self.interrupted else "INCOMPLETE (damaged bag)")
-        )
-        lines = [
-            (
-                f"Replayed {self.input_path} -> {self.output_path} ({self.storage}), "
-                f"speed mode {self.speed_mode}, IMU {', '.join(self.imu_topics)}: {status}."
-            ),
-            (
-                f"Data {self.duration_s:.2f} s in {self.wall_s:.2f} s wall "
-                f"({self.realtime_factor:.0f}x real time); distance travelled {self.distance_m:.2f} m, "
-                f"final position {final}."
-            ),
-            f"Messages in: {ins}. Out: {outs}.",
-            f"Rejected: {rejected}.",
-        ]
-        lines.extend(f"Warning: {w}" for w in self.warnings)
-        if self.damage:
-            lines.append(f"Stopped: {self.damage}")
-        return "\n".join(lines)
 
 
 # -------------------------------------------------------------------------------------------- replay

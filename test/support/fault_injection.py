@@ -5,7 +5,7 @@ returns the IMU message stream and the speed message stream a faulty phone and a
 would deliver, in delivery order, each message tagged with the fault it carries, together with the
 **exact** final value of every counter the pipeline keeps for those faults. The expectation is derived
 from the injected faults and the counting rules documented in :mod:`deep_speed_ins.imu.stream` and
-:meth:`deep_speed_ins.pipeline.core.OdometryPipeline.push_speed`, never by running the pipeline.
+:meth:`deep_speed_ins.pipeline.odometry.OdometryPipeline.push_speed`, never by running the pipeline.
 
 IMU fault classes (each message carries at most one stamp/value fault; faults are at least
 ``separation`` messages apart and from a gap, so each has one unambiguous effect):

@@ -1,19 +1,11 @@
-"""The two processing chains shared by the live nodes, offline replay and evaluation (no rclpy, no torch).
+"""The odometry chain (no rclpy, no torch): IMU -> :class:`~deep_speed_ins.imu.stream.ImuStream` grid
+samples -> :class:`~deep_speed_ins.ekf.filter.InsEkf`; speed measurements in; :class:`OdometryBatch` es out.
 
-``speed_node``, ``ekf_node`` and ``deep-speed-ins replay`` all run these classes, so a bag replayed
-offline and the same bag played into the nodes are processed by the same code:
-
-* :class:`SpeedPipeline`: IMU in (per sample or batch, one combined stream or split gyro/accel) ->
-  :class:`~deep_speed_ins.imu.stream.ImuStream` windows -> batched ``predictor.predict`` ->
-  :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` s for ``(t_start_ns, t_end_ns]``.
-* :class:`OdometryPipeline`: IMU in -> ImuStream grid samples -> :class:`~deep_speed_ins.ekf.filter.InsEkf`;
-  speed measurements in; :class:`OdometryBatch` es out.
-
-Inputs (both chains)
-    Vectors are rotated by the fixed device-to-body rotation ``R_bd`` (``device_to_body_rpy_rad``,
-    ``R = Rz(yaw) Ry(pitch) Rx(roll)``, ``v_body = R_bd v_device``) before the stream; the identity
-    leaves them untouched. ``push_*`` only buffer; :meth:`SpeedPipeline.process` and
-    :meth:`OdometryPipeline.process` do the work, so a caller may push a whole batch first.
+``ekf_node``, ``deep-speed-ins replay`` and the evaluation's dead reckoning run
+:class:`OdometryPipeline`, so a bag replayed offline, the same bag played into the node and a recording
+evaluated are processed by the same code. IMU input (per sample or batch, one combined stream or split
+gyro/accel, the device-to-body rotation): :mod:`deep_speed_ins.pipeline.input`; the speeds usually come
+from :class:`~deep_speed_ins.pipeline.speed.SpeedPipeline`.
 
 Speed timing (the latency model)
     A speed for the window ending at ``t_end`` is applied right after the IMU grid sample at ``t_end``
@@ -50,9 +42,10 @@ Odometry
     ``publish_rate_hz > 0``, for the first processed sample in each ``round(1e9 / publish_rate_hz)`` ns
     bucket of absolute time. Rows are computed from the filter's state and covariance by
     :func:`odometry_from_states`, which gives what :meth:`~deep_speed_ins.ekf.filter.InsEkf.estimate` gives at
-    that sample (tested to 1e-12), for a whole batch at once.
+    that sample for a whole batch at once (both through
+    :func:`~deep_speed_ins.ekf.filter.odometry_covariances`).
 
-Neither class is thread-safe; call each from one thread (or one single-threaded executor).
+Not thread-safe; call it from one thread (or one single-threaded executor).
 """
 
 from __future__ import annotations
@@ -62,7 +55,7 @@ import collections
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Final, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Final, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -74,10 +67,11 @@ from deep_speed_ins.ekf.filter import (
     OdometryEstimate,
     SpeedMeasurement,
     SpeedMode,
+    odometry_covariances,
 )
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig, ImuWindow
+from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig
+from deep_speed_ins.pipeline.input import BodyFrameInput
 from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
@@ -88,24 +82,19 @@ __all__ = [
     "OdometryBatch",
     "OdometryPipeline",
     "PipelineEvent",
-    "SpeedPipeline",
-    "SpeedPredictionLike",
-    "SpeedPredictor",
-    "device_rotation",
     "odometry_from_states",
-    "speed_measurements_from_prediction",
     "warm_up",
 ]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-F32 = NDArray[np.float32]
 
 _NOMINAL: Final = 16
 _CORE: Final = 15
 _POSE_INDEX: Final = np.array([0, 1, 2, 6, 7, 8])
-_DEFAULT_MAX_BATCH: Final = 256
 _DEFAULT_MAX_HELD: Final = 256
+_MIN_BATCH_SAMPLES: Final = 16
+"""Fewer grid samples in one :meth:`OdometryPipeline.process` call take the per-sample loop."""
 
 EVENT_KINDS: Final[tuple[str, ...]] = (
     "initialized",
@@ -123,277 +112,6 @@ class PipelineEvent(NamedTuple):
     t_ns: int
     kind: str
     detail: str
-
-
-def device_rotation(rpy_rad: Sequence[float]) -> FloatArray | None:
-    """``R_bd`` (3, 3) of ``(roll, pitch, yaw)`` (``Rz Ry Rx``); None for the identity (all zero)."""
-    if len(rpy_rad) != 3 or not all(math.isfinite(float(a)) for a in rpy_rad):
-        raise ConfigError(f"device_to_body_rpy_rad must be three finite angles, got {tuple(rpy_rad)!r}")
-    if all(float(a) == 0.0 for a in rpy_rad):
-        return None
-    roll, pitch, yaw = (float(a) for a in rpy_rad)
-    return quat_to_rotmat(quat_from_euler_rpy(roll, pitch, yaw))
-
-
-class _Input:
-    """IMU input shared by both pipelines: the device-to-body rotation and the stream's push paths."""
-
-    def __init__(self, stream: ImuStream, rpy_rad: Sequence[float]) -> None:
-        self._stream = stream
-        self._rotation = device_rotation(rpy_rad)
-        self._rotation_t = None if self._rotation is None else np.ascontiguousarray(self._rotation.T)
-
-    def _one(self, v: ArrayLike) -> ArrayLike:
-        if self._rotation is None:
-            return v
-        arr = np.asarray(v, dtype=np.float64)
-        return self._rotation @ arr if arr.shape == (3,) else arr  # malformed: the stream counts it
-
-    def _many(self, v: ArrayLike) -> ArrayLike:
-        if self._rotation_t is None:
-            return v
-        arr = np.asarray(v, dtype=np.float64)
-        return arr @ self._rotation_t if arr.ndim == 2 and arr.shape[1] == 3 else arr
-
-    def _note(self, t_ns: ArrayLike) -> None:
-        """Hook: every pushed stamp (the odometry pipeline tracks the newest)."""
-
-    def push_imu(self, t_ns: int, gyro_rad_s: ArrayLike, accel: ArrayLike) -> None:
-        """One combined sample: gyro (3,) rad/s, accel (3,) in the stream's ``accel_units``."""
-        self._note(np.array([t_ns]) if isinstance(t_ns, (int, np.integer)) else np.zeros(0, np.int64))
-        self._stream.push_imu(t_ns, self._one(gyro_rad_s), self._one(accel))
-
-    def push_gyro(self, t_ns: int, gyro_rad_s: ArrayLike) -> None:
-        """One gyro sample (3,) rad/s of a split stream."""
-        self._note(np.array([t_ns]) if isinstance(t_ns, (int, np.integer)) else np.zeros(0, np.int64))
-        self._stream.push_gyro(t_ns, self._one(gyro_rad_s))
-
-    def push_accel(self, t_ns: int, accel: ArrayLike) -> None:
-        """One accelerometer sample (3,) of a split stream."""
-        self._note(np.array([t_ns]) if isinstance(t_ns, (int, np.integer)) else np.zeros(0, np.int64))
-        self._stream.push_accel(t_ns, self._one(accel))
-
-    def push_imu_batch(self, t_ns: ArrayLike, gyro_rad_s: ArrayLike, accel: ArrayLike) -> None:
-        """``(n,)`` stamps with ``(n, 3)`` gyro and accel (same result as ``n`` :meth:`push_imu` calls)."""
-        self._note(t_ns)
-        self._stream.push_imu_batch(t_ns, self._many(gyro_rad_s), self._many(accel))
-
-    def push_gyro_batch(self, t_ns: ArrayLike, gyro_rad_s: ArrayLike) -> None:
-        """``(n,)`` stamps with ``(n, 3)`` gyro of a split stream."""
-        self._note(t_ns)
-        self._stream.push_gyro_batch(t_ns, self._many(gyro_rad_s))
-
-    def push_accel_batch(self, t_ns: ArrayLike, accel: ArrayLike) -> None:
-        """``(n,)`` stamps with ``(n, 3)`` accel of a split stream."""
-        self._note(t_ns)
-        self._stream.push_accel_batch(t_ns, self._many(accel))
-
-    @property
-    def stream(self) -> ImuStream:
-        """The IMU stream (for its counters and configuration)."""
-        return self._stream
-
-
-# ------------------------------------------------------------------------------------------ speed chain
-
-
-class SpeedPredictionLike(Protocol):
-    """What :meth:`SpeedPredictor.predict` returns (:class:`deep_speed_ins.speed.inference.SpeedPrediction`):
-    ``(B,)`` arrays, components None when the model has none."""
-
-    @property
-    def speed_mps(self) -> F32: ...
-    @property
-    def variance_mps2(self) -> F32: ...
-    @property
-    def horizontal_mps(self) -> F32 | None: ...
-    @property
-    def horizontal_variance_mps2(self) -> F32 | None: ...
-    @property
-    def vertical_mps(self) -> F32 | None: ...
-    @property
-    def vertical_variance_mps2(self) -> F32 | None: ...
-
-
-class SpeedPredictor(Protocol):
-    """A speed model (:class:`deep_speed_ins.speed.inference.SpeedEstimator`): windows ``(B, N, 6)`` in."""
-
-    @property
-    def window_s(self) -> float: ...
-    @property
-    def rate_hz(self) -> float: ...
-    @property
-    def window_samples(self) -> int: ...
-    def predict(self, windows: NDArray[np.float32]) -> SpeedPredictionLike: ...
-
-
-def speed_measurements_from_prediction(
-    t_end_ns: Sequence[int], window_ns: int, prediction: SpeedPredictionLike
-) -> list[SpeedMeasurement]:
-    """One :class:`SpeedMeasurement` per window end ``(B,)`` from a ``(B,)`` prediction.
-
-    Values are the model's float32 numbers as Python floats (what the speed message carries); a
-    component is included only when both its value and its variance are given.
-    """
-    speed = prediction.speed_mps.astype(np.float64).tolist()
-    var = prediction.variance_mps2.astype(np.float64).tolist()
-
-    def part(values: F32 | None, variances: F32 | None) -> tuple[list[float | None], list[float | None]]:
-        if values is None or variances is None:
-            return [None] * len(speed), [None] * len(speed)
-        return list(values.astype(np.float64).tolist()), list(variances.astype(np.float64).tolist())
-
-    h, hv = part(prediction.horizontal_mps, prediction.horizontal_variance_mps2)
-    v, vv = part(prediction.vertical_mps, prediction.vertical_variance_mps2)
-    return [
-        SpeedMeasurement(
-            t_start_ns=int(t) - window_ns,
-            t_end_ns=int(t),
-            speed_mps=speed[i],
-            variance_mps2=var[i],
-            horizontal_mps=h[i],
-            horizontal_variance_mps2=hv[i],
-            vertical_mps=v[i],
-            vertical_variance_mps2=vv[i],
-        )
-        for i, t in enumerate(t_end_ns)
-    ]
-
-
-class SpeedPipeline(_Input):
-    """IMU -> windows -> batched CNN -> speed measurements (module docstring).
-
-    Args:
-        stream_config: grid and windows; its ``window_s`` and ``rate_hz`` must be the predictor's.
-        predictor: the speed model.
-        device_to_body_rpy_rad: fixed device-to-body rotation applied to every input vector.
-        max_batch: windows per ``predict`` call at most.
-        max_pending_windows: when :meth:`process` finds more windows waiting than this, the oldest are
-            dropped and counted (a live node that cannot keep up); None keeps all (offline).
-
-    Counters (:attr:`counters`): ``windows`` (complete windows taken from the stream), ``windows_dropped``
-    (backlog), ``predict_calls``, ``speeds_out``, ``speeds_non_finite`` (model outputs that were not
-    finite: dropped), and the stream's counters prefixed ``stream_``.
-    """
-
-    def __init__(
-        self,
-        stream_config: ImuStreamConfig,
-        predictor: SpeedPredictor,
-        *,
-        device_to_body_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
-        max_batch: int = _DEFAULT_MAX_BATCH,
-        max_pending_windows: int | None = None,
-    ) -> None:
-        if not isinstance(stream_config, ImuStreamConfig):
-            raise ConfigError(f"stream_config must be an ImuStreamConfig, got {type(stream_config).__name__}")
-        if (
-            abs(float(predictor.window_s) - float(stream_config.window_s)) > 1e-9
-            or abs(float(predictor.rate_hz) - float(stream_config.rate_hz)) > 1e-9
-        ):
-            raise ConfigError(
-                f"the speed model takes {predictor.window_s:g} s windows at {predictor.rate_hz:g} Hz but the "
-                f"stream makes {stream_config.window_s:g} s at {stream_config.rate_hz:g} Hz"
-            )
-        if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
-            raise ConfigError(f"max_batch must be an int >= 1, got {max_batch!r}")
-        if max_pending_windows is not None and (
-            isinstance(max_pending_windows, bool)
-            or not isinstance(max_pending_windows, int)
-            or max_pending_windows < 1
-        ):
-            raise ConfigError(f"max_pending_windows must be None or an int >= 1, got {max_pending_windows!r}")
-        super().__init__(
-            ImuStream(stream_config, emit_samples=False, emit_windows=True), device_to_body_rpy_rad
-        )
-        self._predictor = predictor
-        self._window_ns = stream_config.window_ns
-        self._max_batch = max_batch
-        self._max_pending = max_pending_windows
-        self._counts = dict.fromkeys(
-            ("windows", "windows_dropped", "predict_calls", "speeds_out", "speeds_non_finite"), 0
-        )
-
-    @property
-    def config(self) -> ImuStreamConfig:
-        """The stream configuration."""
-        return self._stream.config
-
-    @property
-    def counters(self) -> dict[str, int]:
-        """A copy of the counters (class docstring)."""
-        out = dict(self._counts)
-        out.update({f"stream_{k}": v for k, v in self._stream.counters.items()})
-        return out
-
-    def pending_windows(self) -> int:
-        """Windows produced by the stream and not yet processed (popped by :meth:`process`)."""
-        return self._stream.counters["windows_out"] - self._counts["windows"]
-
-    def take_windows(self) -> list[ImuWindow]:
-        """The complete windows pushed so far (oldest first), not yet predicted; counted in ``windows``.
-
-        With :meth:`predict` it splits :meth:`process` for a node whose IMU intake must not wait for
-        inference: take windows in the intake callback, predict them in another thread.
-        """
-        windows = self._stream.pop_windows()
-        self._counts["windows"] += len(windows)
-        return windows
-
-    def predict(self, windows: Sequence[ImuWindow]) -> list[SpeedMeasurement]:
-        """Speeds of ``windows`` (batches of at most ``max_batch``), in their order; a model output that
-        is not finite is dropped and counted (``speeds_non_finite``). Model errors propagate."""
-        out: list[SpeedMeasurement] = []
-        for start in range(0, len(windows), self._max_batch):
-            part = windows[start : start + self._max_batch]
-            batch = np.stack([w.data for w in part])
-            prediction = self._predictor.predict(batch)
-            self._counts["predict_calls"] += 1
-            for m in speed_measurements_from_prediction(
-                [w.t_end_ns for w in part], self._window_ns, prediction
-            ):
-                if _finite_measurement(m):
-                    out.append(m)
-                else:
-                    self._counts["speeds_non_finite"] += 1
-        self._counts["speeds_out"] += len(out)
-        return out
-
-    def process(self) -> list[SpeedMeasurement]:
-        """Predict every complete window pushed so far (beyond ``max_pending_windows`` the oldest are
-        dropped and counted); speeds in window order."""
-        windows = self.take_windows()
-        if self._max_pending is not None and len(windows) > self._max_pending:
-            drop = len(windows) - self._max_pending
-            self._counts["windows_dropped"] += drop
-            windows = windows[drop:]
-        return self.predict(windows) if windows else []
-
-
-def _valid_measurement(m: SpeedMeasurement) -> bool:
-    """Finite, no negative value or variance, positive total variance (what the filter accepts)."""
-    if not _finite_measurement(m) or m.variance_mps2 <= 0.0:
-        return False
-    values = (
-        m.speed_mps,
-        m.horizontal_mps,
-        m.horizontal_variance_mps2,
-        m.vertical_mps,
-        m.vertical_variance_mps2,
-    )
-    return all(v is None or v >= 0.0 for v in values)
-
-
-def _finite_measurement(m: SpeedMeasurement) -> bool:
-    values = (
-        m.speed_mps,
-        m.variance_mps2,
-        m.horizontal_mps,
-        m.horizontal_variance_mps2,
-        m.vertical_mps,
-        m.vertical_variance_mps2,
-    )
-    return all(v is None or math.isfinite(v) for v in values)
 
 
 # --------------------------------------------------------------------------------------- odometry chain
@@ -453,7 +171,7 @@ def odometry_from_states(
     gyro_rad_s: FloatArray,
     config: EkfConfig,
 ) -> OdometryBatch:
-    """Odometry rows from filter states, as :meth:`InsEkf.estimate` computes them, vectorised.
+    """Odometry rows from filter states, as :meth:`InsEkf.estimate` computes them, for a whole batch.
 
     ``states`` (n, 16) nominal ``[p, v, q_wxyz, ba, bg]`` after each sample, ``covariances`` (n, 15, 15)
     core covariances, ``gyro_rad_s`` (n, 3) the raw gyro sample of each (the body rate is ``gyro - bg``).
@@ -466,30 +184,12 @@ def odometry_from_states(
         )
     if n == 0:
         return OdometryBatch.empty()
-    p = states[:, 0:3]
-    v = states[:, 3:6]
-    q = states[:, 6:10]
-    rot = quat_to_rotmat(q)
-    rot_t = np.ascontiguousarray(np.transpose(rot, (0, 2, 1)))
-    velocity_body = np.einsum("nij,nj->ni", rot_t, v)
-    pose_cov = np.ascontiguousarray(covariances[:, _POSE_INDEX][:, :, _POSE_INDEX])
-    skew_v = np.zeros((n, 3, 3))
-    skew_v[:, 0, 1], skew_v[:, 0, 2] = -v[:, 2], v[:, 1]
-    skew_v[:, 1, 0], skew_v[:, 1, 2] = v[:, 2], -v[:, 0]
-    skew_v[:, 2, 0], skew_v[:, 2, 1] = -v[:, 1], v[:, 0]
-    jac = np.zeros((n, 6, _CORE))
-    jac[:, 0:3, 3:6] = rot_t
-    jac[:, 0:3, 6:9] = rot_t @ skew_v
-    jac[:, 3:6, 12:15] = -np.eye(3)
-    twist_cov = jac @ covariances @ np.transpose(jac, (0, 2, 1))
-    white = config.gyro_noise_density_rad_s_rthz**2 * config.rate_hz
-    twist_cov[:, 3:6, 3:6] += np.eye(3) * white
-    twist_cov = 0.5 * (twist_cov + np.transpose(twist_cov, (0, 2, 1)))
+    velocity_body, pose_cov, twist_cov = odometry_covariances(states, covariances, config)
     return OdometryBatch(
         t_ns=np.asarray(t_ns, dtype=np.int64).copy(),
-        position_m=p.copy(),
-        orientation_wxyz=q.copy(),
-        velocity_nav_mps=v.copy(),
+        position_m=states[:, 0:3].copy(),
+        orientation_wxyz=states[:, 6:10].copy(),
+        velocity_nav_mps=states[:, 3:6].copy(),
         velocity_body_mps=velocity_body,
         angular_rate_body_rad_s=gyro_rad_s - states[:, 13:16],
         pose_covariance=pose_cov,
@@ -498,12 +198,25 @@ def odometry_from_states(
 
 
 @dataclass(frozen=True)
-class _Held:
+class _HeldSpeed:
+    """A speed that arrived before the filter reached its window end ``t_end_ns``.
+
+    The pipeline holds such speeds itself rather than giving them to
+    :meth:`~deep_speed_ins.ekf.filter.InsEkf.on_speed`, which would hold them too (``InsEkf._pending``):
+    the filter applies a held measurement inside the IMU step that reaches it, before the caller can
+    read that sample's state, whereas the pipeline's latency model takes the odometry row of the sample
+    at ``t_end`` first and applies the speed after it (module docstring). The pipeline's hold also knows
+    the clock epochs (held speeds of an old epoch are dropped at a backward jump) and bounds the batch
+    runs (:meth:`OdometryPipeline._batch_run_end`). So the filter's own hold is never used by the
+    pipeline (every speed it passes on ends at or before the filter's newest sample); it serves callers
+    that drive :class:`~deep_speed_ins.ekf.filter.InsEkf` directly (the smoother's forward pass, fixes).
+    """
+
     t_end_ns: int
     measurement: SpeedMeasurement
 
 
-class OdometryPipeline(_Input):
+class OdometryPipeline(BodyFrameInput):
     """IMU and speeds -> InsEkf -> odometry, with the cnn fallback and clock resets (module docstring).
 
     Args:
@@ -511,7 +224,8 @@ class OdometryPipeline(_Input):
             ``rate_hz``, ``window_s`` and ``clone_interval_s``.
         ekf_config: the filter.
         speed_timeout_s: data time without a speed after which the fallback pseudo-speed is used
-            (``speed_mode`` cnn only).
+            (``speed_mode`` cnn only); None: never (the evaluation's dead reckoning, whose speeds are
+            all the speeds there are).
         publish_rate_hz: 0 for a row per grid sample, else rows at the decimated grid (module docstring).
         device_to_body_rpy_rad: fixed device-to-body rotation applied to every input vector.
         max_held: speeds held for the future at most (the oldest is dropped and counted beyond).
@@ -532,7 +246,7 @@ class OdometryPipeline(_Input):
         stream_config: ImuStreamConfig,
         ekf_config: EkfConfig,
         *,
-        speed_timeout_s: float = 2.0,
+        speed_timeout_s: float | None = 2.0,
         publish_rate_hz: float = 0.0,
         device_to_body_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
         max_held: int = _DEFAULT_MAX_HELD,
@@ -553,12 +267,15 @@ class OdometryPipeline(_Input):
                 f"{stream_config.window_s:g} s, {stream_config.hop_s:g} s; filter {ekf_config.rate_hz:g} Hz, "
                 f"{ekf_config.window_s:g} s, {ekf_config.clone_interval_s:g} s)"
             )
-        if isinstance(speed_timeout_s, bool) or not (
-            isinstance(speed_timeout_s, (int, float))
-            and math.isfinite(speed_timeout_s)
-            and speed_timeout_s > 0
+        if speed_timeout_s is not None and (
+            isinstance(speed_timeout_s, bool)
+            or not (
+                isinstance(speed_timeout_s, (int, float))
+                and math.isfinite(speed_timeout_s)
+                and speed_timeout_s > 0
+            )
         ):
-            raise ConfigError(f"speed_timeout_s must be a finite number > 0, got {speed_timeout_s!r}")
+            raise ConfigError(f"speed_timeout_s must be None or a finite number > 0, got {speed_timeout_s!r}")
         if isinstance(publish_rate_hz, bool) or not (
             isinstance(publish_rate_hz, (int, float))
             and math.isfinite(publish_rate_hz)
@@ -578,14 +295,15 @@ class OdometryPipeline(_Input):
         self._ekf_config = ekf_config
         self._ekf = InsEkf(ekf_config)
         self._cnn = ekf_config.speed_mode == SpeedMode.CNN
-        self._timeout_ns = round(float(speed_timeout_s) * NS_PER_S)
+        self._watchdog_on = self._cnn and speed_timeout_s is not None  # the fallback may start
+        self._timeout_ns = 0 if speed_timeout_s is None else round(float(speed_timeout_s) * NS_PER_S)
         self._publish_period_ns = round(NS_PER_S / publish_rate_hz) if publish_rate_hz > 0 else 0
         self._last_bucket = -1
         self._hop_ns = stream_config.hop_ns
         self._window_ns = stream_config.window_ns
         self._reset_ns = stream_config.backward_jump_reset_ns
         self._max_held = max_held
-        self._held: list[_Held] = []
+        self._held_speeds: list[_HeldSpeed] = []
         self._events: collections.deque[PipelineEvent] = collections.deque(maxlen=max_events)
         self._t_last = -1  # newest processed grid instant (-1: none in this epoch)
         self._jump_from_ns: int | None = None  # a backward jump was pushed: reset at the next sample
@@ -642,7 +360,7 @@ class OdometryPipeline(_Input):
     @property
     def held_speeds(self) -> int:
         """Speeds waiting for the filter to reach their window end."""
-        return len(self._held)
+        return len(self._held_speeds)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -664,8 +382,23 @@ class OdometryPipeline(_Input):
 
     # ---- input ----
 
-    def _note(self, t_ns: ArrayLike) -> None:
-        """Track the newest pushed stamp; a backward jump drops the held speeds (old epoch)."""
+    def initialize(
+        self, t_ns: int, position_m: ArrayLike, velocity_mps: ArrayLike, orientation_wxyz: ArrayLike
+    ) -> None:
+        """Start the filter at grid instant ``t_ns`` from a given state (position (3,), navigation
+        velocity (3,), ``q_nb`` (4,); :meth:`~deep_speed_ins.ekf.filter.InsEkf.initialize`) instead of
+        the still interval; the evaluation starts from the ground truth. Samples processed afterwards
+        must be later than ``t_ns``."""
+        t = int(t_ns)
+        self._on_stamps_pushed(np.array([t], dtype=np.int64))
+        self._ekf.initialize(t, position_m, velocity_mps, orientation_wxyz)
+        self._t_last = t
+        self._events.append(PipelineEvent(t, "initialized", "initialised from a given state"))
+
+    def _on_stamps_pushed(self, t_ns: ArrayLike) -> None:
+        """Follow the clock epochs of the pushed stamps: track the newest; a backward jump of more than
+        ``backward_jump_reset_s`` (the stream's clock-reset rule) drops the held speeds (old epoch) and
+        makes the next processed sample reset the filter."""
         t = np.asarray(t_ns)
         if t.ndim != 1 or t.size == 0 or not np.issubdtype(t.dtype, np.integer):
             return
@@ -687,9 +420,9 @@ class OdometryPipeline(_Input):
         self._newest_input_ns = newest
         if not jumped:
             return
-        if self._held:
-            self._counts["speeds_dropped_stale"] += len(self._held)
-            self._held.clear()
+        if self._held_speeds:
+            self._counts["speeds_dropped_stale"] += len(self._held_speeds)
+            self._held_speeds.clear()
         self._speed_ends.clear()
         # The filter restarts at the next processed sample; speeds pushed before that are the new
         # epoch's and wait for it (they are not "late" against the old epoch's time).
@@ -710,7 +443,7 @@ class OdometryPipeline(_Input):
         if not isinstance(measurement, SpeedMeasurement):
             raise ConfigError(f"push_speed needs a SpeedMeasurement, got {type(measurement).__name__}")
         self._counts["speeds_in"] += 1
-        if not _valid_measurement(measurement):
+        if not measurement.is_valid():
             return self._apply_speed(measurement, self._t_last)
         t_end = measurement.t_end_ns
         old = self._old_epoch_newest_ns
@@ -725,10 +458,10 @@ class OdometryPipeline(_Input):
             self._speed_ends = {t for t in self._speed_ends if t >= horizon}
         self._speed_ends.add(t_end)
         if t_end > self._t_last:
-            if len(self._held) >= self._max_held:
-                self._held.pop(0)
+            if len(self._held_speeds) >= self._max_held:
+                self._held_speeds.pop(0)
                 self._counts["speeds_dropped_overflow"] += 1
-            bisect.insort(self._held, _Held(t_end, measurement), key=lambda h: h.t_end_ns)
+            bisect.insort(self._held_speeds, _HeldSpeed(t_end, measurement), key=lambda h: h.t_end_ns)
             self._counts["speeds_held"] += 1
             return MeasurementResult(False, "held_until_imu_reaches_it", pending=True)
         return self._apply_speed(measurement, self._t_last)
@@ -736,7 +469,7 @@ class OdometryPipeline(_Input):
     def _apply_speed(self, m: SpeedMeasurement, now_ns: int) -> MeasurementResult:
         result = self._ekf.on_speed(m)
         self._speed_reasons[result.reason] = self._speed_reasons.get(result.reason, 0) + 1
-        if self._cnn and _finite_measurement(m) and self._ekf.initialized:
+        if self._cnn and m.is_finite() and self._ekf.initialized:
             if self._speed_ref_ns is None or m.t_end_ns > self._speed_ref_ns:
                 self._speed_ref_ns = m.t_end_ns
             # Only a timely speed ends the fallback: a backlog of late ones (a lagging speed node) is
@@ -775,8 +508,9 @@ class OdometryPipeline(_Input):
         )
 
     def _watchdog(self, t_ns: int) -> None:
-        """cnn mode, every initialised sample: enter the fallback after the timeout; while it is active,
-        apply the constant pseudo-speed at clone instants at which the device is not still."""
+        """cnn mode with a timeout, every initialised sample: enter the fallback after the timeout;
+        while it is active, apply the constant pseudo-speed at clone instants at which the device is
+        not still."""
         if self._speed_ref_ns is None or t_ns < self._speed_ref_ns:
             self._speed_ref_ns = t_ns
         cfg = self._ekf_config
@@ -799,15 +533,33 @@ class OdometryPipeline(_Input):
         result = self._ekf.on_speed(m)
         self._counts["fallback_speeds_applied" if result.accepted else "fallback_speeds_rejected"] += 1
 
-    def _batch_stop(self, i: int, t_ns: IntArray, breaks: IntArray) -> int:
-        """See :func:`_batch_stop_impl`; ``breaks``: indices whose stamp is not above the previous.
-        A few samples at a time (a live node: one per message) take the per-sample loop, which is
-        cheaper there; the two give identical results."""
+    def _batch_run_end(self, i: int, t_ns: IntArray, breaks: IntArray) -> int:
+        """End (exclusive) of the run of samples from ``i`` that :meth:`_process_batch_run` can process
+        exactly as the per-sample loop would; ``i`` when sample ``i`` needs the per-sample path.
+        ``breaks``: indices whose stamp is not above the previous. A few samples at a time (a live node:
+        one per message) take the per-sample loop, which is cheaper there; the two give identical
+        results."""
         if t_ns.shape[0] < _MIN_BATCH_SAMPLES:
             return i
-        return _batch_stop_impl(self, i, t_ns, breaks)
+        t0 = int(t_ns[i])
+        if not self._ekf.initialized or self._jump_from_ns is not None or t0 <= self._t_last:
+            return i
+        n = t_ns.shape[0]
+        j = int(np.searchsorted(breaks, i, side="right"))
+        end = int(breaks[j]) if j < breaks.shape[0] else n  # strictly increasing stamps only
+        if self._watchdog_on:
+            ref = self._speed_ref_ns
+            if self._fallback or ref is None or t0 < ref:
+                return i  # the watchdog acts (sets its reference, or applies the fallback)
+            # The watchdog does nothing while t - ref <= timeout (ref changes only at held speeds).
+            end = min(end, i + int(np.searchsorted(t_ns[i:end], ref + self._timeout_ns, side="right")))
+        if self._held_speeds:
+            # Held speeds are applied after the first sample at or after their window end: stop there.
+            first_end = self._held_speeds[0].t_end_ns
+            end = min(end, i + int(np.searchsorted(t_ns[i:end], first_end, side="left")) + 1)
+        return end
 
-    def _run_batch(  # noqa: PLR0917  (process()'s output buffers)
+    def _process_batch_run(  # noqa: PLR0917  (process()'s output buffers)
         self,
         samples: ImuSamples,
         i: int,
@@ -819,7 +571,7 @@ class OdometryPipeline(_Input):
     ) -> int:
         """Samples ``i..stop-1`` through :meth:`InsEkf.on_imu_batch_states` (no Python per sample),
         with the per-sample loop's odometry rows (publish decimation) and, after the last sample, its
-        held speeds; the run comes from :meth:`_batch_stop`, so nothing else of the loop acts inside
+        held speeds; the run comes from :meth:`_batch_run_end`, so nothing else of the loop acts inside
         it. Returns the new row count ``k``."""
         t = samples.t_ns[i:stop]
         used, x, p = self._ekf.on_imu_batch_states(t, samples.gyro_rad_s[i:stop], samples.accel_mps2[i:stop])
@@ -842,8 +594,8 @@ class OdometryPipeline(_Input):
             covs[k : k + m] = p[idx]
             rows[k : k + m] = i + idx
             k += m
-        while self._held and self._held[0].t_end_ns <= t_last:
-            self._apply_speed(self._held.pop(0).measurement, t_last)
+        while self._held_speeds and self._held_speeds[0].t_end_ns <= t_last:
+            self._apply_speed(self._held_speeds.pop(0).measurement, t_last)
         return k
 
     def process(self) -> OdometryBatch:
@@ -854,7 +606,22 @@ class OdometryPipeline(_Input):
         before this instant. A non-finite state resets the filter (counted, an event); its rows are
         dropped.
         """
-        samples = self._stream.pop_samples()
+        return self._process_samples(self._stream.pop_samples())
+
+    def process_grid(self, samples: ImuSamples) -> OdometryBatch:
+        """:meth:`process` for grid samples made elsewhere (one per grid instant of this pipeline's
+        stream, body frame), e.g. a recording that has already been through an
+        :class:`~deep_speed_ins.imu.stream.ImuStream` of the same grid (the evaluation). The samples
+        bypass this pipeline's stream and rotation; use either this or the ``push_*`` methods."""
+        if not isinstance(samples, ImuSamples):
+            raise ConfigError(f"process_grid needs ImuSamples, got {type(samples).__name__}")
+        if samples.t_ns.shape[0] and np.any(samples.t_ns % self._stream.config.period_ns != 0):
+            raise ConfigError("process_grid: every stamp must be a grid instant (a multiple of the period)")
+        self._on_stamps_pushed(samples.t_ns)
+        return self._process_samples(samples)
+
+    def _process_samples(self, samples: ImuSamples) -> OdometryBatch:
+        """The work of :meth:`process` on grid samples (its docstring)."""
         n = samples.t_ns.shape[0]
         if n == 0:
             return OdometryBatch.empty()
@@ -866,15 +633,15 @@ class OdometryPipeline(_Input):
         rows = np.empty(n, dtype=np.int64)
         k = 0
         period = self._publish_period_ns
-        cnn = self._cnn
-        batch_end = 0  # samples before it were run by the batch path (_run_batch)
+        watchdog_on = self._watchdog_on
+        batch_end = 0  # samples before it were run by the batch path (_process_batch_run)
         increasing = np.flatnonzero(np.diff(samples.t_ns) <= 0) + 1  # where a run must stop
         for i in range(n):
             if i < batch_end:
                 continue
-            stop = self._batch_stop(i, samples.t_ns, increasing)
+            stop = self._batch_run_end(i, samples.t_ns, increasing)
             if stop > i:
-                k = self._run_batch(samples, i, stop, states, covs, rows, k)
+                k = self._process_batch_run(samples, i, stop, states, covs, rows, k)
                 batch_end = stop
                 continue
             t = t_list[i]
@@ -887,7 +654,7 @@ class OdometryPipeline(_Input):
                 continue
             if not was_initialized:
                 self._events.append(PipelineEvent(t, "initialized", "still interval found"))
-            if cnn:
+            if watchdog_on:
                 self._watchdog(t)
             if used:
                 bucket = t // period if period else t
@@ -897,8 +664,8 @@ class OdometryPipeline(_Input):
                     covs[k] = ekf.covariance()
                     rows[k] = i
                     k += 1
-            while self._held and self._held[0].t_end_ns <= t:
-                self._apply_speed(self._held.pop(0).measurement, t)
+            while self._held_speeds and self._held_speeds[0].t_end_ns <= t:
+                self._apply_speed(self._held_speeds.pop(0).measurement, t)
         self._counts["samples"] += n
         states, covs, idx = states[:k], covs[:k], rows[:k]
         finite = np.isfinite(states).all(axis=1) & np.isfinite(covs).all(axis=(1, 2))
@@ -916,32 +683,6 @@ class OdometryPipeline(_Input):
             states, covs, idx = states[:bad], covs[:bad], idx[:bad]
         self._counts["odometry_out"] += idx.shape[0]
         return odometry_from_states(samples.t_ns[idx], states, covs, gyro[idx], self._ekf_config)
-
-
-_MIN_BATCH_SAMPLES: Final = 16
-"""Fewer grid samples in one :meth:`OdometryPipeline.process` call take the per-sample loop."""
-
-
-def _batch_stop_impl(pipe: OdometryPipeline, i: int, t_ns: IntArray, breaks: IntArray) -> int:
-    """End (exclusive) of the run of samples from ``i`` that :meth:`OdometryPipeline._run_batch` can
-    process exactly as the per-sample loop would; ``i`` when sample ``i`` needs the per-sample path."""
-    ekf = pipe._ekf
-    t0 = int(t_ns[i])
-    if not ekf.initialized or pipe._jump_from_ns is not None or t0 <= pipe._t_last:
-        return i
-    n = t_ns.shape[0]
-    j = int(np.searchsorted(breaks, i, side="right"))
-    end = int(breaks[j]) if j < breaks.shape[0] else n  # strictly increasing stamps only
-    if pipe._cnn:
-        ref = pipe._speed_ref_ns
-        if pipe._fallback or ref is None or t0 < ref:
-            return i  # the watchdog acts (sets its reference, or applies the fallback)
-        # The watchdog does nothing while t - ref <= timeout (ref changes only at held speeds).
-        end = min(end, i + int(np.searchsorted(t_ns[i:end], ref + pipe._timeout_ns, side="right")))
-    if pipe._held:
-        # Held speeds are applied after the first sample at or after their window end: stop there.
-        end = min(end, i + int(np.searchsorted(t_ns[i:end], pipe._held[0].t_end_ns, side="left")) + 1)
-    return end
 
 
 def warm_up(stream_config: ImuStreamConfig, ekf_config: EkfConfig) -> None:

@@ -1,0 +1,207 @@
+"""The speed chain (no rclpy, no torch): IMU -> :class:`~deep_speed_ins.imu.stream.ImuStream` windows ->
+batched ``predictor.predict`` -> :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` s for
+``(t_start_ns, t_end_ns]``.
+
+``speed_node``, ``deep-speed-ins replay`` and the evaluation run :class:`SpeedPipeline`, so a window's
+speed is computed by the same code wherever it is used. IMU input (per sample or batch, one combined
+stream or split gyro/accel, the device-to-body rotation): :mod:`deep_speed_ins.pipeline.input`.
+
+Not thread-safe; call it from one thread (or one single-threaded executor).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Final, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from deep_speed_ins.ekf.filter import SpeedMeasurement
+from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig, ImuWindow
+from deep_speed_ins.pipeline.input import BodyFrameInput
+
+__all__ = [
+    "SpeedPipeline",
+    "SpeedPredictionLike",
+    "SpeedPredictor",
+    "speed_measurements_from_prediction",
+]
+
+F32 = NDArray[np.float32]
+
+_DEFAULT_MAX_BATCH: Final = 256
+
+
+class SpeedPredictionLike(Protocol):
+    """What :meth:`SpeedPredictor.predict` returns (:class:`deep_speed_ins.speed.inference.SpeedPrediction`):
+    ``(B,)`` arrays, components None when the model has none."""
+
+    @property
+    def speed_mps(self) -> F32: ...
+    @property
+    def variance_mps2(self) -> F32: ...
+    @property
+    def horizontal_mps(self) -> F32 | None: ...
+    @property
+    def horizontal_variance_mps2(self) -> F32 | None: ...
+    @property
+    def vertical_mps(self) -> F32 | None: ...
+    @property
+    def vertical_variance_mps2(self) -> F32 | None: ...
+
+
+class SpeedPredictor(Protocol):
+    """A speed model (:class:`deep_speed_ins.speed.inference.SpeedEstimator`): windows ``(B, N, 6)`` in."""
+
+    @property
+    def window_s(self) -> float: ...
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def window_samples(self) -> int: ...
+    def predict(self, windows: NDArray[np.float32]) -> SpeedPredictionLike: ...
+
+
+def speed_measurements_from_prediction(
+    t_end_ns: Sequence[int], window_ns: int, prediction: SpeedPredictionLike
+) -> list[SpeedMeasurement]:
+    """One :class:`SpeedMeasurement` per window end ``(B,)`` from a ``(B,)`` prediction.
+
+    Values are the model's float32 numbers as Python floats (what the speed message carries); a
+    component is included only when both its value and its variance are given.
+    """
+    speed = prediction.speed_mps.astype(np.float64).tolist()
+    var = prediction.variance_mps2.astype(np.float64).tolist()
+
+    def part(values: F32 | None, variances: F32 | None) -> tuple[list[float | None], list[float | None]]:
+        if values is None or variances is None:
+            return [None] * len(speed), [None] * len(speed)
+        return list(values.astype(np.float64).tolist()), list(variances.astype(np.float64).tolist())
+
+    h, hv = part(prediction.horizontal_mps, prediction.horizontal_variance_mps2)
+    v, vv = part(prediction.vertical_mps, prediction.vertical_variance_mps2)
+    return [
+        SpeedMeasurement(
+            t_start_ns=int(t) - window_ns,
+            t_end_ns=int(t),
+            speed_mps=speed[i],
+            variance_mps2=var[i],
+            horizontal_mps=h[i],
+            horizontal_variance_mps2=hv[i],
+            vertical_mps=v[i],
+            vertical_variance_mps2=vv[i],
+        )
+        for i, t in enumerate(t_end_ns)
+    ]
+
+
+class SpeedPipeline(BodyFrameInput):
+    """IMU -> windows -> batched CNN -> speed measurements (module docstring).
+
+    Args:
+        stream_config: grid and windows; its ``window_s`` and ``rate_hz`` must be the predictor's.
+        predictor: the speed model.
+        device_to_body_rpy_rad: fixed device-to-body rotation applied to every input vector.
+        max_batch: windows per ``predict`` call at most.
+        max_pending_windows: when :meth:`process` finds more windows waiting than this, the oldest are
+            dropped and counted (a live node that cannot keep up); None keeps all (offline).
+
+    Counters (:attr:`counters`): ``windows`` (complete windows taken from the stream), ``windows_dropped``
+    (backlog), ``predict_calls``, ``speeds_out``, ``speeds_non_finite`` (model outputs that were not
+    finite: dropped), and the stream's counters prefixed ``stream_``.
+    """
+
+    def __init__(
+        self,
+        stream_config: ImuStreamConfig,
+        predictor: SpeedPredictor,
+        *,
+        device_to_body_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
+        max_batch: int = _DEFAULT_MAX_BATCH,
+        max_pending_windows: int | None = None,
+    ) -> None:
+        if not isinstance(stream_config, ImuStreamConfig):
+            raise ConfigError(f"stream_config must be an ImuStreamConfig, got {type(stream_config).__name__}")
+        if (
+            abs(float(predictor.window_s) - float(stream_config.window_s)) > 1e-9
+            or abs(float(predictor.rate_hz) - float(stream_config.rate_hz)) > 1e-9
+        ):
+            raise ConfigError(
+                f"the speed model takes {predictor.window_s:g} s windows at {predictor.rate_hz:g} Hz but the "
+                f"stream makes {stream_config.window_s:g} s at {stream_config.rate_hz:g} Hz"
+            )
+        if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
+            raise ConfigError(f"max_batch must be an int >= 1, got {max_batch!r}")
+        if max_pending_windows is not None and (
+            isinstance(max_pending_windows, bool)
+            or not isinstance(max_pending_windows, int)
+            or max_pending_windows < 1
+        ):
+            raise ConfigError(f"max_pending_windows must be None or an int >= 1, got {max_pending_windows!r}")
+        super().__init__(
+            ImuStream(stream_config, emit_samples=False, emit_windows=True), device_to_body_rpy_rad
+        )
+        self._predictor = predictor
+        self._window_ns = stream_config.window_ns
+        self._max_batch = max_batch
+        self._max_pending = max_pending_windows
+        self._counts = dict.fromkeys(
+            ("windows", "windows_dropped", "predict_calls", "speeds_out", "speeds_non_finite"), 0
+        )
+
+    @property
+    def config(self) -> ImuStreamConfig:
+        """The stream configuration."""
+        return self._stream.config
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """A copy of the counters (class docstring)."""
+        out = dict(self._counts)
+        out.update({f"stream_{k}": v for k, v in self._stream.counters.items()})
+        return out
+
+    def pending_windows(self) -> int:
+        """Windows produced by the stream and not yet processed (popped by :meth:`process`)."""
+        return self._stream.counters["windows_out"] - self._counts["windows"]
+
+    def take_windows(self) -> list[ImuWindow]:
+        """The complete windows pushed so far (oldest first), not yet predicted; counted in ``windows``.
+
+        With :meth:`predict` it splits :meth:`process` for a node whose IMU intake must not wait for
+        inference: take windows in the intake callback, predict them in another thread.
+        """
+        windows = self._stream.pop_windows()
+        self._counts["windows"] += len(windows)
+        return windows
+
+    def predict(self, windows: Sequence[ImuWindow]) -> list[SpeedMeasurement]:
+        """Speeds of ``windows`` (batches of at most ``max_batch``), in their order; a model output that
+        is not finite is dropped and counted (``speeds_non_finite``). Model errors propagate."""
+        out: list[SpeedMeasurement] = []
+        for start in range(0, len(windows), self._max_batch):
+            part = windows[start : start + self._max_batch]
+            batch = np.stack([w.data for w in part])
+            prediction = self._predictor.predict(batch)
+            self._counts["predict_calls"] += 1
+            for m in speed_measurements_from_prediction(
+                [w.t_end_ns for w in part], self._window_ns, prediction
+            ):
+                if m.is_finite():
+                    out.append(m)
+                else:
+                    self._counts["speeds_non_finite"] += 1
+        self._counts["speeds_out"] += len(out)
+        return out
+
+    def process(self) -> list[SpeedMeasurement]:
+        """Predict every complete window pushed so far (beyond ``max_pending_windows`` the oldest are
+        dropped and counted); speeds in window order."""
+        windows = self.take_windows()
+        if self._max_pending is not None and len(windows) > self._max_pending:
+            drop = len(windows) - self._max_pending
+            self._counts["windows_dropped"] += drop
+            windows = windows[drop:]
+        return self.predict(windows) if windows else []
