@@ -1,6 +1,6 @@
 """The replay's fast paths pinned to their reference paths: the batch filter path of the odometry
-pipeline (InsEkf.on_imu_batch_states, OdometryPipeline._process_batch_run) equals the per-sample loop bit for
-bit, speeds, fallback, decimation and clock resets included."""
+pipeline (InsEkf.on_imu_batch_states, OdometryPipeline._process_batch_run) equals the per-sample loop
+bit for bit, speeds, fallback, decimation and clock resets included."""
 
 from __future__ import annotations
 

@@ -30,8 +30,8 @@ Options: :class:`~deep_speed_ins.replay.options.ReplayOptions`; what happened:
 Input topics: ``imu_topic`` (``sensor_msgs/Imu``) or split ``accel_topic`` and ``gyro_topic``, named or
 found automatically (:func:`~deep_speed_ins.replay.topics.find_imu_topics`). Split topics are pushed in
 slices of at most :data:`SPLIT_SLICE_S` of stamps (gyro then accel), below the stream's lag bound, so no
-grid instant is lost to the order of the two pushes. A backward jump of the stamps (a looped bag) splits the pushes there, so every speed is held in its
-own epoch.
+grid instant is lost to the order of the two pushes. A backward jump of the stamps (a looped bag) splits
+the pushes there, so every speed is held in its own epoch.
 
 Determinism: the same input and options give byte-identical outputs (no wall clock, no threads; one
 torch thread; batches fixed by the chunking).
