@@ -42,7 +42,7 @@ from deep_speed_ins.bags.bag_io import (
 )
 from deep_speed_ins.data.datasets import load_bag
 from deep_speed_ins.errors import BagError
-from deep_speed_ins.evaluation.experiments import load_recording
+from deep_speed_ins.evaluation.recordings import load_recording
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary

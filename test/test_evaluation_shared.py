@@ -14,7 +14,9 @@ import pytest
 from conftest import shared_data_dir
 
 from deep_speed_ins.data.datasets import resolve_data_dir
-from deep_speed_ins.evaluation.experiments import EvalConfig, load_recording, run_evaluation
+from deep_speed_ins.evaluation.config import EvalConfig
+from deep_speed_ins.evaluation.recordings import load_recording
+from deep_speed_ins.evaluation.run import run_evaluation
 
 pytestmark = pytest.mark.shared_data
 

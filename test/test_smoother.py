@@ -406,7 +406,7 @@ def test_factor_jacobians_match_numeric(which: str) -> None:
 def test_importing_the_smoother_does_not_import_gtsam() -> None:
     code = (
         "import sys\n"
-        "import deep_speed_ins.ekf.smoother, deep_speed_ins.evaluation.experiments\n"
+        "import deep_speed_ins.ekf.smoother, deep_speed_ins.evaluation.run\n"
         "import deep_speed_ins.pipeline.odometry, deep_speed_ins.pipeline.speed\n"
         "assert 'gtsam' not in sys.modules\n"
     )

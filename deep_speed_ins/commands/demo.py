@@ -12,7 +12,7 @@
 3. Runs the constant-pseudo-speed baseline (offline replay, ``speed_mode`` constant) into
    ``OUT/baseline_constant.mcap``, and the oracle (the same offline replay given the simulator's exact
    window speeds, total, horizontal and vertical, with sigma
-   :data:`~deep_speed_ins.evaluation.experiments.ORACLE_SIGMA_MPS`, at every window end the CNN run got a
+   :data:`~deep_speed_ins.evaluation.config.ORACLE_SIGMA_MPS`, at every window end the CNN run got a
    speed
    for: the bound any speed model can give this filter) into ``OUT/baseline_oracle.mcap``.
 4. Writes ``OUT/demo.png`` (trajectory and speed against the ground truth, matplotlib Agg) and
@@ -61,7 +61,8 @@ from deep_speed_ins.bags.bag_io import (
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
 from deep_speed_ins.errors import BagError, DeepSpeedInsError
-from deep_speed_ins.evaluation.experiments import ORACLE_SIGMA_MPS, oracle_measurements
+from deep_speed_ins.evaluation.config import ORACLE_SIGMA_MPS
+from deep_speed_ins.evaluation.experiments import oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions

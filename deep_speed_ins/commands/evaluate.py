@@ -9,7 +9,7 @@ filter), and dead reckoning with the CNN and the oracle speeds.
 ``--cross-validate`` trains one model per leave-sequences-out fold (cached in ``--fold-cache``) so no
 sequence is evaluated by a model that trained on it; without it the model file is used and sequences
 of its training pool are flagged ``in_sample``. The report's keys are documented in
-:mod:`deep_speed_ins.evaluation.experiments`.
+:mod:`deep_speed_ins.evaluation.report`.
 """
 
 from __future__ import annotations
@@ -72,7 +72,8 @@ def register(subparsers: Subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``evaluate``; returns the process exit status."""
     from deep_speed_ins.errors import ConfigError  # noqa: PLC0415
-    from deep_speed_ins.evaluation.experiments import EvalConfig, run_evaluation  # noqa: PLC0415
+    from deep_speed_ins.evaluation.config import EvalConfig  # noqa: PLC0415
+    from deep_speed_ins.evaluation.run import run_evaluation  # noqa: PLC0415
 
     start = time.perf_counter()
 

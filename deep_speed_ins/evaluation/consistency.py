@@ -4,7 +4,7 @@ Every run simulates one scenario (:data:`deep_speed_ins.sim.simulator.SCENARIOS`
 with the simulator's phone-grade IMU (:class:`~deep_speed_ins.sim.simulator.ImuNoiseConfig` defaults:
 stamp jitter and dropouts included), puts the IMU on the 100 Hz grid through the same
 :class:`~deep_speed_ins.imu.stream.ImuStream` path as replay and evaluation
-(:func:`deep_speed_ins.evaluation.experiments.recording_from_arrays`), and runs
+(:func:`deep_speed_ins.evaluation.recordings.recording_from_arrays`), and runs
 :class:`~deep_speed_ins.ekf.filter.InsEkf`
 as the product does: it initialises itself from the first still second (roll and pitch from the
 accelerometer, gyro bias from the still mean, the yaw set to the truth's so that errors are
@@ -181,7 +181,7 @@ def _nees(e: F64, P: F64) -> F64:
 
 def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunResult:
     """One run of the study (see the module docstring)."""
-    from deep_speed_ins.evaluation.experiments import recording_from_arrays  # noqa: PLC0415 (avoid an import cycle)
+    from deep_speed_ins.evaluation.recordings import recording_from_arrays  # noqa: PLC0415 (avoid an import cycle)
 
     cfg = config.ekf
     if speeds in ("constant", "none"):

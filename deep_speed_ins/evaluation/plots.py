@@ -21,7 +21,7 @@ import numpy as np
 from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
-    from deep_speed_ins.evaluation.experiments import Recording
+    from deep_speed_ins.evaluation.recordings import Recording
 
 __all__ = ["MODE_COLOURS", "plot_pooled", "plot_sequence"]
 
