@@ -11,8 +11,8 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import replace
-from typing import Final
+from dataclasses import fields, replace
+from typing import Any, Final
 
 from deep_speed_ins.ekf.filter import EkfConfig, SpeedMode
 from deep_speed_ins.imu.stream import ImuStreamConfig
@@ -25,11 +25,16 @@ __all__ = [
     "ekf_fields_from_stream",
 ]
 
-NODE_STREAM_OVERRIDES: Final[Mapping[str, float]] = {"max_stream_lag_s": 1.0}
-"""Where the nodes' stream defaults differ from the core's (the nodes bound the lag of split topics)."""
+NODE_STREAM_DEFAULTS: Final = ImuStreamConfig(max_stream_lag_s=1.0)
+"""The stream the nodes (and replay) run by default: the core's, but a dead split topic must not make the
+other buffer forever."""
 
-NODE_STREAM_DEFAULTS: Final = replace(ImuStreamConfig(), **NODE_STREAM_OVERRIDES)
-"""The stream the nodes (and replay) run by default."""
+NODE_STREAM_OVERRIDES: Final[Mapping[str, Any]] = {
+    f.name: getattr(NODE_STREAM_DEFAULTS, f.name)
+    for f in fields(ImuStreamConfig)
+    if getattr(NODE_STREAM_DEFAULTS, f.name) != getattr(ImuStreamConfig(), f.name)
+}
+"""Where :data:`NODE_STREAM_DEFAULTS` differs from the core's defaults (the nodes' parameter defaults)."""
 
 EKF_DERIVED_FIELDS: Final[tuple[str, ...]] = ("rate_hz", "window_s", "clone_interval_s")
 """The :class:`EkfConfig` fields that are the stream's ``rate_hz``, ``window_s`` and ``hop_s``."""
@@ -48,7 +53,7 @@ def ekf_config_for_stream(
 ) -> EkfConfig:
     """``base`` (default :class:`EkfConfig` ()) with the stream's rate, window and clone interval
     (:func:`ekf_fields_from_stream`) and, when given, ``speed_mode``."""
-    changes: dict[str, object] = dict(ekf_fields_from_stream(stream))
+    changes: dict[str, Any] = dict(ekf_fields_from_stream(stream))
     if speed_mode is not None:
         changes["speed_mode"] = SpeedMode(speed_mode)
     return replace(base if base is not None else EkfConfig(), **changes)
