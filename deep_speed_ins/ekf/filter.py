@@ -1327,7 +1327,7 @@ class InsEkf:
             status[i] = 1 if self._pre_init(int(t64[i]), u[i, :3], u[i, 3:]) else -1
             i += 1
         if i < n:
-            self._run(t64, u, i, status=status, live=True, seq_base=-1)
+            self._run_kernel(t64, u, i, status=status, live=True, seq_base=-1)
         return np.asarray(status > 0)
 
     def on_imu_batch_states(
@@ -1363,13 +1363,13 @@ class InsEkf:
                 filled[i] = True
             i += 1
         if i < n:
-            self._run(t64, u, i, status=status, live=True, seq_base=-1, out_x=out_x, out_p=out_p)
+            self._run_kernel(t64, u, i, status=status, live=True, seq_base=-1, out_x=out_x, out_p=out_p)
             filled[i:] = status[i:] > 0
         out_x[~filled] = np.nan
         out_p[~filled] = np.nan
         return np.asarray(status > 0), out_x, out_p
 
-    def _run(
+    def _run_kernel(
         self,
         t: IntArray,
         u: FloatArray,
@@ -1487,7 +1487,7 @@ class InsEkf:
         t = np.ascontiguousarray(self._log_t[idx])
         u = np.ascontiguousarray(self._log_u[idx])
         status = np.zeros(t.shape[0], dtype=np.int64)
-        self._run(t, u, 0, status=status, live=False, seq_base=seq_from)
+        self._run_kernel(t, u, 0, status=status, live=False, seq_base=seq_from)
 
     def _apply_event(self, event: SpeedMeasurement | _FixEvent) -> MeasurementResult:
         if isinstance(event, SpeedMeasurement):
@@ -1539,12 +1539,19 @@ class InsEkf:
             replayed_samples=replayed,
         )
 
-    def _now(self, event: SpeedMeasurement | _FixEvent) -> MeasurementResult:
+    def _apply_and_log(self, event: SpeedMeasurement | _FixEvent) -> MeasurementResult:
+        """Apply ``event`` at the newest sample and log it (a rollback replays it in order)."""
         result = self._apply_event(event)
         self._events.append((int(self._arr[kn.AC_LOG_SEQ]) - 1, event))
         return result
 
-    def _hold(self, t_apply_ns: int, event: SpeedMeasurement | _FixEvent, kind: str) -> MeasurementResult:
+    def _hold_until_due(
+        self, t_apply_ns: int, event: SpeedMeasurement | _FixEvent, kind: str
+    ) -> MeasurementResult:
+        """Hold a measurement for the future until the IMU reaches ``t_apply_ns``; it is applied inside
+        that sample's step (:meth:`_apply_due`), before the caller sees the sample's state. The odometry
+        pipeline never relies on this: it holds speeds itself so that the odometry of the sample at
+        ``t_end`` is taken before the speed (``deep_speed_ins.pipeline.odometry._HeldSpeed``)."""
         if len(self._pending) >= self._cfg.max_pending:
             self._py[f"{kind}_pending_overflow"] += 1
             return MeasurementResult(False, "pending_overflow")
@@ -1559,7 +1566,7 @@ class InsEkf:
             return
         self._pending = [p for p in self._pending if p.t_apply_ns > t]
         for p in due:
-            self._now(p.event)
+            self._apply_and_log(p.event)
 
     # ---- speed ----
 
@@ -1655,9 +1662,9 @@ class InsEkf:
             return MeasurementResult(False, "misaligned")
         t_now = int(self._ist[kn.IST_T])
         if m.t_end_ns > t_now:
-            return self._hold(m.t_end_ns, m, "speed")
+            return self._hold_until_due(m.t_end_ns, m, "speed")
         if m.t_end_ns == t_now:
-            return self._now(m)
+            return self._apply_and_log(m)
         j = bisect.bisect_left(self._snap_times, m.t_end_ns)
         if (
             t_now - m.t_end_ns > cfg.max_speed_delay_ns
@@ -1705,7 +1712,7 @@ class InsEkf:
         event = _FixEvent(t, z, np.ascontiguousarray(R))
         t_now = int(self._ist[kn.IST_T])
         if t > t_now:
-            return self._hold(t, event, "fix")
+            return self._hold_until_due(t, event, "fix")
         newest = int(self._arr[kn.AC_LOG_SEQ]) - 1
         first = self._snapshots[0]
         if t_now - t > self._cfg.max_speed_delay_ns or t < self._snap_times[0]:
@@ -1717,7 +1724,7 @@ class InsEkf:
         if t == self._snap_times[0]:
             target = first.seq
         if target >= newest:
-            return self._now(event)
+            return self._apply_and_log(event)
         return self._insert_late(target, event)
 
     # ---- output ----

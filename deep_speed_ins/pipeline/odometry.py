@@ -70,6 +70,7 @@ from deep_speed_ins.ekf.filter import (
     odometry_covariances,
 )
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.imu.epochs import epoch_breaks
 from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig
 from deep_speed_ins.pipeline.input import BodyFrameInput
 from deep_speed_ins.units import NS_PER_S
@@ -397,29 +398,18 @@ class OdometryPipeline(BodyFrameInput):
 
     def _on_stamps_pushed(self, t_ns: ArrayLike) -> None:
         """Follow the clock epochs of the pushed stamps: track the newest; a backward jump of more than
-        ``backward_jump_reset_s`` (the stream's clock-reset rule) drops the held speeds (old epoch) and
-        makes the next processed sample reset the filter."""
+        ``backward_jump_reset_s`` (the stream's clock-reset rule,
+        :func:`~deep_speed_ins.imu.epochs.epoch_breaks`) drops the held speeds (old epoch) and makes the
+        next processed sample reset the filter."""
         t = np.asarray(t_ns)
         if t.ndim != 1 or t.size == 0 or not np.issubdtype(t.dtype, np.integer):
             return
-        newest = self._newest_input_ns
-        first_min = int(t.min())
-        if newest < 0 or first_min >= newest - self._reset_ns:
-            self._newest_input_ns = max(newest, int(t.max()))
+        breaks, self._newest_input_ns = epoch_breaks(t, self._newest_input_ns, self._reset_ns)
+        if not breaks:
             if self._old_epoch_newest_ns is not None and self._newest_input_ns > self._old_epoch_newest_ns:
                 self._old_epoch_newest_ns = None  # the new epoch has passed the old one: no confusion left
             return
-        jumped = False
-        for stamp in t.tolist():  # rare: a candidate jump; follow the epochs in order
-            if newest >= 0 and stamp < newest - self._reset_ns:
-                jumped = True
-                self._old_epoch_newest_ns = newest
-                newest = stamp
-            elif stamp > newest:
-                newest = stamp
-        self._newest_input_ns = newest
-        if not jumped:
-            return
+        self._old_epoch_newest_ns = breaks[-1].previous_newest_ns
         if self._held_speeds:
             self._counts["speeds_dropped_stale"] += len(self._held_speeds)
             self._held_speeds.clear()

@@ -76,6 +76,7 @@ from deep_speed_ins.bags.bag_io import (
 )
 from deep_speed_ins.ekf.filter import SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import BagError, ConfigError
+from deep_speed_ins.imu.epochs import epoch_breaks
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
 from deep_speed_ins.pipeline.speed import SpeedPipeline, SpeedPredictor
 from deep_speed_ins.replay.options import ReplayOptions
@@ -239,33 +240,29 @@ class _Replayer:
 
     def _segments(self, stamps: IntArray) -> list[tuple[int, int, int]]:
         """Index ranges ``(a, b, log_offset_ns)`` of the chunk's IMU messages without a backward clock
-        jump inside. Tracks the data duration (the advance of the newest stamp, summed over epochs) and
-        the output log-time offset: output log time = data time + offset, where each clock reset adds
-        the jump (plus one grid period), so that the output's log times keep increasing over a looped
-        bag and readers see the epochs in order."""
+        jump inside (:func:`~deep_speed_ins.imu.epochs.epoch_breaks`). Tracks the data duration (the
+        advance of the newest stamp, summed over epochs) and the output log-time offset: output log
+        time = data time + offset, where each clock reset adds the jump (plus one grid period), so that
+        the output's log times keep increasing over a looped bag and readers see the epochs in order."""
         m = stamps.shape[0]
         if m == 0:
             return []
+        if self.newest_ns < 0:
+            self.epoch_start_ns = int(stamps[0])
+        breaks, newest = epoch_breaks(stamps, self.newest_ns, self.reset_ns)
         bounds = [0]
         offsets = [self.log_offset_ns]
-        newest = self.newest_ns
         period = self.options.stream.period_ns
-        for i, t in enumerate(stamps.tolist()):
-            if newest >= 0 and t < newest - self.reset_ns:
-                self.duration_ns += max(0, newest - self.epoch_start_ns)
-                self.log_offset_ns += newest - t + period
-                self.epoch_start_ns = t
-                newest = t
-                if i > 0:
-                    bounds.append(i)
-                    offsets.append(self.log_offset_ns)
-                else:
-                    offsets[0] = self.log_offset_ns
-            elif newest < 0:
-                self.epoch_start_ns = t
-                newest = t
-            elif t > newest:
-                newest = t
+        for brk in breaks:
+            t = int(stamps[brk.index])
+            self.duration_ns += max(0, brk.previous_newest_ns - self.epoch_start_ns)
+            self.log_offset_ns += brk.previous_newest_ns - t + period
+            self.epoch_start_ns = t
+            if brk.index > 0:
+                bounds.append(brk.index)
+                offsets.append(self.log_offset_ns)
+            else:
+                offsets[0] = self.log_offset_ns
         self.newest_ns = newest
         bounds.append(m)
         return [(a, b, off) for (a, b), off in zip(itertools.pairwise(bounds), offsets, strict=True)]
