@@ -19,9 +19,9 @@ __all__ = ["EpochBreak", "epoch_breaks"]
 
 
 class EpochBreak(NamedTuple):
-    """Stamp ``index`` of the run starts a new epoch; ``previous_newest_ns``: the old epoch's newest."""
+    """Stamp ``first_index`` of the run starts a new epoch; ``previous_newest_ns``: the old epoch's newest."""
 
-    index: int
+    first_index: int
     previous_newest_ns: int
 
 

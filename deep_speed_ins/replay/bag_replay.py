@@ -254,12 +254,12 @@ class _Replayer:
         offsets = [self.log_offset_ns]
         period = self.options.stream.period_ns
         for brk in breaks:
-            t = int(stamps[brk.index])
+            t = int(stamps[brk.first_index])
             self.duration_ns += max(0, brk.previous_newest_ns - self.epoch_start_ns)
             self.log_offset_ns += brk.previous_newest_ns - t + period
             self.epoch_start_ns = t
-            if brk.index > 0:
-                bounds.append(brk.index)
+            if brk.first_index > 0:
+                bounds.append(brk.first_index)
                 offsets.append(self.log_offset_ns)
             else:
                 offsets[0] = self.log_offset_ns
