@@ -332,3 +332,37 @@ def test_bad_settings_are_one_line_config_errors(kwargs: dict[str, object], mess
     assert "\n" not in str(exc.value)
     with pytest.raises(ConfigError, match="disagree"):
         OdometryPipeline(STREAM, EkfConfig(clone_interval_s=1.0))
+
+
+def test_given_start_and_grid_samples_equal_a_hand_fed_filter(rec: SimRecording) -> None:
+    """initialize + process_grid + speeds at their window ends (the evaluation's dead reckoning) ==
+    InsEkf fed the same by hand, bit for bit; no fallback without a timeout, however long the gap."""
+    from deep_speed_ins.imu.stream import ImuSamples
+
+    t, g, a = _grid(rec)
+    oracle = OraclePredictor(rec)
+    speeds = SpeedPipeline(STREAM, oracle)
+    speeds.push_imu_batch(rec.imu_t_ns, rec.gyro_rad_s, rec.accel_mps2)
+    measurements = [m for m in speeds.process() if m.t_end_ns < t[400] or m.t_end_ns > t[1200]]
+    cfg = EkfConfig()
+    q0 = rec.orientation_wxyz[0]
+    ref = InsEkf(cfg)
+    ref.initialize(int(t[0]), np.zeros(3), np.zeros(3), q0)
+    pipe = OdometryPipeline(STREAM, cfg, speed_timeout_s=None)
+    pipe.initialize(int(t[0]), np.zeros(3), np.zeros(3), q0)
+    i = 1
+    for m in measurements:
+        j = int(np.searchsorted(t, m.t_end_ns, side="right"))
+        if j > i:
+            ref.on_imu_batch(t[i:j], g[i:j], a[i:j])
+            pipe.process_grid(ImuSamples(t[i:j], g[i:j], a[i:j]))
+            i = j
+        got, want = pipe.push_speed(m), ref.on_speed(m)
+        assert (got.accepted, got.reason, got.innovation) == (want.accepted, want.reason, want.innovation)
+        np.testing.assert_array_equal(got.nis, want.nis)  # NaN when not applied
+        np.testing.assert_array_equal(pipe.ekf.nominal_state(), ref.nominal_state())
+    np.testing.assert_array_equal(pipe.ekf.covariance(full=True), ref.covariance(full=True))
+    assert pipe.counters["fallback_activations"] == 0
+    assert pipe.counters["ekf_speed_applied"] == ref.counters["speed_applied"] > 10
+    with pytest.raises(ConfigError, match="grid instant"):
+        pipe.process_grid(ImuSamples(t[1:3] + 1, g[1:3], a[1:3]))

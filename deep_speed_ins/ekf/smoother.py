@@ -426,16 +426,6 @@ def _speed_rows(m: SpeedMeasurement, cfg: EkfConfig) -> tuple[FloatArray, FloatA
     )
 
 
-def _valid_speed(m: SpeedMeasurement) -> bool:
-    values = [m.speed_mps, m.variance_mps2]
-    values += [
-        v
-        for v in (m.horizontal_mps, m.horizontal_variance_mps2, m.vertical_mps, m.vertical_variance_mps2)
-        if v is not None
-    ]
-    return all(math.isfinite(v) for v in values) and min(values) >= 0.0 and m.variance_mps2 > 0.0
-
-
 def _node_rows(fw: _ForwardPass, cfg: EkfConfig) -> IntArray:
     """Steps that get a node (module docstring), sorted."""
     t = fw.record.t_ns
@@ -531,7 +521,7 @@ def _add_speed_factors(
 
     speed_zupt = _robust(gtsam.noiseModel.Isotropic.Sigma(3, cfg.speed_zupt_sigma_mps), robust_k)
     for m in fw.speeds:
-        if not _valid_speed(m) or m.t_end_ns - m.t_start_ns != cfg.window_ns:
+        if not m.is_valid() or m.t_end_ns - m.t_start_ns != cfg.window_ns:
             continue
         js, je = node_of_time.get(m.t_start_ns), node_of_time.get(m.t_end_ns)
         if je is None:

@@ -21,9 +21,11 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   labels ``|dp|/W``, ``|dp_xy|/W``, ``|dp_z|/W`` at every window end the stream emitted, each with
   sigma ``oracle_sigma_mps``, none for windows with invalid ground truth at either end): the bound
   any speed model can give this filter. It needs no model.
-* **dead reckoning**: the forward filter alone (mode ``cnn``, no fixes), from the same initial state:
-  the final position error, the same as a percentage of the ground-truth distance travelled, and the
-  ATE (RMSE of the 3-D position error; translation aligned at the start by construction, yaw aligned
+* **dead reckoning**: the forward filter alone (mode ``cnn``, no fixes), run by the
+  :class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline` of replay and ``ekf_node`` (its fallback
+  pseudo-speed off; each speed given once the filter has reached its window end), from the same initial
+  state: the final position error, the same as a percentage of the ground-truth distance travelled, and
+  the ATE (RMSE of the 3-D position error; translation aligned at the start by construction, yaw aligned
   only at the start, see below; no best-fit rotation over the whole track, which would hide drift).
   ``dead_reckoning_oracle``: the same with the oracle speeds (its own start-yaw alignment).
 

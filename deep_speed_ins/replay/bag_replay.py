@@ -105,7 +105,7 @@ class _Collector:
         self.speed_log_offsets: list[int] = []
         self.odometry: list[OdometryBatch] = []
         self.odometry_log_offsets: list[int] = []
-        self.log_offset_ns = 0  # added to data time to make output log times: see _Replayer._segments
+        self.log_offset_ns = 0  # added to data time to make output log times: see _Replayer.segments
         self.distance_m = 0.0
         self.last_t = -1
         self.last_p: FloatArray | None = None
@@ -196,7 +196,7 @@ class _Replayer:
         self.undecodable: dict[str, int] = {}
         self.imu_messages = 0
 
-    def _decode(self, chunk: RawBatch) -> tuple[IntArray, IntArray, FloatArray]:
+    def decode(self, chunk: RawBatch) -> tuple[IntArray, IntArray, FloatArray]:
         """IMU messages of a chunk in log order: kind (m,), header stamp (m,), values (m, 6) (split
         topics fill columns 0:3). Undecodable messages are dropped and counted per topic."""
         tp = self.topics
@@ -238,7 +238,7 @@ class _Replayer:
         log_order = position[position >= 0]
         return kinds[log_order], stamps[log_order], values[log_order]
 
-    def _segments(self, stamps: IntArray) -> list[tuple[int, int, int]]:
+    def segments(self, stamps: IntArray) -> list[tuple[int, int, int]]:
         """Index ranges ``(a, b, log_offset_ns)`` of the chunk's IMU messages without a backward clock
         jump inside (:func:`~deep_speed_ins.imu.epochs.epoch_breaks`). Tracks the data duration (the
         advance of the newest stamp, summed over epochs) and the output log-time offset: output log
@@ -417,10 +417,10 @@ def replay_bag(
                 gc.collect(1)
                 for topic, count in chunk.counts().items():
                     messages_in[topic] = messages_in.get(topic, 0) + count
-                kinds, stamps, values = replayer._decode(chunk)
+                kinds, stamps, values = replayer.decode(chunk)
                 out.speeds, out.odometry = [], []
                 out.speed_log_offsets, out.odometry_log_offsets = [], []
-                for a, b, log_offset in replayer._segments(stamps):
+                for a, b, log_offset in replayer.segments(stamps):
                     out.log_offset_ns = log_offset
                     replayer.run_segment(kinds[a:b], stamps[a:b], values[a:b], out)
                 batches = _output_batches(opts, replayer.frame_id or "imu_link", out)
