@@ -11,12 +11,13 @@ Speed timing (the latency model)
     A speed for the window ending at ``t_end`` is applied right after the IMU grid sample at ``t_end``
     has been processed and its odometry taken (the EKF's ordering rule). A speed that arrives before the
     filter has reached ``t_end`` (offline replay pushes a chunk's speeds before processing the chunk) is
-    held by the pipeline until then; one that arrives later (live: after inference) is applied by the
-    filter's rollback, which gives the state of applying it on time. Odometry already produced is not
-    changed. So offline replay equals a live run with zero inference latency, and a live run differs
-    from it only in the odometry published between ``t_end`` and the speed's arrival.
+    held by the pipeline until then (not by the filter: see ``_HeldSpeed``); one that arrives later
+    (live: after inference) is applied by the filter's rollback, which gives the state of applying it
+    on time. Odometry already produced is not changed. So offline replay equals a live run with zero
+    inference latency, and a live run differs from it only in the odometry published between ``t_end``
+    and the speed's arrival.
 
-Fallback pseudo-speed (``speed_mode`` cnn)
+Fallback pseudo-speed (``speed_mode`` cnn, ``speed_timeout_s`` not None)
     Speed arrivals are judged on the data clock, the IMU stamps: the reference is the newest window end
     ``t_end`` of the finite speeds received (the first initialised sample before any), so the judgement
     does not depend on inference latency and is the same live and offline. When an initialised grid
