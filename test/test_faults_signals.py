@@ -137,7 +137,9 @@ def test_sigint_and_sigterm_while_processing_exit_zero_within_2_s(tmp_path: Path
 
 
 def test_replay_interrupted_mid_way_leaves_a_valid_finalised_bag(tmp_path: Path, fault_record: Any) -> None:
-    duration_s = 300.0
+    # Long enough that the replay is still running well after its first megabyte (at 300 s it once
+    # finished between that check and the signal on a loaded machine).
+    duration_s = 900.0
     rec = walk(duration_s, seed=21)
     bag = write_imu_bag(tmp_path / "long", rec)
     out = tmp_path / "out"

@@ -45,7 +45,6 @@ streams, so the noiseless and noisy recordings of one seed share the same trajec
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,6 +52,14 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_normalize, quat_rotate
+from deep_speed_ins.sim.schedule import (
+    SCENARIOS,
+    PlannedSegment,
+    plan_segments,
+    scenario_pattern,
+    smooth_channel,
+)
+from deep_speed_ins.sim.signals import Signal, Steps, add, constant, cos_of, mul, scale, sin_of, sines
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
@@ -75,17 +82,6 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-SCENARIOS: tuple[str, ...] = (
-    "still",
-    "walk",
-    "walk_turns",
-    "walk_stops",
-    "stairs",
-    "elevator",
-    "swing",
-    "mixed",
-)
-"""Scenario names accepted by :func:`simulate`."""
 
 MODE_NAMES: tuple[str, ...] = ("standing", "walking", "stairs", "elevator")
 """Names of the per-sample ``mode`` labels (index = label value)."""
@@ -436,270 +432,6 @@ class SimRecording:
 
 
 # --------------------------------------------------------------------------------------------------
-# Smooth signals: (value, first derivative, second derivative), each (n,).
-
-Sig = tuple[FloatArray, FloatArray, FloatArray]
-
-
-def _const(n: int, value: float) -> Sig:
-    return np.full(n, value), np.zeros(n), np.zeros(n)
-
-
-def _add(*sigs: Sig) -> Sig:
-    v = sigs[0][0].copy()
-    d1 = sigs[0][1].copy()
-    d2 = sigs[0][2].copy()
-    for s in sigs[1:]:
-        v += s[0]
-        d1 += s[1]
-        d2 += s[2]
-    return v, d1, d2
-
-
-def _scale(a: Sig, c: float) -> Sig:
-    return a[0] * c, a[1] * c, a[2] * c
-
-
-def _mul(a: Sig, b: Sig) -> Sig:
-    return (
-        a[0] * b[0],
-        a[1] * b[0] + a[0] * b[1],
-        a[2] * b[0] + 2.0 * a[1] * b[1] + a[0] * b[2],
-    )
-
-
-def _sin_of(a: Sig) -> Sig:
-    s, c = np.sin(a[0]), np.cos(a[0])
-    return s, c * a[1], c * a[2] - s * a[1] ** 2
-
-
-def _cos_of(a: Sig) -> Sig:
-    s, c = np.sin(a[0]), np.cos(a[0])
-    return c, -s * a[1], -s * a[2] - c * a[1] ** 2
-
-
-def _sines(t_s: FloatArray, amp: FloatArray, omega: FloatArray, phase: FloatArray) -> Sig:
-    """Sum of ``amp_i sin(omega_i t + phase_i)``; parameters ``(k,)``."""
-    arg = np.outer(t_s, omega) + phase
-    s, c = np.sin(arg), np.cos(arg)
-    return s @ amp, c @ (amp * omega), -(s @ (amp * omega**2))
-
-
-def _smoothstep7(x: FloatArray) -> Sig:
-    """C3 smooth step on [0, 1] (all derivatives up to the third vanish at both ends) and derivatives."""
-    x2 = x * x
-    one = 1.0 - x
-    s = x2 * x2 * (35.0 - 84.0 * x + 70.0 * x2 - 20.0 * x2 * x)
-    d1 = 140.0 * x2 * x * one**3
-    d2 = 420.0 * x2 * one**2 * (1.0 - 2.0 * x)
-    return s, d1, d2
-
-
-def _smoothstep7_integral(x: float) -> float:
-    """``int_0^x`` of the C3 smooth step for ``x`` in [0, 1] (``x > 1``: ``x - 1/2``)."""
-    if x >= 1.0:
-        return x - 0.5
-    return float(x**5 * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x**3))
-
-
-@dataclass(frozen=True)
-class _Steps:
-    """``base + sum_k delta_k S((t - start_k) / duration_k)`` with the C3 smooth step ``S``."""
-
-    base: float
-    starts_s: tuple[float, ...]
-    durations_s: tuple[float, ...]
-    deltas: tuple[float, ...]
-
-    def __call__(self, t_s: FloatArray) -> Sig:
-        order = None
-        t = t_s
-        if t.size > 1 and np.any(np.diff(t) < 0.0):
-            order = np.argsort(t, kind="stable")
-            t = t[order]
-        n = t.shape[0]
-        v = np.full(n, self.base)
-        d1 = np.zeros(n)
-        d2 = np.zeros(n)
-        done = np.zeros(n + 1)
-        for start, duration, delta in zip(self.starts_s, self.durations_s, self.deltas, strict=True):
-            i0 = int(np.searchsorted(t, start, side="right"))
-            i1 = int(np.searchsorted(t, start + duration, side="left"))
-            if i1 > i0:
-                s, s1, s2 = _smoothstep7((t[i0:i1] - start) / duration)
-                v[i0:i1] += delta * s
-                d1[i0:i1] += delta * s1 / duration
-                d2[i0:i1] += delta * s2 / duration**2
-            done[i1] += delta
-        v += np.cumsum(done)[:n]
-        if order is None:
-            return v, d1, d2
-        out_v, out_d1, out_d2 = np.empty(n), np.empty(n), np.empty(n)
-        out_v[order], out_d1[order], out_d2[order] = v, d1, d2
-        return out_v, out_d1, out_d2
-
-    def integral(self, t_s: FloatArray) -> Sig:
-        """``int_0^t`` of the channel, with the channel and its derivative as the two derivatives."""
-        total = self.base * t_s
-        for start, duration, delta in zip(self.starts_s, self.durations_s, self.deltas, strict=True):
-            x = np.clip((t_s - start) / duration, 0.0, 1.0)
-            x4 = (x * x) ** 2
-            ramp = x4 * x * (7.0 - 14.0 * x + 10.0 * x * x - 2.5 * x**3)  # int_0^x of the smooth step
-            total = total + delta * (duration * ramp + np.maximum(t_s - (start + duration), 0.0))
-            if start < 0.0:
-                total = total - delta * duration * _smoothstep7_integral(-start / duration)
-        v, d1, _ = self(t_s)
-        return total, v, d1
-
-
-# --------------------------------------------------------------------------------------------------
-# Scenario schedules.
-
-
-@dataclass(frozen=True)
-class _Seg:
-    kind: str
-    duration_s: float
-    turn_rad: float = 0.0
-
-
-@dataclass(frozen=True)
-class _Pattern:
-    prefix: tuple[_Seg, ...]
-    cycle: Callable[[], list[_Seg]]
-    suffix: tuple[_Seg, ...] = ()
-
-
-def _pattern(scenario: str, rng: np.random.Generator, cfg: SimConfig) -> _Pattern:
-    turn_s = cfg.turn_duration_s
-
-    def sign() -> float:
-        return 1.0 if rng.random() < 0.5 else -1.0
-
-    if scenario == "still":
-        return _Pattern((), lambda: [_Seg("stand", 60.0)])
-    if scenario == "walk":
-        return _Pattern((_Seg("stand", 2.0),), lambda: [_Seg("walk", 60.0)])
-    if scenario == "walk_turns":
-
-        def turns() -> list[_Seg]:
-            big = rng.random() < 0.2
-            angle = sign() * (math.pi if big else math.pi / 2.0)
-            return [_Seg("walk", rng.uniform(5.0, 9.0)), _Seg("turn", turn_s * (1.75 if big else 1.0), angle)]
-
-        return _Pattern((_Seg("stand", 2.0),), turns)
-    if scenario == "walk_stops":
-        return _Pattern(
-            (_Seg("stand", 2.0),),
-            lambda: [_Seg("walk", rng.uniform(6.0, 10.0)), _Seg("stand", rng.uniform(3.0, 5.0))],
-        )
-    if scenario == "stairs":
-        landing = 1.5 * turn_s
-
-        def stairs() -> list[_Seg]:
-            turn = sign() * math.pi
-            return [
-                _Seg("stairs_up", 8.0),
-                _Seg("turn", landing, turn),
-                _Seg("stairs_up", 8.0),
-                _Seg("walk", 4.0),
-                _Seg("turn", landing, -turn),
-                _Seg("walk", 3.0),
-                _Seg("stairs_down", 8.0),
-                _Seg("turn", landing, turn),
-                _Seg("stairs_down", 8.0),
-                _Seg("walk", 4.0),
-                _Seg("turn", landing, -turn),
-                _Seg("walk", 3.0),
-            ]
-
-        return _Pattern((_Seg("stand", 2.0), _Seg("walk", 4.0)), stairs)
-    if scenario == "elevator":
-
-        def rides() -> list[_Seg]:
-            up = rng.uniform(8.0, 14.0)
-            return [
-                _Seg("walk", 4.0),
-                _Seg("stand", 2.0),
-                _Seg("elevator_up", up),
-                _Seg("stand", 2.0),
-                _Seg("walk", 4.0),
-                _Seg("turn", 1.75 * turn_s, sign() * math.pi),
-                _Seg("walk", 4.0),
-                _Seg("stand", 2.0),
-                _Seg("elevator_down", up),
-                _Seg("stand", 2.0),
-            ]
-
-        return _Pattern((_Seg("stand", 3.0),), rides)
-    if scenario == "swing":
-        return _Pattern(
-            (_Seg("stand", 2.0),),
-            lambda: [_Seg("walk", rng.uniform(8.0, 12.0)), _Seg("turn", turn_s, sign() * math.pi / 2.0)],
-        )
-    if scenario == "mixed":
-
-        def tour() -> list[_Seg]:
-            turn = sign() * math.pi / 2.0
-            return [
-                _Seg("walk", 8.0),
-                _Seg("turn", 1.25 * turn_s, turn),
-                _Seg("walk", 6.0),
-                _Seg("stairs_up", 9.0),
-                _Seg("walk", 4.0),
-                _Seg("turn", 1.25 * turn_s, -turn),
-                _Seg("walk", 6.0),
-                _Seg("turn", 1.25 * turn_s, -turn),
-                _Seg("walk", 9.5),
-            ]
-
-        return _Pattern((_Seg("stand", 5.0),), tour, (_Seg("stand", 5.0),))
-    raise ConfigError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-
-
-def _schedule(pattern: _Pattern, duration_s: float) -> list[_Seg]:
-    """Prefix, whole cycles (the last one cut off at the end, or, with a suffix, only whole segments
-    ending in a walk or stand), then the suffix stretched to reach ``duration_s``."""
-    segs = list(pattern.prefix)
-    total = sum(s.duration_s for s in segs)
-    if not pattern.suffix:
-        while total < duration_s:
-            for s in pattern.cycle():
-                segs.append(s)
-                total += s.duration_s
-        return segs
-    rest = sum(s.duration_s for s in pattern.suffix[1:])
-    limit = duration_s - pattern.suffix[0].duration_s - rest
-    full = True
-    while full:
-        for s in pattern.cycle():
-            if total + s.duration_s > limit:
-                full = False
-                break
-            segs.append(s)
-            total += s.duration_s
-    while len(segs) > len(pattern.prefix) and segs[-1].kind not in ("walk", "stand"):
-        total -= segs.pop().duration_s
-    first = pattern.suffix[0]
-    stretched = max(first.duration_s, duration_s - total - rest)
-    return [*segs, _Seg(first.kind, stretched, first.turn_rad), *pattern.suffix[1:]]
-
-
-def _channel(boundaries_s: list[float], levels: list[float], ramp_s: float) -> _Steps:
-    """Smooth piecewise-constant channel: each change sits in the segment with the larger |level|."""
-    starts: list[float] = []
-    deltas: list[float] = []
-    for k in range(1, len(levels)):
-        a, b = levels[k - 1], levels[k]
-        if a == b:
-            continue
-        tau = boundaries_s[k]
-        starts.append(tau if abs(b) >= abs(a) else tau - ramp_s)
-        deltas.append(b - a)
-    return _Steps(levels[0], tuple(starts), (ramp_s,) * len(starts), tuple(deltas))
-
-
-# --------------------------------------------------------------------------------------------------
 # The motion model.
 
 
@@ -726,7 +458,9 @@ def _jitter_params(
 class _Motion:
     """The analytic trajectory of one scenario (private; :func:`simulate` is the interface)."""
 
-    def __init__(self, segs: list[_Seg], cfg: SimConfig, holding: str, rng: np.random.Generator) -> None:
+    def __init__(
+        self, segs: list[PlannedSegment], cfg: SimConfig, holding: str, rng: np.random.Generator
+    ) -> None:
         self.cfg = cfg
         self.holding = holding
         bounds = [0.0]
@@ -743,10 +477,12 @@ class _Motion:
         climb_rate = cfg.stair_rise_m * stair_hz
         ramp = cfg.start_stop_ramp_s
         on_stairs = [r[0] == MODE_STAIRS for r in rows]
-        self.gait = _channel(bounds, [r[1] for r in rows], ramp)
+        self.gait = smooth_channel(bounds, [r[1] for r in rows], ramp)
         # Per-mode gait: step frequency (Hz; standing keeps the walking one, the gait is off there),
         # bounce (m), its second harmonic (m) and surge (m, the speed amplitude over the angular rate).
-        self.step_hz = _channel(bounds, [stair_hz if st else walk_hz for st in on_stairs], cfg.stair_ramp_s)
+        self.step_hz = smooth_channel(
+            bounds, [stair_hz if st else walk_hz for st in on_stairs], cfg.stair_ramp_s
+        )
         walk_gait = (
             cfg.bounce_amplitude_m,
             cfg.bounce_harmonic_ratio,
@@ -760,20 +496,20 @@ class _Motion:
             stair_hz,
         )
         gaits = [(stair_gait if st else walk_gait, r[1]) for st, r in zip(on_stairs, rows, strict=True)]
-        self.bounce = _channel(bounds, [lv * gt[0] for gt, lv in gaits], ramp)
-        self.bounce2 = _channel(bounds, [lv * gt[0] * gt[1] / 4.0 for gt, lv in gaits], ramp)
-        self.surge = _channel(bounds, [lv * gt[2] / (2.0 * math.pi * gt[3]) for gt, lv in gaits], ramp)
+        self.bounce = smooth_channel(bounds, [lv * gt[0] for gt, lv in gaits], ramp)
+        self.bounce2 = smooth_channel(bounds, [lv * gt[0] * gt[1] / 4.0 for gt, lv in gaits], ramp)
+        self.surge = smooth_channel(bounds, [lv * gt[2] / (2.0 * math.pi * gt[3]) for gt, lv in gaits], ramp)
         rotations = [
             cfg.stair_gait_rotation_amplitude_rad if st else cfg.gait_rotation_amplitude_rad
             for st in on_stairs
         ]
-        self.rotation = _channel(bounds, [r[1] * a for r, a in zip(rows, rotations, strict=True)], ramp)
+        self.rotation = smooth_channel(bounds, [r[1] * a for r, a in zip(rows, rotations, strict=True)], ramp)
         speeds = [cfg.walking_speed_mps if r[2] else stair_speed if r[3] else 0.0 for r in rows]
-        self.speed = _channel(bounds, speeds, cfg.start_stop_ramp_s)
-        self.climb = _channel(bounds, [r[4] * climb_rate for r in rows], cfg.stair_ramp_s)
-        self.lift = _channel(bounds, [r[5] * cfg.elevator_speed_mps for r in rows], cfg.elevator_ramp_s)
+        self.speed = smooth_channel(bounds, speeds, cfg.start_stop_ramp_s)
+        self.climb = smooth_channel(bounds, [r[4] * climb_rate for r in rows], cfg.stair_ramp_s)
+        self.lift = smooth_channel(bounds, [r[5] * cfg.elevator_speed_mps for r in rows], cfg.elevator_ramp_s)
         turns = [(bounds[k], s.duration_s, s.turn_rad) for k, s in enumerate(segs) if s.turn_rad != 0.0]
-        self.heading = _Steps(
+        self.heading = Steps(
             float(rng.uniform(-math.pi, math.pi)),
             tuple(t[0] for t in turns),
             tuple(t[1] for t in turns),
@@ -788,7 +524,7 @@ class _Motion:
         variability = [
             cfg.stair_gait_amplitude_variability if st else cfg.gait_amplitude_variability for st in on_stairs
         ]
-        self.variability = _channel(bounds, variability, ramp)
+        self.variability = smooth_channel(bounds, variability, ramp)
         self.phase_wander = _jitter_params(rng, cfg.gait_phase_variability_rad, band)
 
     def modes(self, t_s: FloatArray) -> IntArray:
@@ -800,7 +536,7 @@ class _Motion:
         """Walker velocity and acceleration in the navigation frame, ``(n, 3)`` each."""
         s = self.speed(t_s)
         psi = self.heading(t_s)
-        vz = _add(self.climb(t_s), self.lift(t_s))
+        vz = add(self.climb(t_s), self.lift(t_s))
         c, sn = np.cos(psi[0]), np.sin(psi[0])
         vel = np.stack([s[0] * c, s[0] * sn, vz[0]], axis=1)
         acc = np.stack(
@@ -823,15 +559,15 @@ class _Motion:
 
     def _wave(
         self,
-        g: Sig,
-        theta: Sig,
+        g: Signal,
+        theta: Signal,
         amp: float,
         harmonic: float,
         which: int,
         *,
         cosine: bool = False,
         phase_harmonic: float = 1.0,
-    ) -> Sig:
+    ) -> Signal:
         """``g(t) * amp * sin(harmonic * theta(t) + phase_harmonic * phase)`` (cosine if asked), with
         the gait phase ``theta`` (:meth:`gait_theta`)."""
         arg = (
@@ -839,16 +575,16 @@ class _Motion:
             harmonic * theta[1],
             harmonic * theta[2],
         )
-        w = _cos_of(arg) if cosine else _sin_of(arg)
-        return _mul(g, _scale(w, amp))
+        w = cos_of(arg) if cosine else sin_of(arg)
+        return mul(g, scale(w, amp))
 
-    def gait_theta(self, t_s: FloatArray) -> Sig:
+    def gait_theta(self, t_s: FloatArray) -> Signal:
         """Gait phase ``2 pi int_0^t f_step + phi0`` plus its slow wander (rad), and two derivatives."""
         phase, f, df = self.step_hz.integral(t_s)
         two_pi = 2.0 * math.pi
-        return _add(
+        return add(
             (phase * two_pi + self.gait_phase, f * two_pi, df * two_pi),
-            _sines(t_s, *self.phase_wander),
+            sines(t_s, *self.phase_wander),
         )
 
     def kinematics(self, t_s: FloatArray) -> _Kinematics:
@@ -856,42 +592,42 @@ class _Motion:
         n = t_s.shape[0]
         g = self.gait(t_s)
         if self.holding == "table":
-            g = _const(n, 0.0)
+            g = constant(n, 0.0)
         theta = self.gait_theta(t_s)
         # Step-to-step variability: a slow relative wander of the bounce and surge amplitudes.
-        wander = _add(_const(n, 1.0), _mul(self.variability(t_s), _sines(t_s, *self.amplitude_wander)))
-        surge = self._wave(_mul(self.surge(t_s), wander), theta, -1.0, 1.0, 0)
+        wander = add(constant(n, 1.0), mul(self.variability(t_s), sines(t_s, *self.amplitude_wander)))
+        surge = self._wave(mul(self.surge(t_s), wander), theta, -1.0, 1.0, 0)
         sway = self._wave(g, theta, cfg.sway_amplitude_m, 0.5, 1)
         # Second harmonic in phase with the heel strike: the upward acceleration peaks sharpen.
-        bounce = _add(
-            self._wave(_mul(self.bounce(t_s), wander), theta, 1.0, 1.0, 0, cosine=True),
-            self._wave(_mul(self.bounce2(t_s), wander), theta, -1.0, 2.0, 0, cosine=True, phase_harmonic=2.0),
+        bounce = add(
+            self._wave(mul(self.bounce(t_s), wander), theta, 1.0, 1.0, 0, cosine=True),
+            self._wave(mul(self.bounce2(t_s), wander), theta, -1.0, 2.0, 0, cosine=True, phase_harmonic=2.0),
         )
         if self.holding == "table":
-            surge = bounce = _const(n, 0.0)
+            surge = bounce = constant(n, 0.0)
         rot_amp = self.rotation(t_s)  # gait-coupled rotation amplitude (rad)
-        jp = [_sines(t_s, *p) for p in self.jitter_pos]
-        ja = [_sines(t_s, *p) for p in self.jitter_ang]
+        jp = [sines(t_s, *p) for p in self.jitter_pos]
+        ja = [sines(t_s, *p) for p in self.jitter_ang]
         if self.holding == "front":
-            hx = _add(_const(n, 0.35), surge, jp[0])
-            hy = _add(sway, jp[1])
-            hz = _add(_const(n, 0.35), bounce, jp[2])
-            yaw_h = _add(ja[2], self._wave(rot_amp, theta, 1.0, 0.5, 2))
-            pitch = _add(_const(n, -cfg.front_tilt_rad), ja[1], self._wave(rot_amp, theta, 0.75, 1.0, 3))
-            roll = _add(ja[0], self._wave(rot_amp, theta, 1.0, 0.5, 4))
+            hx = add(constant(n, 0.35), surge, jp[0])
+            hy = add(sway, jp[1])
+            hz = add(constant(n, 0.35), bounce, jp[2])
+            yaw_h = add(ja[2], self._wave(rot_amp, theta, 1.0, 0.5, 2))
+            pitch = add(constant(n, -cfg.front_tilt_rad), ja[1], self._wave(rot_amp, theta, 0.75, 1.0, 3))
+            roll = add(ja[0], self._wave(rot_amp, theta, 1.0, 0.5, 4))
         elif self.holding == "swing":
             alpha = self._wave(g, theta, cfg.swing_amplitude_rad, 0.5, 5)
-            arm_x = _scale(_sin_of(alpha), cfg.arm_radius_m)
-            arm_z = _scale(_cos_of(alpha), -cfg.arm_radius_m)
-            hx = _add(arm_x, surge, _scale(jp[0], 0.5))
-            hy = _add(_const(n, -0.2), sway, _scale(jp[1], 0.5))
-            hz = _add(_const(n, 0.45), arm_z, bounce, _scale(jp[2], 0.5))
-            yaw_h = _add(ja[2], self._wave(rot_amp, theta, 2.0, 0.5, 6))
-            pitch = _add(_const(n, math.radians(-10.0)), _scale(alpha, -1.0), ja[1])
-            roll = _add(_const(n, 0.5 * math.pi), ja[0])
+            arm_x = scale(sin_of(alpha), cfg.arm_radius_m)
+            arm_z = scale(cos_of(alpha), -cfg.arm_radius_m)
+            hx = add(arm_x, surge, scale(jp[0], 0.5))
+            hy = add(constant(n, -0.2), sway, scale(jp[1], 0.5))
+            hz = add(constant(n, 0.45), arm_z, bounce, scale(jp[2], 0.5))
+            yaw_h = add(ja[2], self._wave(rot_amp, theta, 2.0, 0.5, 6))
+            pitch = add(constant(n, math.radians(-10.0)), scale(alpha, -1.0), ja[1])
+            roll = add(constant(n, 0.5 * math.pi), ja[0])
         else:  # table
-            hx, hy, hz = _const(n, 0.0), _const(n, 0.0), _const(n, 0.75)
-            yaw_h, pitch, roll = _const(n, 0.0), _const(n, 0.0), _const(n, 0.0)
+            hx, hy, hz = constant(n, 0.0), constant(n, 0.0), constant(n, 0.75)
+            yaw_h, pitch, roll = constant(n, 0.0), constant(n, 0.0), constant(n, 0.0)
 
         psi = self.heading(t_s)
         walker_v, walker_a = self.walker_velocity(t_s)
@@ -911,7 +647,7 @@ class _Motion:
         vel = walker_v + rot(w1 * jz(h0) + h1)
         acc = walker_a + rot(w1**2 * jz(jz(h0)) + w2 * jz(h0) + 2.0 * w1 * jz(h1) + h2)
 
-        yaw = _add(psi, yaw_h)
+        yaw = add(psi, yaw_h)
         half_y, half_p, half_r = 0.5 * yaw[0], 0.5 * pitch[0], 0.5 * roll[0]
         zeros = np.zeros(n)
         qz = np.stack([np.cos(half_y), zeros, zeros, np.sin(half_y)], axis=1)
@@ -963,7 +699,7 @@ def simulate(
     rng_traj = np.random.default_rng([seed, 0])
     rng_noise = np.random.default_rng([seed, 1])
     holding = cfg.holding_for(scenario)
-    segs = _schedule(_pattern(scenario, rng_traj, cfg), duration_s)
+    segs = plan_segments(scenario_pattern(scenario, rng_traj, cfg.turn_duration_s), duration_s)
     motion = _Motion(segs, cfg, holding, rng_traj)
 
     m = round(duration_s * rate) + 1
