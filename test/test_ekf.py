@@ -11,17 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from deep_speed_ins.ekf import kernels as kn
-from deep_speed_ins.ekf.filter import (
-    EkfConfig,
-    InsEkf,
-    MeasurementResult,
-    SpeedMeasurement,
-    SpeedMode,
-    boxminus,
-    boxplus,
-    chi2_quantile,
+from support.ekf_reference import (
     position_measurement,
     process_noise,
     propagate_nominal,
@@ -30,6 +20,13 @@ from deep_speed_ins.ekf.filter import (
     speed_measurement,
     zupt_measurement,
 )
+
+from deep_speed_ins.ekf import kernel_math, update_kernels
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.gating import chi2_quantile
+from deep_speed_ins.ekf.layout import COUNTER_NAMES, boxminus, boxplus
+from deep_speed_ins.ekf.records import MeasurementResult, SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
     quat_exp,
@@ -231,12 +228,12 @@ def _dense_iekf(
     h0, H0 = meas(x)
     nis = float((z - h0) @ np.linalg.solve(H0 @ P @ H0.T + R, z - h0))
     hc, Hc, delta = h0, H0, np.zeros(P.shape[0])
-    for _ in range(kn.SPEED_MAX_RELINEARISATIONS):
+    for _ in range(update_kernels.SPEED_MAX_RELINEARISATIONS):
         K = P @ Hc.T @ np.linalg.inv(Hc @ P @ Hc.T + R)
         step = K @ (z - hc + Hc @ delta)
         hn, Hn = meas(boxplus(x, step))
         residual = np.abs(hn - hc - Hc @ (step - delta))
-        if np.all(residual <= kn.SPEED_RELINEARISATION_TOL * np.sqrt(np.diag(R))):
+        if np.all(residual <= update_kernels.SPEED_RELINEARISATION_TOL * np.sqrt(np.diag(R))):
             break
         hc, Hc, delta = hn, Hn, step
     x_post, P_post, _ = _dense_update(x, P, Hc, z - hc + Hc @ delta, R)
@@ -301,12 +298,12 @@ def test_kernel_quaternion_helpers_match_geometry() -> None:
     rng = np.random.default_rng(8)
     for _ in range(20):
         phi = rng.normal(size=3) * rng.choice([1e-9, 1e-4, 1.0])
-        assert np.allclose(kn._qexp(*phi), quat_exp(phi), atol=1e-16)
+        assert np.allclose(kernel_math.qexp(*phi), quat_exp(phi), atol=1e-16)
         q = quat_normalize(rng.normal(size=4))
         p = quat_normalize(rng.normal(size=4))
-        assert np.allclose(kn._qmul(*q, *p), quat_mul(q, p), atol=1e-15)
+        assert np.allclose(kernel_math.qmul(*q, *p), quat_mul(q, p), atol=1e-15)
         r = np.empty((3, 3))
-        kn._rotmat(q[0], q[1], q[2], q[3], r)
+        kernel_math.rotmat(q[0], q[1], q[2], q[3], r)
         assert np.allclose(r, quat_to_rotmat(q), atol=1e-15)
 
 
@@ -444,7 +441,7 @@ def test_late_speed_gives_the_on_time_state(batch: bool) -> None:
     assert f_late.counters["rollbacks"] > 20
     assert np.max(np.abs(f_late.augmented_state() - f_on.augmented_state())) <= 1e-6
     assert np.max(np.abs(f_late.covariance(full=True) - f_on.covariance(full=True))) <= 1e-6
-    timeline = list(kn.TC_NAMES)
+    timeline = list(COUNTER_NAMES)
     assert {k: f_on.counters[k] for k in timeline} == {k: f_late.counters[k] for k in timeline}
 
 
@@ -766,7 +763,7 @@ def test_gate_recovery_pulls_a_corrupted_velocity_back() -> None:
     assert [r.reason for r in r_late] == [r.reason for r in r_on]
     assert np.max(np.abs(f_late.augmented_state() - f_on.augmented_state())) <= 1e-6
     assert np.max(np.abs(f_late.covariance(full=True) - f_on.covariance(full=True))) <= 1e-6
-    timeline = list(kn.TC_NAMES)
+    timeline = list(COUNTER_NAMES)
     assert {k: f_on.counters[k] for k in timeline} == {k: f_late.counters[k] for k in timeline}
 
 

@@ -14,8 +14,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from deep_speed_ins.ekf import kernels as kn
-from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.layout import ErrorState
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.evaluation.consistency import StudyConfig, run_study
 from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul, quat_to_euler_rpy
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
@@ -78,16 +80,15 @@ def test_yaw_nees_is_consistent() -> None:
 
 
 def test_the_kernel_nullspace_is_the_analytic_one_at_the_prior(walk: SimRecording) -> None:
-    """The stored ``N`` (``PI_OFF_N``) is the analytic nullspace of the state the last propagation
-    produced; after pure propagation (no update) the estimate is that state."""
+    """The stored ``N`` (:meth:`InsEkf.yaw_nullspace`) is the analytic nullspace of the state the last
+    propagation produced; after pure propagation (no update) the estimate is that state."""
     cfg = EkfConfig(speed_mode=SpeedMode.NONE, zupt_enabled=False, observability_constrained=True)
     f = InsEkf(cfg)
     t, g, a = walk.imu_t_ns, walk.gyro_rad_s, walk.accel_mps2
     f.initialize(int(t[0]), walk.position_m[0], walk.velocity_mps[0], walk.orientation_wxyz[0])
     f.on_imu_batch(t[1:777], g[1:777], a[1:777])
-    k = 15 + 3 * f.clone_times_ns().shape[0]
-    off = int(f._pi[kn.PI_OFF_N])
-    stored = f._fs[off : off + k]
+    stored = f.yaw_nullspace()
+    assert stored.shape == (ErrorState.SIZE + 3 * f.clone_times_ns().shape[0],)
     np.testing.assert_allclose(stored, _analytic_nullspace(f), rtol=0, atol=1e-9)
 
 

@@ -1,4 +1,4 @@
-"""Timing of the error-state EKF (numba kernels) against a plain-numpy reference of the same maths.
+"""Timing of the error-state EKF (numba kernels).
 
 :func:`run` returns microseconds (``*_us``) per IMU sample or per update on one core:
 
@@ -13,31 +13,24 @@
 * ``ekf_us_per_sample``: the whole filter at 100 Hz through the per-sample API, with a speed every
   0.5 s arriving 0.1 s late (what the ROS node does); ``ekf_batch_us_per_sample``: the same with the
   IMU given in 10-sample batches; ``realtime_factor`` = 1e4 / ``ekf_us_per_sample``;
-* ``numpy_*``: the same propagation / speed update / ZUPT written with dense numpy on the augmented
-  state (the "before" of the kernels), and ``speedup_*`` the ratios;
 * ``first_use_s``: time of the first filter call in this process (numba cache load, or compilation
   when the cache is cold).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf import kernels as kn
-from deep_speed_ins.ekf.filter import (
-    EkfConfig,
-    InsEkf,
-    SpeedMeasurement,
-    boxplus,
-    process_noise,
-    propagate_nominal,
-    propagation_jacobian,
-    speed_measurement,
-)
+from deep_speed_ins.ekf.config import EkfConfig
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.layout import KIND_ZUPT
+from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.update_kernels import zupt_update
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 __all__ = ["run"]
@@ -108,61 +101,6 @@ def _whole_filter(
     return float((time.perf_counter() - t0) / n * 1e6)
 
 
-def _numpy_reference(
-    cfg: EkfConfig,
-    data: tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray],
-    steps: int,
-) -> dict[str, float]:
-    """Dense-numpy propagation, speed update (Joseph) and ZUPT on the augmented state."""
-    _t, g, a, p0, v0, q0 = data
-    k = cfg.max_clones
-    n = 15 + 3 * k
-    x = np.concatenate([p0, v0, q0, np.zeros(6), np.tile(p0, k)])
-    P = np.eye(n) * 0.01
-    dt = cfg.period_ns * 1e-9
-    t0 = time.perf_counter()
-    for i in range(1, steps + 1):
-        F = np.eye(n)
-        F[:15, :15] = propagation_jacobian(x[:16], g[i - 1], a[i - 1], g[i], a[i], dt)
-        x[:16] = propagate_nominal(x[:16], g[i - 1], a[i - 1], g[i], a[i], dt, cfg.gravity_mps2)
-        Q = np.zeros((n, n))
-        Q[:15, :15] = process_noise(dt, cfg)
-        P = F @ P @ F.T + Q
-        P = 0.5 * (P + P.T)
-    prop_us = (time.perf_counter() - t0) / steps * 1e6
-    x[16 + 3 * (k - 1) : 16 + 3 * k] += np.array([2.6, 0.0, 0.0])
-
-    def update(H: FloatArray, r: FloatArray, R: FloatArray) -> None:
-        nonlocal x, P
-        S = H @ P @ H.T + R
-        K = np.linalg.solve(S, H @ P).T
-        _ = float(r @ np.linalg.solve(S, r))
-        ikh = np.eye(n) - K @ H
-        P = ikh @ P @ ikh.T + K @ R @ K.T
-        P = 0.5 * (P + P.T)
-        x = boxplus(x, K @ r)
-
-    reps = 200
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        h, Hrow = speed_measurement(
-            x, k - 1 - round(cfg.window_s / cfg.clone_interval_s), k - 1, cfg.window_s
-        )
-        update(Hrow[None, :], np.array([1.3 - h]), np.array([[0.01]]))
-    speed_us = (time.perf_counter() - t0) / reps * 1e6
-    Hz = np.zeros((3, n))
-    Hz[:, 3:6] = np.eye(3)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        update(Hz, -x[3:6], np.eye(3) * cfg.zupt_sigma_mps**2)
-    zupt_us = (time.perf_counter() - t0) / reps * 1e6
-    return {
-        "numpy_propagation_us_per_sample": prop_us,
-        "numpy_speed_update_us": speed_us,
-        "numpy_zupt_us": zupt_us,
-    }
-
-
 def run() -> dict[str, float]:
     """Run every timing (about 10 s); see the module docstring for the keys."""
     cfg = EkfConfig()
@@ -213,12 +151,10 @@ def run() -> dict[str, float]:
         j = int(np.searchsorted(t, m.t_end_ns, side="right"))
         f.on_imu_batch(t[i:j], g[i:j], a[i:j])
         i = j
-        snap_fs, snap_ist = f._fs.copy(), f._ist.copy()
+        on_time = copy.deepcopy(f)  # timed on a copy: f itself gets the speed late, below
         t0 = time.perf_counter()
-        f.on_speed(m)
+        on_time.on_speed(m)
         on_time_s += time.perf_counter() - t0
-        f._fs[:], f._ist[:] = snap_fs, snap_ist
-        f._events.pop()
         j = int(np.searchsorted(t, arrival, side="right"))
         f.on_imu_batch(t[i:j], g[i:j], a[i:j])
         i = j
@@ -231,22 +167,16 @@ def run() -> dict[str, float]:
 
     # one ZUPT on a state with every clone
     reps = 2000
-    fs0, ist0 = f._fs.copy(), f._ist.copy()
+    buffers = f.kernel_buffers()
     t0 = time.perf_counter()
     for _ in range(reps):
-        kn.zupt_update(f._fs, f._ist, f._pf, f._pi, cfg.zupt_sigma_mps**2, kn.KIND_ZUPT, False)
+        zupt_update(*buffers, cfg.zupt_sigma_mps**2, KIND_ZUPT, False)
     out["zupt_us"] = (time.perf_counter() - t0) / reps * 1e6
-    f._fs[:], f._ist[:] = fs0, ist0
 
     # the whole filter at 100 Hz, speed every 0.5 s, 0.1 s late
     out["ekf_us_per_sample"] = _whole_filter(cfg, data, batch=1)
     out["ekf_batch_us_per_sample"] = _whole_filter(cfg, data, batch=10)
     out["realtime_factor"] = 1e4 / out["ekf_us_per_sample"]
-
-    out.update(_numpy_reference(cfg, data, steps=2000))
-    out["speedup_propagation"] = out["numpy_propagation_us_per_sample"] / out["propagation_us_per_sample"]
-    out["speedup_speed_update"] = out["numpy_speed_update_us"] / out["speed_update_on_time_us"]
-    out["speedup_zupt"] = out["numpy_zupt_us"] / out["zupt_us"]
     return out
 
 

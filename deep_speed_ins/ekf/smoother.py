@@ -94,15 +94,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from deep_speed_ins.ekf.filter import (
-    EkfConfig,
-    ForwardRecord,
-    InsEkf,
-    SpeedMeasurement,
-    SpeedMode,
-    boxminus,
-    boxplus,
-)
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.layout import boxminus, boxplus
+from deep_speed_ins.ekf.records import ForwardRecord, SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
     quat_conj,

@@ -1,0 +1,220 @@
+"""The EKF's records: measurements in, results and estimates out, and the forward-pass record."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from deep_speed_ins.ekf.layout import CORE_DIM, NOMINAL_DIM, ErrorState, Nominal
+from deep_speed_ins.geometry import quat_to_rotmat, skew
+
+__all__ = ["ForwardRecord", "MeasurementResult", "OdometryEstimate", "SpeedMeasurement"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class SpeedMeasurement:
+    """A window speed: ``|p(t_end) - p(t_start)| / (t_end - t_start)``, its variance, optional parts.
+
+    ``t_end_ns - t_start_ns`` must equal the filter's window and both ends must be clone instants
+    (multiples of the hop); the filter rejects and counts anything else rather than raising here.
+    Horizontal is ``|dp_xy| / W``, vertical ``|dp_z| / W``.
+    """
+
+    t_start_ns: int
+    t_end_ns: int
+    speed_mps: float
+    variance_mps2: float
+    horizontal_mps: float | None = None
+    horizontal_variance_mps2: float | None = None
+    vertical_mps: float | None = None
+    vertical_variance_mps2: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "t_start_ns", int(self.t_start_ns))
+        object.__setattr__(self, "t_end_ns", int(self.t_end_ns))
+        object.__setattr__(self, "speed_mps", float(self.speed_mps))
+        object.__setattr__(self, "variance_mps2", float(self.variance_mps2))
+        for name in ("horizontal_mps", "horizontal_variance_mps2", "vertical_mps", "vertical_variance_mps2"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, float(value))
+
+
+@dataclass(frozen=True, eq=False)
+class OdometryEstimate:
+    """The filter output at ``t_ns``, ready for ``nav_msgs/Odometry``.
+
+    position_m (3,), orientation_wxyz (4,) ``q_nb``, velocity_nav_mps (3,), velocity_body_mps (3,),
+    angular_rate_body_rad_s (3,) (bias-corrected last gyro sample), pose_covariance (6, 6) in REP-103
+    order x y z roll pitch yaw (orientation error as rotation about the navigation axes),
+    twist_covariance (6, 6) vx vy vz wx wy wz in the body frame (gyro white noise included).
+    """
+
+    t_ns: int
+    position_m: FloatArray
+    orientation_wxyz: FloatArray
+    velocity_nav_mps: FloatArray
+    velocity_body_mps: FloatArray
+    angular_rate_body_rad_s: FloatArray
+    pose_covariance: FloatArray
+    twist_covariance: FloatArray
+
+    @classmethod
+    def from_state(
+        cls,
+        t_ns: int,
+        nominal: FloatArray,
+        covariance: FloatArray,
+        angular_rate_body_rad_s: FloatArray,
+        gyro_white_variance_rad2_s2: float,
+    ) -> OdometryEstimate:
+        """The estimate of a nominal state (16,) with core covariance (15, 15): the pose covariance is
+        the position and attitude block, the twist's ``J P J^T`` with ``J`` the Jacobian of
+        ``(R^T v, w_meas - bg)`` plus the gyro's per-sample white-noise variance on the rate."""
+        P = covariance
+        v = nominal[Nominal.VELOCITY].copy()
+        q = nominal[Nominal.ORIENTATION].copy()
+        rot = quat_to_rotmat(q)
+        pose = np.array(ErrorState.POSE)
+        J = np.zeros((6, CORE_DIM))
+        J[0:3, ErrorState.VELOCITY] = rot.T
+        J[0:3, ErrorState.ATTITUDE] = rot.T @ skew(v)
+        J[3:6, ErrorState.GYRO_BIAS] = -np.eye(3)
+        twist_cov = J @ P @ J.T
+        twist_cov[3:6, 3:6] += np.eye(3) * gyro_white_variance_rad2_s2
+        twist_cov = 0.5 * (twist_cov + twist_cov.T)
+        return cls(
+            t_ns=t_ns,
+            position_m=nominal[Nominal.POSITION].copy(),
+            orientation_wxyz=q,
+            velocity_nav_mps=v,
+            velocity_body_mps=rot.T @ v,
+            angular_rate_body_rad_s=angular_rate_body_rad_s,
+            pose_covariance=np.ascontiguousarray(P[np.ix_(pose, pose)]),
+            twist_covariance=twist_cov,
+        )
+
+
+@dataclass(frozen=True)
+class MeasurementResult:
+    """What happened to one measurement.
+
+    ``accepted``: it changed the state; ``pending``: held until the IMU reaches its time (applied then);
+    ``reason``: ``applied`` or why not; ``nis``: normalised innovation squared (nan if not computed);
+    ``innovation``: ``z - h(x)``; ``dof``: its dimension; ``t_applied_ns``: the filter time it was applied
+    at; ``replayed_samples``: IMU samples replayed after a rollback (0 when on time).
+    """
+
+    accepted: bool
+    reason: str
+    nis: float = math.nan
+    innovation: tuple[float, ...] = ()
+    dof: int = 0
+    t_applied_ns: int = 0
+    pending: bool = False
+    replayed_samples: int = 0
+
+
+_TRIU = np.triu_indices(CORE_DIM)
+_F_ROWS = 9  # rows 9..14 of F (the biases) are identity
+
+
+def _pack_cov(P: FloatArray) -> FloatArray:
+    return np.asarray(P[_TRIU], dtype=np.float64)
+
+
+def _unpack_cov(packed: FloatArray) -> FloatArray:
+    P = np.zeros((CORE_DIM, CORE_DIM))
+    P[_TRIU] = packed
+    return P + P.T - np.diag(np.diag(P))
+
+
+class ForwardRecord:
+    """Per-step record of a forward pass (``InsEkf(record=True)``), for the RTS smoother.
+
+    Step ``k`` (0 = initialisation, then one per used IMU sample): time ``t_ns[k]``, nominal core
+    prior/posterior (16,), core covariance prior (after propagation, before any update) and posterior
+    (after every update at that sample) (15, 15), and the transition ``F[k]`` (15, 15) from step
+    ``k - 1`` to ``k`` (identity for a gap). Covariances are stored packed (upper triangle) and ``F``
+    without its constant bias rows: about 3.3 kB per step (20 MB per minute at 100 Hz).
+    """
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._cap = 0
+        self._t = np.zeros(0, dtype=np.int64)
+        self._x_prior = np.zeros((0, NOMINAL_DIM))
+        self._x_post = np.zeros((0, NOMINAL_DIM))
+        self._p_prior = np.zeros((0, _TRIU[0].shape[0]))
+        self._p_post = np.zeros((0, _TRIU[0].shape[0]))
+        self._f = np.zeros((0, _F_ROWS, CORE_DIM))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _grow(self) -> None:
+        cap = max(1024, 2 * self._cap)
+        for name in ("_t", "_x_prior", "_x_post", "_p_prior", "_p_post", "_f"):
+            old = getattr(self, name)
+            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+            new[: self._n] = old[: self._n]
+            setattr(self, name, new)
+        self._cap = cap
+
+    def append_step(self, t_ns: int, x_prior: FloatArray, p_prior: FloatArray, f: FloatArray) -> None:
+        """Append a step: its prior (16,), (15, 15) (also its posterior until :meth:`set_posterior`) and
+        its transition ``F`` (15, 15)."""
+        if self._n == self._cap:
+            self._grow()
+        k = self._n
+        self._t[k] = t_ns
+        self._x_prior[k] = x_prior
+        self._p_prior[k] = _pack_cov(p_prior)
+        self._f[k] = f[:_F_ROWS]
+        self._x_post[k] = x_prior
+        self._p_post[k] = self._p_prior[k]
+        self._n += 1
+
+    def set_posterior(self, k: int, x_post: FloatArray, p_post: FloatArray) -> None:
+        """Set step ``k``'s posterior: nominal core (16,), core covariance (15, 15)."""
+        self._x_post[k] = x_post
+        self._p_post[k] = _pack_cov(p_post)
+
+    def truncate(self, n: int) -> None:
+        """Keep the first ``n`` steps (a rollback re-records the rest)."""
+        self._n = min(self._n, n)
+
+    @property
+    def t_ns(self) -> IntArray:
+        """Step times (n,)."""
+        return self._t[: self._n].copy()
+
+    @property
+    def x_prior(self) -> FloatArray:
+        """Nominal core priors (n, 16)."""
+        return self._x_prior[: self._n].copy()
+
+    @property
+    def x_post(self) -> FloatArray:
+        """Nominal core posteriors (n, 16)."""
+        return self._x_post[: self._n].copy()
+
+    def prior_covariance(self, k: int) -> FloatArray:
+        """Core covariance (15, 15) after propagation to step ``k``."""
+        return _unpack_cov(self._p_prior[k])
+
+    def posterior_covariance(self, k: int) -> FloatArray:
+        """Core covariance (15, 15) after the updates at step ``k``."""
+        return _unpack_cov(self._p_post[k])
+
+    def transition(self, k: int) -> FloatArray:
+        """``F`` (15, 15) from step ``k - 1`` to ``k``."""
+        F = np.eye(CORE_DIM)
+        F[:_F_ROWS] = self._f[k]
+        return F
