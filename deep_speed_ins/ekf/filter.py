@@ -712,20 +712,7 @@ class InsEkf:
 
     def _speed_now(self, m: SpeedMeasurement) -> MeasurementResult:
         cfg = self._cfg
-        z = np.zeros(3)
-        var = np.ones(3)
-        use = np.zeros(3, dtype=np.int64)
-        vmin = cfg.speed_variance_min_mps2
-        z[0], var[0] = m.speed_mps, max(m.variance_mps2, vmin)
-        has_h = m.horizontal_mps is not None and m.horizontal_variance_mps2 is not None
-        has_v = m.vertical_mps is not None and m.vertical_variance_mps2 is not None
-        if has_h:
-            z[1], var[1] = m.horizontal_mps, max(float(m.horizontal_variance_mps2), vmin)  # type: ignore[arg-type]
-        if has_v:
-            z[2], var[2] = m.vertical_mps, max(float(m.vertical_variance_mps2), vmin)  # type: ignore[arg-type]
-        use[0] = 0 if (has_h and has_v) else 1
-        use[1] = int(has_h)
-        use[2] = int(has_v)
+        z, var, use = m.components(cfg.speed_variance_min_mps2)
         out = self._out
         res = int(
             speed_update(
@@ -784,18 +771,10 @@ class InsEkf:
             raise ConfigError(f"on_speed needs a SpeedMeasurement, got {type(m).__name__}")
         cfg = self._cfg
         self._host_counts["speed_in"] += 1
-        values = [m.speed_mps, m.variance_mps2]
-        values += [
-            v
-            for v in (m.horizontal_mps, m.horizontal_variance_mps2, m.vertical_mps, m.vertical_variance_mps2)
-            if v is not None
-        ]
-        if not all(math.isfinite(v) for v in values):
-            self._host_counts["speed_rejected_non_finite"] += 1
-            return MeasurementResult(False, "non_finite")
-        if min(values) < 0.0 or m.variance_mps2 <= 0.0:
-            self._host_counts["speed_rejected_invalid"] += 1
-            return MeasurementResult(False, "invalid")
+        invalid = m.invalid_reason()
+        if invalid is not None:
+            self._host_counts[f"speed_rejected_{invalid}"] += 1
+            return MeasurementResult(False, invalid)
         if cfg.speed_mode != SpeedMode.CNN:
             self._host_counts["speed_ignored_mode"] += 1
             return MeasurementResult(False, f"speed_mode_{cfg.speed_mode.value}")

@@ -45,6 +45,40 @@ class SpeedMeasurement:
             if value is not None:
                 object.__setattr__(self, name, float(value))
 
+    def invalid_reason(self) -> str | None:
+        """``non_finite``, ``invalid`` (a negative value or a variance not above 0), or None if valid."""
+        values = [self.speed_mps, self.variance_mps2]
+        parts = (
+            self.horizontal_mps,
+            self.horizontal_variance_mps2,
+            self.vertical_mps,
+            self.vertical_variance_mps2,
+        )
+        values += [v for v in parts if v is not None]
+        if not all(math.isfinite(v) for v in values):
+            return "non_finite"
+        if min(values) < 0.0 or self.variance_mps2 <= 0.0:
+            return "invalid"
+        return None
+
+    def components(self, variance_min_mps2: float) -> tuple[FloatArray, FloatArray, IntArray]:
+        """The speed kernel's ``z``, ``var`` (3,) (total, horizontal, vertical; variances floored) and
+        ``use`` (3,): with both parts the total is implied by them and left out."""
+        z = np.zeros(3)
+        var = np.ones(3)
+        use = np.zeros(3, dtype=np.int64)
+        z[0], var[0] = self.speed_mps, max(self.variance_mps2, variance_min_mps2)
+        has_h = self.horizontal_mps is not None and self.horizontal_variance_mps2 is not None
+        has_v = self.vertical_mps is not None and self.vertical_variance_mps2 is not None
+        if has_h:
+            z[1], var[1] = self.horizontal_mps, max(float(self.horizontal_variance_mps2), variance_min_mps2)  # type: ignore[arg-type]
+        if has_v:
+            z[2], var[2] = self.vertical_mps, max(float(self.vertical_variance_mps2), variance_min_mps2)  # type: ignore[arg-type]
+        use[0] = 0 if (has_h and has_v) else 1
+        use[1] = int(has_h)
+        use[2] = int(has_v)
+        return z, var, use
+
 
 @dataclass(frozen=True, eq=False)
 class OdometryEstimate:

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode, chi2_quantile
+from deep_speed_ins.ekf.layout import ErrorState, Nominal
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_to_euler_rpy
 from deep_speed_ins.sim.simulator import SCENARIOS, SimConfig, SimRecording, simulate
@@ -252,10 +253,13 @@ def _score(  # noqa: PLR0917 - the run's arrays, then what it was
     X, P, kt = X[first:], P[first:], kt[first:]
     finite = bool(np.all(np.isfinite(X)) and np.all(np.isfinite(P)))
     p_true = rec.position_m[kt] - rec.position_m[kt[0]] + X[0, 0:3]
-    ep = X[:, 0:3] - p_true
-    ev = X[:, 3:6] - rec.velocity_mps[kt]
+    ep = X[:, Nominal.POSITION] - p_true
+    ev = X[:, Nominal.VELOCITY] - rec.velocity_mps[kt]
     q_rel = np.array(
-        [quat_mul(qt, quat_conj(qe)) for qt, qe in zip(rec.orientation_wxyz[kt], X[:, 6:10], strict=True)]
+        [
+            quat_mul(qt, quat_conj(qe))
+            for qt, qe in zip(rec.orientation_wxyz[kt], X[:, Nominal.ORIENTATION], strict=True)
+        ]
     )
     w = np.clip(q_rel[:, 0], -1.0, 1.0)
     sign = np.where(w < 0.0, -1.0, 1.0)
@@ -275,7 +279,9 @@ def _score(  # noqa: PLR0917 - the run's arrays, then what it was
         speeds=speeds,
         nees_position=float(np.mean(_nees(ep[s], P[s, 0:3, 0:3]))) if finite else math.inf,
         nees_velocity=float(np.mean(_nees(ev[s], P[s, 3:6, 3:6]))) if finite else math.inf,
-        nees_attitude=float(np.mean(_nees(eth[s], P[s, 6:9, 6:9]))) if finite else math.inf,
+        nees_attitude=float(np.mean(_nees(eth[s], P[s, ErrorState.ATTITUDE, ErrorState.ATTITUDE])))
+        if finite
+        else math.inf,
         nees_yaw=float(np.mean(eth[s, 2] ** 2 / P[s, 8, 8])) if finite else math.inf,
         final_error_m=final,
         final_error_pct=100.0 * final / dist if dist > 1.0 else math.nan,

@@ -75,6 +75,7 @@ from deep_speed_ins.ekf.filter import (
     SpeedMeasurement,
     SpeedMode,
 )
+from deep_speed_ins.ekf.layout import ErrorState, Nominal
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig, ImuWindow
@@ -101,9 +102,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 F32 = NDArray[np.float32]
 
-_NOMINAL: Final = 16
-_CORE: Final = 15
-_POSE_INDEX: Final = np.array([0, 1, 2, 6, 7, 8])
+_POSE_INDEX: Final = np.array(ErrorState.POSE)
 _DEFAULT_MAX_BATCH: Final = 256
 _DEFAULT_MAX_HELD: Final = 256
 
@@ -459,16 +458,20 @@ def odometry_from_states(
     core covariances, ``gyro_rad_s`` (n, 3) the raw gyro sample of each (the body rate is ``gyro - bg``).
     """
     n = t_ns.shape[0]
-    if states.shape != (n, _NOMINAL) or covariances.shape != (n, _CORE, _CORE) or gyro_rad_s.shape != (n, 3):
+    if (
+        states.shape != (n, Nominal.SIZE)
+        or covariances.shape != (n, ErrorState.SIZE, ErrorState.SIZE)
+        or gyro_rad_s.shape != (n, 3)
+    ):
         raise ConfigError(
             f"odometry_from_states: need (n, 16), (n, 15, 15), (n, 3) for n = {n}, got "
             f"{states.shape}, {covariances.shape}, {gyro_rad_s.shape}"
         )
     if n == 0:
         return OdometryBatch.empty()
-    p = states[:, 0:3]
-    v = states[:, 3:6]
-    q = states[:, 6:10]
+    p = states[:, Nominal.POSITION]
+    v = states[:, Nominal.VELOCITY]
+    q = states[:, Nominal.ORIENTATION]
     rot = quat_to_rotmat(q)
     rot_t = np.ascontiguousarray(np.transpose(rot, (0, 2, 1)))
     velocity_body = np.einsum("nij,nj->ni", rot_t, v)
@@ -477,10 +480,10 @@ def odometry_from_states(
     skew_v[:, 0, 1], skew_v[:, 0, 2] = -v[:, 2], v[:, 1]
     skew_v[:, 1, 0], skew_v[:, 1, 2] = v[:, 2], -v[:, 0]
     skew_v[:, 2, 0], skew_v[:, 2, 1] = -v[:, 1], v[:, 0]
-    jac = np.zeros((n, 6, _CORE))
-    jac[:, 0:3, 3:6] = rot_t
-    jac[:, 0:3, 6:9] = rot_t @ skew_v
-    jac[:, 3:6, 12:15] = -np.eye(3)
+    jac = np.zeros((n, 6, ErrorState.SIZE))
+    jac[:, 0:3, ErrorState.VELOCITY] = rot_t
+    jac[:, 0:3, ErrorState.ATTITUDE] = rot_t @ skew_v
+    jac[:, 3:6, ErrorState.GYRO_BIAS] = -np.eye(3)
     twist_cov = jac @ covariances @ np.transpose(jac, (0, 2, 1))
     white = config.gyro_noise_density_rad_s_rthz**2 * config.rate_hz
     twist_cov[:, 3:6, 3:6] += np.eye(3) * white
@@ -491,7 +494,7 @@ def odometry_from_states(
         orientation_wxyz=q.copy(),
         velocity_nav_mps=v.copy(),
         velocity_body_mps=velocity_body,
-        angular_rate_body_rad_s=gyro_rad_s - states[:, 13:16],
+        angular_rate_body_rad_s=gyro_rad_s - states[:, Nominal.GYRO_BIAS],
         pose_covariance=pose_cov,
         twist_covariance=twist_cov,
     )
@@ -861,8 +864,8 @@ class OdometryPipeline(_Input):
         ekf = self._ekf
         t_list = samples.t_ns.tolist()
         gyro, accel = samples.gyro_rad_s, samples.accel_mps2
-        states = np.empty((n, _NOMINAL))
-        covs = np.empty((n, _CORE, _CORE))
+        states = np.empty((n, Nominal.SIZE))
+        covs = np.empty((n, ErrorState.SIZE, ErrorState.SIZE))
         rows = np.empty(n, dtype=np.int64)
         k = 0
         period = self._publish_period_ns
