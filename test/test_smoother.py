@@ -11,7 +11,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from deep_speed_ins.ekf import smoother
+from deep_speed_ins.ekf import smoother_graph
 from deep_speed_ins.ekf.filter import EkfConfig, ForwardRecord, InsEkf, SpeedMeasurement, SpeedMode
 from deep_speed_ins.ekf.smoother import SmoothedTrajectory, reconstruct_path, rts_smooth
 from deep_speed_ins.errors import ConfigError
@@ -323,7 +323,7 @@ def test_interpolation_between_nodes_follows_the_imu() -> None:
     nodes = np.flatnonzero(t % 500_000_000 == 0)
     nodes = np.unique(np.concatenate([[0], nodes, [t.shape[0] - 1]]))
     imu = np.concatenate([rec.gyro_rad_s, rec.accel_mps2], axis=1)
-    out = smoother._interpolate(nodes, states[nodes], t, imu, rec.gravity_mps2)
+    out = smoother_graph.interpolate_between_nodes(nodes, states[nodes], t, imu, rec.gravity_mps2)
     assert np.max(np.linalg.norm(out[:, 0:3] - states[:, 0:3], axis=1)) < 2e-3
     assert np.max(np.linalg.norm(out[:, 3:6] - states[:, 3:6], axis=1)) < 2e-2
     np.testing.assert_array_equal(out[nodes], states[nodes])
@@ -379,7 +379,7 @@ def test_factor_jacobians_match_numeric(which: str) -> None:
     if which == "speed":
         masks = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # horizontal and vertical parts
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.2]))
-        factor = smoother._speed_factor(x[0], x[1], masks, np.array([0.9, 0.2]), noise, 2.0)
+        factor = smoother_graph.speed_factor(x[0], x[1], masks, np.array([0.9, 0.2]), noise, 2.0)
     elif which == "prior":  # near the state, where the first-order Jl^-1 of the attitude residual holds
         rot = values.atPose3(x[0]).rotation().matrix() @ quat_to_rotmat(
             quat_exp(np.array([0.01, -0.02, 0.015]))
@@ -392,10 +392,12 @@ def test_factor_jacobians_match_numeric(which: str) -> None:
                 values.atConstantBias(b).vector() + 0.01,
             ]
         )
-        factor = smoother._prior_factor((x[0], v[0], b), x0, np.diag(rng.uniform(0.01, 0.1, size=15) ** 2))
+        factor = smoother_graph.prior_factor(
+            (x[0], v[0], b), x0, np.diag(rng.uniform(0.01, 0.1, size=15) ** 2)
+        )
     else:  # two poses near each other, likewise
         values.update(x[1], values.atPose3(x[0]).retract(np.array([0.01, 0.02, -0.01, 0.2, 0.1, 0.0])))
-        factor = smoother._gap_factor((x[0], v[0]), (x[1], v[1]), 0.3, EkfConfig())
+        factor = smoother_graph.gap_factor((x[0], v[0]), (x[1], v[1]), 0.3, EkfConfig())
     analytic = factor.linearize(values)
     A, _ = analytic.jacobian()
     numeric = np.concatenate(_numeric_jacobians(factor, values, kinds), axis=1)
