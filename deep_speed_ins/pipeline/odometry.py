@@ -44,7 +44,7 @@ Odometry
     bucket of absolute time. Rows are computed from the filter's state and covariance by
     :func:`odometry_from_states`, which gives what :meth:`~deep_speed_ins.ekf.filter.InsEkf.estimate` gives at
     that sample for a whole batch at once (both through
-    :func:`~deep_speed_ins.ekf.filter.odometry_covariances`).
+    :func:`~deep_speed_ins.ekf.records.odometry_covariances`).
 
 Not thread-safe; call it from one thread (or one single-threaded executor).
 """
@@ -68,8 +68,9 @@ from deep_speed_ins.ekf.filter import (
     OdometryEstimate,
     SpeedMeasurement,
     SpeedMode,
-    odometry_covariances,
 )
+from deep_speed_ins.ekf.layout import ErrorState, Nominal
+from deep_speed_ins.ekf.records import odometry_covariances
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.epochs import epoch_breaks
 from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig
@@ -91,9 +92,6 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-_NOMINAL: Final = 16
-_CORE: Final = 15
-_POSE_INDEX: Final = np.array([0, 1, 2, 6, 7, 8])
 _DEFAULT_MAX_HELD: Final = 256
 _MIN_BATCH_SAMPLES: Final = 16
 """Fewer grid samples in one :meth:`OdometryPipeline.process` call take the per-sample loop."""
@@ -179,21 +177,26 @@ def odometry_from_states(
     core covariances, ``gyro_rad_s`` (n, 3) the raw gyro sample of each (the body rate is ``gyro - bg``).
     """
     n = t_ns.shape[0]
-    if states.shape != (n, _NOMINAL) or covariances.shape != (n, _CORE, _CORE) or gyro_rad_s.shape != (n, 3):
+    if (
+        states.shape != (n, Nominal.SIZE)
+        or covariances.shape != (n, ErrorState.SIZE, ErrorState.SIZE)
+        or gyro_rad_s.shape != (n, 3)
+    ):
         raise ConfigError(
             f"odometry_from_states: need (n, 16), (n, 15, 15), (n, 3) for n = {n}, got "
             f"{states.shape}, {covariances.shape}, {gyro_rad_s.shape}"
         )
     if n == 0:
         return OdometryBatch.empty()
-    velocity_body, pose_cov, twist_cov = odometry_covariances(states, covariances, config)
+    white = config.gyro_noise_density_rad_s_rthz**2 * config.rate_hz
+    velocity_body, pose_cov, twist_cov = odometry_covariances(states, covariances, white)
     return OdometryBatch(
         t_ns=np.asarray(t_ns, dtype=np.int64).copy(),
-        position_m=states[:, 0:3].copy(),
-        orientation_wxyz=states[:, 6:10].copy(),
-        velocity_nav_mps=states[:, 3:6].copy(),
+        position_m=states[:, Nominal.POSITION].copy(),
+        orientation_wxyz=states[:, Nominal.ORIENTATION].copy(),
+        velocity_nav_mps=states[:, Nominal.VELOCITY].copy(),
         velocity_body_mps=velocity_body,
-        angular_rate_body_rad_s=gyro_rad_s - states[:, 13:16],
+        angular_rate_body_rad_s=gyro_rad_s - states[:, Nominal.GYRO_BIAS],
         pose_covariance=pose_cov,
         twist_covariance=twist_cov,
     )
@@ -434,7 +437,7 @@ class OdometryPipeline(BodyFrameInput):
         if not isinstance(measurement, SpeedMeasurement):
             raise ConfigError(f"push_speed needs a SpeedMeasurement, got {type(measurement).__name__}")
         self._counts["speeds_in"] += 1
-        if not measurement.is_valid():
+        if measurement.invalid_reason() is not None:
             return self._apply_speed(measurement, self._t_last)
         t_end = measurement.t_end_ns
         old = self._old_epoch_newest_ns
@@ -460,7 +463,7 @@ class OdometryPipeline(BodyFrameInput):
     def _apply_speed(self, m: SpeedMeasurement, now_ns: int) -> MeasurementResult:
         result = self._ekf.on_speed(m)
         self._speed_reasons[result.reason] = self._speed_reasons.get(result.reason, 0) + 1
-        if self._cnn and m.is_finite() and self._ekf.initialized:
+        if self._cnn and m.invalid_reason() != "non_finite" and self._ekf.initialized:
             if self._speed_ref_ns is None or m.t_end_ns > self._speed_ref_ns:
                 self._speed_ref_ns = m.t_end_ns
             # Only a timely speed ends the fallback: a backlog of late ones (a lagging speed node) is
@@ -619,8 +622,8 @@ class OdometryPipeline(BodyFrameInput):
         ekf = self._ekf
         t_list = samples.t_ns.tolist()
         gyro, accel = samples.gyro_rad_s, samples.accel_mps2
-        states = np.empty((n, _NOMINAL))
-        covs = np.empty((n, _CORE, _CORE))
+        states = np.empty((n, Nominal.SIZE))
+        covs = np.empty((n, ErrorState.SIZE, ErrorState.SIZE))
         rows = np.empty(n, dtype=np.int64)
         k = 0
         period = self._publish_period_ns

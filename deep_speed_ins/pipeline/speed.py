@@ -189,7 +189,7 @@ class SpeedPipeline(BodyFrameInput):
             for m in speed_measurements_from_prediction(
                 [w.t_end_ns for w in part], self._window_ns, prediction
             ):
-                if m.is_finite():
+                if m.invalid_reason() != "non_finite":
                     out.append(m)
                 else:
                     self._counts["speeds_non_finite"] += 1
