@@ -9,24 +9,21 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
 
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.messages import (
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
-    STORAGES,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
     TOPIC_ODOM,
     TOPIC_SPEED,
-    BagWriter,
-    read_imu,
-    read_odometry,
-    read_speed,
-    summarize_bag,
     typestore,
-    write_recording,
 )
+from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
+from deep_speed_ins.bags.storage import STORAGES
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.geometry import quat_conj, quat_rotate
+from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 

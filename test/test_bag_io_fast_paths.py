@@ -1,6 +1,7 @@
-"""The mcap fast paths of bag_io pinned to rosbags: the batch writer (write_raw) writes byte for byte
-the bag that rosbags' per-message writer writes, and the index-driven streaming reader yields exactly
-the messages, order and bytes of rosbags' reader; the fast CDR decode equals rosbags' deserializer."""
+"""The mcap fast paths of the bag writer and stream pinned to rosbags: the batch writer (write_raw) writes
+byte for byte the bag that rosbags' per-message writer writes, and the index-driven streaming reader
+yields exactly the messages, order and bytes of rosbags' reader; the fast CDR decode equals rosbags'
+deserializer."""
 
 from __future__ import annotations
 
@@ -11,20 +12,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins.bags import bag_io
-from deep_speed_ins.bags.bag_io import (
-    MSGTYPE_IMU,
-    MSGTYPE_ODOMETRY,
-    MSGTYPE_SPEED,
-    BagStream,
-    BagWriter,
-    RawMessage,
+from deep_speed_ins.bags import stream as bag_stream
+from deep_speed_ins.bags import writer as bag_writer
+from deep_speed_ins.bags.codec import (
     decode_imu_batch,
     encode_imu_batch,
     encode_odometry_batch,
     encode_speed_batch,
-    typestore,
 )
+from deep_speed_ins.bags.messages import MSGTYPE_IMU, MSGTYPE_ODOMETRY, MSGTYPE_SPEED, typestore
+from deep_speed_ins.bags.stream import BagStream, RawMessage
+from deep_speed_ins.bags.writer import BagWriter
 
 Batches = list[tuple[str, str, np.ndarray, list[memoryview]]]
 
@@ -75,17 +73,17 @@ def test_batch_mcap_writer_is_byte_identical_to_rosbags(
     (tmp_path / "fast").mkdir()
     (tmp_path / "slow").mkdir()
     calls = {"n": 0}
-    fast_write = bag_io._mcap_write_sorted
+    fast_write = bag_writer._mcap_write_sorted
 
     def counting(*args: object) -> None:
         calls["n"] += 1
         fast_write(*args)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(bag_io, "_mcap_write_sorted", counting)
+    monkeypatch.setattr(bag_writer, "_mcap_write_sorted", counting)
     _write(tmp_path / "fast" / "bag", batches, pieces)
     assert calls["n"] == pieces
     with monkeypatch.context() as m:
-        m.setattr(bag_io, "McapWriter", type("NotMcap", (), {}))  # forces rosbags' per-message write
+        m.setattr(bag_writer, "McapWriter", type("NotMcap", (), {}))  # forces rosbags' per-message write
         _write(tmp_path / "slow" / "bag", batches, pieces)
     fast, slow = _files(tmp_path / "fast" / "bag"), _files(tmp_path / "slow" / "bag")
     assert fast.keys() == slow.keys() == {"bag.mcap", "metadata.yaml"}
@@ -108,7 +106,7 @@ def test_index_reader_yields_what_rosbags_yields(
     _write(path, _batches(2), 3)
     fast = _read_all(path, topics, 1000)
     with monkeypatch.context() as m:
-        m.setattr(bag_io, "_mcap_fast_source", lambda reader, wanted: None)
+        m.setattr(bag_stream, "_mcap_fast_source", lambda reader, wanted: None)
         slow = _read_all(path, topics, 1000)
     assert len(fast) == len(slow) > 0
     for a, b in zip(fast, slow, strict=True):
@@ -124,12 +122,12 @@ def test_index_reader_is_used_and_overlapping_chunks_fall_back(tmp_path: Path) -
     from rosbags.rosbag2 import Reader
 
     with Reader(path) as reader:
-        assert bag_io._mcap_fast_source(reader, None) is not None
+        assert bag_stream._mcap_fast_source(reader, None) is not None
         mcap = reader.storage.storages[0]  # type: ignore[attr-defined]
         assert len(mcap.chunks) >= 2
         first = mcap.chunks[0]
         mcap.chunks[0] = first._replace(message_end_time=mcap.chunks[1].message_start_time + 1)
-        assert bag_io._mcap_fast_source(reader, None) is None
+        assert bag_stream._mcap_fast_source(reader, None) is None
 
 
 def test_fast_imu_decode_equals_the_rosbags_deserializer() -> None:
@@ -200,7 +198,7 @@ def test_a_damaged_mcap_chunk_reads_as_rosbags_reads_it(
     data[at : at + 3000] = bytes(range(256)) * 11 + bytes(184)  # payloads and record headers
     mcap.write_bytes(bytes(data))
     with monkeypatch.context() as m:
-        m.setattr(bag_io, "_mcap_fast_source", lambda reader, wanted: None)
+        m.setattr(bag_stream, "_mcap_fast_source", lambda reader, wanted: None)
         ref, ref_damage = _chunked(path, None, 500)
     got, damage = _batched(path, None, 500)
     _same(got, ref)

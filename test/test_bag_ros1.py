@@ -3,7 +3,7 @@
 The ROS 1 bags are written independently of the package's encoders (``rosbags.rosbag1.Writer``, messages
 built and serialised with the ROS 1 Noetic type store, ``Header.seq`` counting up:
 :func:`support.fault_corpus.write_ros1_recording`); the rosbag2 twins are written with
-:class:`~deep_speed_ins.bags.bag_io.BagWriter`. The damaged-bag corpus of the ROS 1 format is in
+:class:`~deep_speed_ins.bags.writer.BagWriter`. The damaged-bag corpus of the ROS 1 format is in
 ``test_faults_bags.py``.
 """
 
@@ -20,30 +20,26 @@ from support.fault_corpus import write_ros1_recording
 from test_replay_harness import OraclePredictor
 
 from deep_speed_ins import cli
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.codec import encode_vector_batch
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_TWIST_STAMPED,
     MSGTYPE_VECTOR3_STAMPED,
-    STORAGE_ROS1,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
     TOPIC_ODOM,
     TOPIC_SPEED,
-    BagStream,
-    BagWriter,
-    RawMessage,
-    encode_vector_batch,
-    read_imu,
-    read_odometry,
-    read_speed,
-    summarize_bag,
-    write_recording,
 )
+from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
+from deep_speed_ins.bags.storage import STORAGE_ROS1
+from deep_speed_ins.bags.stream import BagStream, RawMessage
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.data.datasets import load_bag
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.evaluation.experiments import load_recording
 from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 _UNKNOWN_TYPE = "vendor_msgs/msg/RawImu"

@@ -12,14 +12,8 @@ import numpy as np
 import pytest
 
 from deep_speed_ins import cli
-from deep_speed_ins.bags.bag_io import (
-    TOPIC_GROUND_TRUTH,
-    TOPIC_IMU,
-    read_imu,
-    read_odometry,
-    read_speed,
-    summarize_bag,
-)
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_IMU
+from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 REPO_ROOT = Path(__file__).resolve().parent.parent

@@ -358,8 +358,8 @@ def test_cross_validation_never_evaluates_a_sequence_with_its_own_model(
 
 
 def test_cli_evaluates_a_simulated_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from deep_speed_ins.bags.bag_io import write_recording
     from deep_speed_ins.cli import main
+    from deep_speed_ins.sim.recording_bag import write_recording
 
     bag = tmp_path / "walk_bag"
     write_recording(bag, _sim("walk_stops", 30.0, seed=21), ground_truth_every=2)

@@ -40,15 +40,10 @@ from conftest import REPO_ROOT, FaultRecorder
 from support.fault_corpus import BagCase, Outcome, bag_corpus, write_clean_bag
 
 from deep_speed_ins import cli
-from deep_speed_ins.bags.bag_io import (
-    STORAGE_ROS1,
-    STORAGES,
-    TOPIC_ODOM,
-    TOPIC_SPEED,
-    BagStream,
-    read_odometry,
-    read_speed,
-)
+from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.reader import read_odometry, read_speed
+from deep_speed_ins.bags.storage import STORAGE_ROS1, STORAGES
+from deep_speed_ins.bags.stream import BagStream
 from deep_speed_ins.errors import ConfigError
 
 pytestmark = pytest.mark.faults

@@ -330,7 +330,8 @@ class FaultyModel:
 def write_imu_bag(path: Path, f: FaultedStreams, *, garbage_orientation: bool) -> None:
     """The IMU messages in delivery order (log time: the newest stamp so far, so readers keep the
     order of duplicates and swapped pairs), orientation fields as faulted or all clean."""
-    from deep_speed_ins.bags.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, imu_message
+    from deep_speed_ins.bags.messages import MSGTYPE_IMU, TOPIC_IMU, imu_message
+    from deep_speed_ins.bags.writer import BagWriter
 
     imu = f.imu
     log_ns = np.maximum.accumulate(imu.t_ns)
@@ -352,7 +353,7 @@ def write_imu_bag(path: Path, f: FaultedStreams, *, garbage_orientation: bool) -
 
 @pytest.mark.faults
 def test_fuzzed_bag_through_replay(faulted: FaultedStreams, tmp_path: Path, fault_record: Any) -> None:
-    from deep_speed_ins.bags.bag_io import read_odometry, read_speed
+    from deep_speed_ins.bags.reader import read_odometry, read_speed
     from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
     from deep_speed_ins.speed.inference import SpeedEstimator
     from deep_speed_ins.speed.model_file import default_model_path

@@ -38,7 +38,7 @@ from test_nodes_harness import (
 )
 from test_replay_harness import walk, write_imu_bag
 
-from deep_speed_ins.bags.bag_io import read_odometry, read_speed
+from deep_speed_ins.bags.reader import read_odometry, read_speed
 from deep_speed_ins.commands.replay import EXIT_INTERRUPTED
 
 PERIOD_NS = 10_000_000

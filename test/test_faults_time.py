@@ -17,16 +17,10 @@ import pytest
 from support.fault_injection import expected_grid
 from test_replay_harness import walk, write_looped_bag
 
-from deep_speed_ins.bags.bag_io import (
-    MSGTYPE_IMU,
-    TOPIC_IMU,
-    BagWriter,
-    OdometryArrays,
-    SpeedArrays,
-    encode_imu_batch,
-    read_odometry,
-    read_speed,
-)
+from deep_speed_ins.bags.codec import encode_imu_batch
+from deep_speed_ins.bags.messages import MSGTYPE_IMU, TOPIC_IMU
+from deep_speed_ins.bags.reader import OdometryArrays, SpeedArrays, read_odometry, read_speed
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.replay.bag_replay import NODE_STREAM_DEFAULTS, ReplayOptions, replay_bag
 
 S = 1_000_000_000

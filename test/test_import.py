@@ -12,17 +12,14 @@ from conftest import shared_data_dir
 from test_replay_harness import raw_messages
 
 from deep_speed_ins import cli
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_TWIST_STAMPED,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
-    read_imu,
-    read_odometry,
-    read_speed,
-    summarize_bag,
     typestore,
 )
+from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
 from deep_speed_ins.data.datasets import WindowingConfig, load_advio_sequence
 from deep_speed_ins.data.importers import TOPIC_ACCEL, TOPIC_GYRO, import_advio, y_up_to_z_up
 from deep_speed_ins.errors import ModelFileError

@@ -22,19 +22,11 @@ from test_replay_harness import (
 )
 
 from deep_speed_ins import cli
-from deep_speed_ins.bags.bag_io import (
-    MSGTYPE_IMU,
-    STORAGES,
-    TOPIC_GROUND_TRUTH,
-    TOPIC_IMU,
-    TOPIC_ODOM,
-    TOPIC_SPEED,
-    BagWriter,
-    encode_imu_batch,
-    read_odometry,
-    read_speed,
-    summarize_bag,
-)
+from deep_speed_ins.bags.codec import encode_imu_batch
+from deep_speed_ins.bags.messages import MSGTYPE_IMU, TOPIC_GROUND_TRUTH, TOPIC_IMU, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.reader import read_odometry, read_speed, summarize_bag
+from deep_speed_ins.bags.storage import STORAGES
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.ekf.filter import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.geometry import quat_to_rotmat
@@ -396,7 +388,8 @@ def test_replay_speed_messages_are_byte_for_byte_the_speed_nodes() -> None:
     """The replay's fast encoder writes exactly what speed_node publishes for the same measurement."""
     from rclpy.serialization import serialize_message
 
-    from deep_speed_ins.bags.bag_io import MSGTYPE_SPEED, encode_speed_batch, speed_message, typestore
+    from deep_speed_ins.bags.codec import encode_speed_batch
+    from deep_speed_ins.bags.messages import MSGTYPE_SPEED, speed_message, typestore
     from deep_speed_ins.ekf.filter import SpeedMeasurement
     from deep_speed_ins.nodes.conversions import speed_measurement_to_msg
 

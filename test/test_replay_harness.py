@@ -19,18 +19,16 @@ import pytest
 from numpy.typing import NDArray
 from rosbags.rosbag2 import Reader
 
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_vector_batch
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_TWIST_STAMPED,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
-    BagWriter,
-    encode_imu_batch,
-    encode_odometry_batch,
-    encode_vector_batch,
 )
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
@@ -219,7 +217,7 @@ def test_oracle_predicts_the_true_window_speed() -> None:
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_bag_builders_round_trip(tmp_path: Path, storage: str) -> None:
-    from deep_speed_ins.bags.bag_io import read_imu, read_odometry
+    from deep_speed_ins.bags.reader import read_imu, read_odometry
 
     rec = walk(3.0)
     bag = write_imu_bag(tmp_path / "b", rec, storage)

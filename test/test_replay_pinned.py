@@ -16,11 +16,11 @@ import pytest
 from conftest import shared_data_dir
 from rosbags.rosbag2 import Reader
 
-from deep_speed_ins.bags.bag_io import write_recording
 from deep_speed_ins.commands.demo import DEMO_DURATION_S, DEMO_SCENARIO
 from deep_speed_ins.data.importers import import_advio
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.replay.bag_replay import ReplayOptions, replay_bag
+from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.speed.model_file import default_model_path
 

@@ -24,7 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from deep_speed_ins.bags.bag_io import MSGTYPE_IMU, TOPIC_IMU, BagWriter, encode_imu_batch
+from deep_speed_ins.bags.codec import encode_imu_batch
+from deep_speed_ins.bags.messages import MSGTYPE_IMU, TOPIC_IMU
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.benchmarks.bench_model import save_untrained_model
 from deep_speed_ins.sim.simulator import simulate
 

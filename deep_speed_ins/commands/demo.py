@@ -46,24 +46,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.bag_io import (
-    MSGTYPE_ODOMETRY,
-    MSGTYPE_SPEED,
-    TOPIC_ODOM,
-    TOPIC_SPEED,
-    BagWriter,
-    OdometryArrays,
-    SpeedArrays,
-    read_odometry,
-    read_speed,
-    write_recording,
-)
+from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.reader import OdometryArrays, SpeedArrays, read_odometry, read_speed
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
 from deep_speed_ins.errors import BagError, DeepSpeedInsError
 from deep_speed_ins.evaluation.experiments import ORACLE_SIGMA_MPS, oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
 from deep_speed_ins.replay.bag_replay import ReplayOptions, ReplaySummary, replay_bag
+from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
 
 if TYPE_CHECKING:

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deep_speed_ins.bags.bag_io import STORAGES
+from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.data.importers import SOURCES, import_recording
 
 if TYPE_CHECKING:

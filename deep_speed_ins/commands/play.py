@@ -18,7 +18,7 @@ is discovered).
 
 After the last message, play waits (up to a second) for reliable subscribers to acknowledge before it
 shuts down, so the final messages are not lost at teardown. The bag is read a chunk at a time
-(:class:`~deep_speed_ins.bags.bag_io.BagStream`). rclpy is imported only when the command runs. Ctrl-C
+(:class:`~deep_speed_ins.bags.stream.BagStream`). rclpy is imported only when the command runs. Ctrl-C
 (SIGINT) stops playing and exits 0. A bag that cannot be read, a topic that is not in it or a message
 type this ROS environment cannot publish exit 2 with one line.
 """
@@ -34,7 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from deep_speed_ins.bags.bag_io import BagStream
+from deep_speed_ins.bags.stream import BagStream
 from deep_speed_ins.commands import positive_float
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.units import NS_PER_S

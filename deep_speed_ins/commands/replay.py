@@ -20,7 +20,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deep_speed_ins.bags.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.commands import positive_float
 from deep_speed_ins.ekf.filter import SpeedMode
 from deep_speed_ins.errors import BagError

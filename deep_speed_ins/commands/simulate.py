@@ -6,9 +6,12 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deep_speed_ins.bags.bag_io import STORAGES, TOPIC_GROUND_TRUTH, TOPIC_IMU, BagSummary, write_recording
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_IMU
+from deep_speed_ins.bags.reader import BagSummary
+from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.commands import non_negative_int, positive_float
 from deep_speed_ins.errors import BagError
+from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import (
     HOLDING_STYLES,
     SCENARIOS,

@@ -40,19 +40,17 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_vector_batch
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_TWIST_STAMPED,
-    STORAGES,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
-    BagWriter,
-    encode_imu_batch,
-    encode_odometry_batch,
-    encode_vector_batch,
 )
+from deep_speed_ins.bags.storage import STORAGES
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.data.datasets import check_accel_convention, read_raw_sequence
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 from deep_speed_ins.geometry import quat_mul, quat_normalize

@@ -422,7 +422,7 @@ def load_recording(
     cfg = config or EvalConfig()
     root = Path(path)
     if _is_bag(root):
-        from deep_speed_ins.bags.bag_io import read_imu, read_odometry  # noqa: PLC0415 (rosbags is heavy)
+        from deep_speed_ins.bags.reader import read_imu, read_odometry  # noqa: PLC0415 (rosbags is heavy)
 
         imu = read_imu(root, imu_topic)
         odom = read_odometry(root, pose_topic)

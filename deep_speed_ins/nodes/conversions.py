@@ -1,33 +1,12 @@
 """ROS 2 messages <-> numpy arrays and core records; nothing else happens here.
 
 Time is integer nanoseconds (``builtin_interfaces/Time`` is ``sec`` + ``nanosec``). Vectors are ``(3,)``
-float64 arrays. The speed message is ``geometry_msgs/TwistWithCovarianceStamped``:
-
-============================  ==========================================================================
-field                         meaning
-============================  ==========================================================================
-``header.stamp``              end of the window, ``t_end_ns``
-``header.frame_id``           the IMU frame (``frame_id`` of the IMU messages the window was built from)
-``twist.linear.x``            speed ``|p(t_end) - p(t_start)| / window_s`` (m/s)
-``twist.linear.y``            horizontal speed ``|dp_xy| / window_s`` (m/s), NaN when not provided
-``twist.linear.z``            vertical speed ``|dp_z| / window_s`` (m/s), NaN when not provided
-``twist.covariance[0]``       variance of ``linear.x`` (m^2/s^2)
-``twist.covariance[7]``       variance of ``linear.y``, -1 when not provided
-``twist.covariance[14]``      variance of ``linear.z``, -1 when not provided
-everything else               0 (angular part unused)
-============================  ==========================================================================
-
-The window start is not in the message: both nodes read ``window_s`` from the same shared parameter
-file, so ``t_start_ns = t_end_ns - window_ns``.
-
-``nav_msgs/Odometry`` covariances are REP-103 ordered: pose ``(x, y, z, rot_x, rot_y, rot_z)`` in the
-``odom`` frame (rotation errors about the fixed axes), twist ``(vx, vy, vz, wx, wy, wz)`` in the child
-(body) frame; both are row-major 6x6.
+float64 arrays. What each message holds (the speed message's fields, the "not provided" marker, the
+odometry covariances' order) is defined once, in :mod:`deep_speed_ins.bags.messages`; this module fills
+and reads rclpy messages through it, so the nodes publish exactly what the bag writer writes.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -43,12 +22,28 @@ from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from sensor_msgs.msg import Imu
 
+from deep_speed_ins.bags.messages import (
+    ODOM_ANGULAR,
+    ODOM_LINEAR,
+    ODOM_ORIENTATION_XYZW,
+    ODOM_POSE_COVARIANCE,
+    ODOM_POSITION,
+    ODOM_TWIST_COVARIANCE,
+    SPEED_ANGULAR,
+    SPEED_COVARIANCE,
+    SPEED_DOUBLES,
+    SPEED_LINEAR,
+    component_provided,
+    odometry_fields,
+    speed_component,
+    speed_fields,
+    speed_parts,
+)
 from deep_speed_ins.ekf.filter import OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.imu.stream import ImuWindow
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
-    "UNKNOWN_VARIANCE",
     "accel_msg_to_arrays",
     "estimate_to_odometry",
     "estimate_to_transform",
@@ -63,9 +58,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-
-UNKNOWN_VARIANCE = -1.0
-"""Variance written for a speed component the model does not provide (its value is NaN)."""
 
 
 def stamp_to_ns(stamp: Time) -> int:
@@ -115,10 +107,33 @@ def gyro_msg_to_arrays(msg: TwistStamped | Vector3Stamped) -> tuple[int, FloatAr
     return stamp_to_ns(msg.header.stamp), vector3_to_array(vec)
 
 
-def _component(value: float | None, variance: float | None) -> tuple[float, float]:
-    if value is None or variance is None:
-        return math.nan, UNKNOWN_VARIANCE
-    return float(value), float(variance)
+def _speed_msg(
+    t_end_ns: int,
+    frame_id: str,
+    *,
+    speed_mps: float,
+    variance_mps2: float,
+    horizontal: tuple[float, float],
+    vertical: tuple[float, float],
+) -> TwistWithCovarianceStamped:
+    """The speed message (:mod:`deep_speed_ins.bags.messages` layout); components ``(value, variance)``,
+    the "not provided" marker included."""
+    fields = speed_fields(
+        "speed message",
+        np.array([speed_mps], dtype=np.float64),
+        np.array([variance_mps2], dtype=np.float64),
+        1,
+        horizontal=(np.array([horizontal[0]]), np.array([horizontal[1]])),
+        vertical=(np.array([vertical[0]]), np.array([vertical[1]])),
+    )[0]
+    msg = TwistWithCovarianceStamped()
+    msg.header.stamp = ns_to_stamp(t_end_ns)
+    msg.header.frame_id = frame_id
+    twist = msg.twist.twist
+    twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in fields[SPEED_LINEAR])
+    twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in fields[SPEED_ANGULAR])
+    msg.twist.covariance = np.ascontiguousarray(fields[SPEED_COVARIANCE])
+    return msg
 
 
 def speed_to_msg(
@@ -130,49 +145,32 @@ def speed_to_msg(
     horizontal: tuple[float, float] | None = None,
     vertical: tuple[float, float] | None = None,
 ) -> TwistWithCovarianceStamped:
-    """The speed message of one window (mapping in the module docstring).
+    """The speed message of one window (:mod:`deep_speed_ins.bags.messages` layout).
 
     ``horizontal`` and ``vertical`` are ``(value_mps, variance_mps2)`` or None when not provided.
     """
-    msg = TwistWithCovarianceStamped()
-    msg.header.stamp = ns_to_stamp(window.t_end_ns)
-    msg.header.frame_id = frame_id
-    h_val, h_var = _component(*(horizontal or (None, None)))
-    v_val, v_var = _component(*(vertical or (None, None)))
-    msg.twist.twist.linear.x = float(speed_mps)
-    msg.twist.twist.linear.y = h_val
-    msg.twist.twist.linear.z = v_val
-    cov = np.zeros(36, dtype=np.float64)
-    cov[0] = float(variance_mps2)
-    cov[7] = h_var
-    cov[14] = v_var
-    msg.twist.covariance = cov
-    return msg
+    return _speed_msg(
+        window.t_end_ns,
+        frame_id,
+        speed_mps=float(speed_mps),
+        variance_mps2=float(variance_mps2),
+        horizontal=speed_component(*(horizontal or (None, None))),
+        vertical=speed_component(*(vertical or (None, None))),
+    )
 
 
 def speed_measurement_to_msg(measurement: SpeedMeasurement, frame_id: str) -> TwistWithCovarianceStamped:
     """The speed message of a :class:`~deep_speed_ins.ekf.filter.SpeedMeasurement` (what the speed pipeline
     produces; ``header.stamp`` = its ``t_end_ns``), the layout of :func:`speed_to_msg`."""
     m = measurement
-    msg = TwistWithCovarianceStamped()
-    msg.header.stamp = ns_to_stamp(m.t_end_ns)
-    msg.header.frame_id = frame_id
-    h_val, h_var = _component(m.horizontal_mps, m.horizontal_variance_mps2)
-    v_val, v_var = _component(m.vertical_mps, m.vertical_variance_mps2)
-    msg.twist.twist.linear.x = float(m.speed_mps)
-    msg.twist.twist.linear.y = h_val
-    msg.twist.twist.linear.z = v_val
-    cov = np.zeros(36, dtype=np.float64)
-    cov[0] = float(m.variance_mps2)
-    cov[7] = h_var
-    cov[14] = v_var
-    msg.twist.covariance = cov
-    return msg
-
-
-def _known(value: float, variance: float) -> bool:
-    """False only for the "not provided" marker, value NaN with a negative variance (-1)."""
-    return not (math.isnan(value) and variance < 0.0)
+    return _speed_msg(
+        m.t_end_ns,
+        frame_id,
+        speed_mps=float(m.speed_mps),
+        variance_mps2=float(m.variance_mps2),
+        horizontal=speed_component(m.horizontal_mps, m.horizontal_variance_mps2),
+        vertical=speed_component(m.vertical_mps, m.vertical_variance_mps2),
+    )
 
 
 def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) -> SpeedMeasurement:
@@ -185,19 +183,23 @@ def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) ->
     value) rejects the whole measurement and is counted, never silently taken for "not provided".
     """
     t_end_ns = stamp_to_ns(msg.header.stamp)
-    lin = msg.twist.twist.linear
-    cov = msg.twist.covariance
-    h_known = _known(lin.y, cov[7])
-    v_known = _known(lin.z, cov[14])
+    twist = msg.twist.twist
+    fields = np.empty(SPEED_DOUBLES)
+    fields[SPEED_LINEAR] = (twist.linear.x, twist.linear.y, twist.linear.z)
+    fields[SPEED_ANGULAR] = (twist.angular.x, twist.angular.y, twist.angular.z)
+    fields[SPEED_COVARIANCE] = msg.twist.covariance
+    parts = speed_parts(fields)
+    h_known = component_provided(parts.horizontal_mps, parts.horizontal_variance_mps2)
+    v_known = component_provided(parts.vertical_mps, parts.vertical_variance_mps2)
     return SpeedMeasurement(
         t_start_ns=t_end_ns - int(window_ns),
         t_end_ns=t_end_ns,
-        speed_mps=float(lin.x),
-        variance_mps2=float(cov[0]),
-        horizontal_mps=float(lin.y) if h_known else None,
-        horizontal_variance_mps2=float(cov[7]) if h_known else None,
-        vertical_mps=float(lin.z) if v_known else None,
-        vertical_variance_mps2=float(cov[14]) if v_known else None,
+        speed_mps=parts.speed_mps,
+        variance_mps2=parts.variance_mps2,
+        horizontal_mps=parts.horizontal_mps if h_known else None,
+        horizontal_variance_mps2=parts.horizontal_variance_mps2 if h_known else None,
+        vertical_mps=parts.vertical_mps if v_known else None,
+        vertical_variance_mps2=parts.vertical_variance_mps2 if v_known else None,
     )
 
 
@@ -206,23 +208,29 @@ def estimate_to_odometry(estimate: OdometryEstimate, frame_id: str, child_frame_
 
     Pose in ``frame_id`` (position, ``q_nb``), twist in ``child_frame_id`` (body velocity and rate).
     """
+    e = estimate
+    fields = odometry_fields(
+        "estimate_to_odometry",
+        np.reshape(e.position_m, (1, 3)),
+        np.reshape(e.orientation_wxyz, (1, 4)),
+        np.reshape(e.velocity_body_mps, (1, 3)),
+        np.reshape(e.angular_rate_body_rad_s, (1, 3)),
+        1,
+        pose_covariance=np.reshape(e.pose_covariance, (1, 36)),
+        twist_covariance=np.reshape(e.twist_covariance, (1, 36)),
+    )[0]
     msg = Odometry()
-    msg.header.stamp = ns_to_stamp(estimate.t_ns)
+    msg.header.stamp = ns_to_stamp(e.t_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
-    p = estimate.position_m
-    q = estimate.orientation_wxyz
-    pose = msg.pose.pose
-    pose.position.x, pose.position.y, pose.position.z = float(p[0]), float(p[1]), float(p[2])
-    pose.orientation.w, pose.orientation.x = float(q[0]), float(q[1])
-    pose.orientation.y, pose.orientation.z = float(q[2]), float(q[3])
-    v = estimate.velocity_body_mps
-    w = estimate.angular_rate_body_rad_s
-    twist = msg.twist.twist
-    twist.linear.x, twist.linear.y, twist.linear.z = float(v[0]), float(v[1]), float(v[2])
-    twist.angular.x, twist.angular.y, twist.angular.z = float(w[0]), float(w[1]), float(w[2])
-    msg.pose.covariance = np.ascontiguousarray(estimate.pose_covariance, dtype=np.float64).reshape(36)
-    msg.twist.covariance = np.ascontiguousarray(estimate.twist_covariance, dtype=np.float64).reshape(36)
+    pose, twist = msg.pose.pose, msg.twist.twist
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in fields[ODOM_POSITION])
+    q = pose.orientation
+    q.x, q.y, q.z, q.w = (float(v) for v in fields[ODOM_ORIENTATION_XYZW])
+    twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in fields[ODOM_LINEAR])
+    twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in fields[ODOM_ANGULAR])
+    msg.pose.covariance = np.ascontiguousarray(fields[ODOM_POSE_COVARIANCE])
+    msg.twist.covariance = np.ascontiguousarray(fields[ODOM_TWIST_COVARIANCE])
     return msg
 
 

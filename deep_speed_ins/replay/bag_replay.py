@@ -1,7 +1,7 @@
 """Offline bag replay: the nodes' processing chains (:mod:`deep_speed_ins.pipeline.core`) over a bag, as fast
 as the machine allows, deterministically and streaming (no rclpy).
 
-:func:`replay_bag` reads the input bag a chunk at a time (:class:`~deep_speed_ins.bags.bag_io.BagStream`),
+:func:`replay_bag` reads the input bag a chunk at a time (:class:`~deep_speed_ins.bags.stream.BagStream`),
 decodes the IMU messages of a chunk in one vectorised pass, pushes them as batches into a
 :class:`~deep_speed_ins.pipeline.core.SpeedPipeline` (``speed_mode`` cnn) and an
 :class:`~deep_speed_ins.pipeline.core.OdometryPipeline` (each with its own IMU stream, as the two nodes
@@ -37,7 +37,7 @@ Determinism: the same input and options give byte-identical outputs (no wall clo
 torch thread; batches fixed by the chunking).
 
 Input: a rosbag2 bag (mcap or sqlite3) or a ROS 1 ``.bag`` file, whose messages
-:class:`~deep_speed_ins.bags.bag_io.BagStream` converts to ROS 2 CDR as they are read, so a ROS 1 bag gives
+:class:`~deep_speed_ins.bags.stream.BagStream` converts to ROS 2 CDR as they are read, so a ROS 1 bag gives
 byte for byte the outputs of a rosbag2 bag with the same messages. Output is always rosbag2.
 
 Damage: a bag that cannot be opened raises :class:`~deep_speed_ins.errors.BagError`; one damaged
@@ -63,26 +63,27 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.codec import (
+    decode_accel_batch,
+    decode_gyro_batch,
+    decode_imu_batch,
+    encode_odometry_batch,
+    encode_speed_batch,
+)
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,
     MSGTYPE_TWIST_STAMPED,
     MSGTYPE_VECTOR3_STAMPED,
-    STORAGES,
     TOPIC_ODOM,
     TOPIC_SPEED,
-    BagStream,
-    BagWriter,
-    RawBatch,
-    decode_accel_batch,
-    decode_gyro_batch,
-    decode_imu_batch,
-    encode_odometry_batch,
-    encode_speed_batch,
     typestore,
 )
+from deep_speed_ins.bags.storage import STORAGES
+from deep_speed_ins.bags.stream import BagStream, RawBatch
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.imu.stream import ImuStreamConfig

@@ -4,7 +4,7 @@ Nothing here is random at run time: every generator takes a seed, and the same i
 files byte for byte. The corpora are built from clean files written by the package itself:
 
 * :func:`write_clean_bag`: a short simulated walk (:func:`deep_speed_ins.sim.simulator.simulate`) written
-  with :class:`deep_speed_ins.bags.bag_io.BagWriter` (``/imu`` and ``/ground_truth/odom``, mcap or sqlite3).
+  with :class:`deep_speed_ins.bags.writer.BagWriter` (``/imu`` and ``/ground_truth/odom``, mcap or sqlite3).
 * :func:`bag_corpus`: damaged copies of a clean bag, each a :class:`BagCase` with a name, a fault class
   and the outcome classes ``deep-speed-ins replay`` may give it (:class:`Outcome`): truncation at many
   offsets (file header, mid-chunk / mid-page, index, summary, footer), bit flips in headers, record or
@@ -26,7 +26,7 @@ files byte for byte. The corpora are built from clean files written by the packa
   recomputed, valid hash, so that the check itself is what refuses them), a wrong rate and a wrong window
   (valid hash), an unsupported format version, truncated and empty files, and a directory.
 
-ROS 1 bags are an input format of ``replay`` (:mod:`deep_speed_ins.bags.bag_io` converts their messages to
+ROS 1 bags are an input format of ``replay`` (:mod:`deep_speed_ins.bags.ros1` converts their messages to
 ROS 2 CDR on reading), so they have a corpus of their own.
 """
 
@@ -46,21 +46,20 @@ from typing import Any
 
 import numpy as np
 
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_TWIST_STAMPED,
     MSGTYPE_VECTOR3_STAMPED,
-    STORAGE_ROS1,
-    STORAGES,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
-    summarize_bag,
-    write_recording,
 )
+from deep_speed_ins.bags.reader import summarize_bag
+from deep_speed_ins.bags.storage import STORAGE_ROS1, STORAGES
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_rotate
+from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 __all__ = [
@@ -180,7 +179,7 @@ def write_ros1_recording(
     """A :class:`~deep_speed_ins.sim.simulator.SimRecording` as a new ROS 1 bag file, written independently
     of this package's encoders (``rosbags.rosbag1.Writer``, messages built and serialised with the
     ROS 1 Noetic type store, ``Header.seq`` counting up): the same data as
-    :func:`deep_speed_ins.bags.bag_io.write_recording` writes, ``/imu`` and ``/ground_truth/odom``.
+    :func:`deep_speed_ins.sim.recording_bag.write_recording` writes, ``/imu`` and ``/ground_truth/odom``.
 
     ``split`` = ``(accel_type, gyro_type)`` writes ``/accel`` (``AccelStamped`` or ``Vector3Stamped``)
     and ``/gyro`` (``TwistStamped`` or ``Vector3Stamped``) instead of ``/imu``. ``chunk_bytes`` is the
@@ -696,7 +695,7 @@ def _rebuild(
     on an extra topic of a type no type store knows. Every length and index of the file stays valid."""
     from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-    from deep_speed_ins.bags.bag_io import typestore
+    from deep_speed_ins.bags.messages import typestore
 
     path = b._case_dir(name)
     with Reader(b.clean) as reader:
