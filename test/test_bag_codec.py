@@ -90,6 +90,10 @@ def _vector_message(msgtype: str, t_ns: int, values: FloatArray, frame_id: str) 
     return ts[msgtype](header=header, twist=inner)
 
 
+def _deserialize(raw: bytes, msgtype: str) -> Any:
+    return typestore().deserialize_cdr(raw, msgtype)
+
+
 def _serialized(msgs: list[Any], msgtype: str, *, little_endian: bool = True) -> list[bytes]:
     store = typestore()
     return [bytes(store.serialize_cdr(m, msgtype, little_endian=little_endian)) for m in msgs]
@@ -103,7 +107,7 @@ def _serialized(msgs: list[Any], msgtype: str, *, little_endian: bool = True) ->
 def test_field_counts_are_the_message_definitions(msgtype: str) -> None:
     expected = {MSGTYPE_IMU: IMU_DOUBLES, MSGTYPE_ODOMETRY: ODOM_DOUBLES, MSGTYPE_SPEED: SPEED_DOUBLES}
     expected.update(VECTOR_DOUBLES)
-    msg = typestore().deserialize_cdr(_one_zero_message(msgtype), msgtype)
+    msg = _deserialize(_one_zero_message(msgtype), msgtype)
     assert fields_of_message(msg, msgtype).shape == (expected[msgtype],)
     assert set(CODEC_MSGTYPES) == {MSGTYPE_IMU, MSGTYPE_ODOMETRY, MSGTYPE_SPEED, *VECTOR_TYPES}
 
@@ -146,7 +150,7 @@ def test_imu_encoding_is_rosbags_serialization(frame_id: str) -> None:
         for i in range(n)
     ]
     assert [bytes(r) for r in raws] == _serialized(msgs, MSGTYPE_IMU)
-    back = [typestore().deserialize_cdr(bytes(r), MSGTYPE_IMU) for r in raws]
+    back = [_deserialize(bytes(r), MSGTYPE_IMU) for r in raws]
     assert all(_same(_xyz(m.angular_velocity), gyro[i]) for i, m in enumerate(back))
     assert all(_same(_xyz(m.linear_acceleration), accel[i]) for i, m in enumerate(back))
     assert all(_same(m.angular_velocity_covariance[[0, 4, 8]], gyro_var[i]) for i, m in enumerate(back))
@@ -159,7 +163,7 @@ def test_imu_encoding_is_rosbags_serialization(frame_id: str) -> None:
         for i in range(n)
     ]
     assert [bytes(r) for r in with_q] == _serialized(msgs, MSGTYPE_IMU)
-    o = typestore().deserialize_cdr(bytes(with_q[0]), MSGTYPE_IMU).orientation
+    o = _deserialize(bytes(with_q[0]), MSGTYPE_IMU).orientation
     assert _same([o.w, o.x, o.y, o.z], q[0])
 
 
@@ -198,7 +202,7 @@ def test_odometry_encoding_is_rosbags_serialization(frame_id: str, child: str) -
     ]
     assert [bytes(r) for r in raws] == _serialized(msgs, MSGTYPE_ODOMETRY)
     for i, raw in enumerate(raws):
-        m = typestore().deserialize_cdr(bytes(raw), MSGTYPE_ODOMETRY)
+        m = _deserialize(bytes(raw), MSGTYPE_ODOMETRY)
         pose, twist = m.pose.pose, m.twist.twist
         assert (m.header.frame_id, m.child_frame_id) == (frame_id, child)
         assert _same(_xyz(pose.position), p[i])
@@ -235,7 +239,7 @@ def test_speed_encoding_is_rosbags_serialization(frame_id: str) -> None:
     ]
     assert [bytes(r) for r in raws] == _serialized(msgs, MSGTYPE_SPEED)
     for i, raw in enumerate(raws):
-        m = typestore().deserialize_cdr(bytes(raw), MSGTYPE_SPEED)
+        m = _deserialize(bytes(raw), MSGTYPE_SPEED)
         lin, cov = m.twist.twist.linear, m.twist.covariance
         assert _same([lin.x, lin.y, lin.z], cols[[0, 2, 4], i])
         assert _same(cov[[0, 7, 14]], cols[[1, 3, 5], i])
@@ -248,7 +252,7 @@ def test_speed_encoding_is_rosbags_serialization(frame_id: str) -> None:
         bytes(bare[0])
         == _serialized([speed_message(int(STAMPS[0]), 1.0, 0.1, frame_id=frame_id)], MSGTYPE_SPEED)[0]
     )
-    m = typestore().deserialize_cdr(bytes(bare[0]), MSGTYPE_SPEED)
+    m = _deserialize(bytes(bare[0]), MSGTYPE_SPEED)
     assert math.isnan(m.twist.twist.linear.y)
     assert math.isnan(m.twist.twist.linear.z)
     assert (m.twist.covariance[7], m.twist.covariance[14]) == (UNKNOWN_VARIANCE, UNKNOWN_VARIANCE)

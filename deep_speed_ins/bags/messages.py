@@ -213,12 +213,13 @@ def diagonal_covariances(where: str, variance: ArrayLike | None, n: int) -> Floa
 
 
 def _full_covariances(where: str, cov: ArrayLike | None, n: int, size: int) -> FloatArray | None:
-    """(size, size), (n, size, size) or (n, size**2) -> (n, size**2) row-major; None -> None (zeros)."""
+    """(size, size), (n, size, size) or (n, size**2) -> (n, size**2) row-major, or (1, size**2) for one
+    matrix shared by all rows (it broadcasts on assignment); None -> None (zeros)."""
     if cov is None:
         return None
     arr = np.asarray(cov, dtype=np.float64)
-    if arr.shape == (n, size * size):
-        return arr
+    if arr.shape in {(size, size), (n, size, size), (n, size * size)}:
+        return arr.reshape(-1, size * size)
     try:
         full = np.broadcast_to(arr, (n, size, size))
     except ValueError as err:
@@ -230,6 +231,13 @@ def _full_covariances(where: str, cov: ArrayLike | None, n: int, size: int) -> F
 
 # --------------------------------------------------------------------------------------------------
 # Packers: arrays -> (n, k) fields.
+
+
+def _put_quaternion(fields: FloatArray, part: slice, q_wxyz: FloatArray) -> None:
+    """Quaternions (n, 4) ``[w, x, y, z]`` into the message order ``x, y, z, w`` of ``fields[:, part]``."""
+    start = int(part.start)
+    fields[:, start : start + 3] = q_wxyz[:, 1:4]
+    fields[:, start + 3] = q_wxyz[:, 0]
 
 
 def imu_fields(
@@ -247,11 +255,11 @@ def imu_fields(
     orientation the quaternion is identity and ``orientation_covariance[0] = -1`` (no estimate)."""
     fields = np.zeros((n, IMU_DOUBLES))
     if orientation_wxyz is None:
-        fields[:, IMU_ORIENTATION_XYZW.start + 3] = 1.0  # w of the identity quaternion
+        _put_quaternion(fields, IMU_ORIENTATION_XYZW, np.array([[1.0, 0.0, 0.0, 0.0]]))  # identity
         fields[:, IMU_ORIENTATION_COVARIANCE.start] = UNKNOWN_VARIANCE
     else:
         q = _checked_rows(where, "orientation_wxyz", orientation_wxyz, n, 4)
-        fields[:, IMU_ORIENTATION_XYZW] = q[:, [1, 2, 3, 0]]
+        _put_quaternion(fields, IMU_ORIENTATION_XYZW, q)
         if orientation_covariance is not None:
             fields[:, IMU_ORIENTATION_COVARIANCE] = orientation_covariance
     fields[:, IMU_ANGULAR_VELOCITY] = _checked_rows(where, "gyro_rad_s", gyro_rad_s, n, 3)
@@ -279,7 +287,7 @@ def odometry_fields(  # noqa: PLR0917  (the six arrays of an Odometry message)
     q = _checked_rows(where, "orientation_wxyz", orientation_wxyz, n, 4)
     fields = np.zeros((n, ODOM_DOUBLES))
     fields[:, ODOM_POSITION] = _checked_rows(where, "position_m", position_m, n, 3)
-    fields[:, ODOM_ORIENTATION_XYZW] = q[:, [1, 2, 3, 0]]
+    _put_quaternion(fields, ODOM_ORIENTATION_XYZW, q)
     fields[:, ODOM_LINEAR] = _checked_rows(where, "velocity_body_mps", velocity_body_mps, n, 3)
     fields[:, ODOM_ANGULAR] = _checked_rows(where, "angular_rate", angular_rate_body_rad_s, n, 3)
     for cov, part in ((pose_covariance, ODOM_POSE_COVARIANCE), (twist_covariance, ODOM_TWIST_COVARIANCE)):

@@ -48,6 +48,7 @@ from deep_speed_ins.bags.messages import (
     MSGTYPE_TWIST_STAMPED,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
+    UNKNOWN_VARIANCE,
 )
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.bags.writer import BagWriter
@@ -163,9 +164,9 @@ def _ground_truth_raws(t_ns: IntArray, p: FloatArray, q: FloatArray | None) -> l
     pose_cov = np.zeros((n, 6, 6))
     if q is None:
         q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
-        pose_cov[:, [3, 4, 5], [3, 4, 5]] = -1.0
+        pose_cov[:, [3, 4, 5], [3, 4, 5]] = UNKNOWN_VARIANCE
     twist_cov = np.zeros((6, 6))
-    twist_cov[np.arange(6), np.arange(6)] = -1.0
+    twist_cov[np.arange(6), np.arange(6)] = UNKNOWN_VARIANCE
     zeros = np.zeros((n, 3))
     return encode_odometry_batch(
         t_ns,

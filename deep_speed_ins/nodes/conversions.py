@@ -123,15 +123,15 @@ def _speed_msg(
         np.array([speed_mps], dtype=np.float64),
         np.array([variance_mps2], dtype=np.float64),
         1,
-        horizontal=(np.array([horizontal[0]]), np.array([horizontal[1]])),
-        vertical=(np.array([vertical[0]]), np.array([vertical[1]])),
+        horizontal=(np.array([horizontal[0]], dtype=np.float64), np.array([horizontal[1]], dtype=np.float64)),
+        vertical=(np.array([vertical[0]], dtype=np.float64), np.array([vertical[1]], dtype=np.float64)),
     )[0]
     msg = TwistWithCovarianceStamped()
     msg.header.stamp = ns_to_stamp(t_end_ns)
     msg.header.frame_id = frame_id
     twist = msg.twist.twist
-    twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in fields[SPEED_LINEAR])
-    twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in fields[SPEED_ANGULAR])
+    twist.linear.x, twist.linear.y, twist.linear.z = fields[SPEED_LINEAR].tolist()
+    twist.angular.x, twist.angular.y, twist.angular.z = fields[SPEED_ANGULAR].tolist()
     msg.twist.covariance = np.ascontiguousarray(fields[SPEED_COVARIANCE])
     return msg
 
@@ -211,24 +211,24 @@ def estimate_to_odometry(estimate: OdometryEstimate, frame_id: str, child_frame_
     e = estimate
     fields = odometry_fields(
         "estimate_to_odometry",
-        np.reshape(e.position_m, (1, 3)),
-        np.reshape(e.orientation_wxyz, (1, 4)),
-        np.reshape(e.velocity_body_mps, (1, 3)),
-        np.reshape(e.angular_rate_body_rad_s, (1, 3)),
+        e.position_m[None],
+        e.orientation_wxyz[None],
+        e.velocity_body_mps[None],
+        e.angular_rate_body_rad_s[None],
         1,
-        pose_covariance=np.reshape(e.pose_covariance, (1, 36)),
-        twist_covariance=np.reshape(e.twist_covariance, (1, 36)),
+        pose_covariance=e.pose_covariance,
+        twist_covariance=e.twist_covariance,
     )[0]
     msg = Odometry()
     msg.header.stamp = ns_to_stamp(e.t_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
     pose, twist = msg.pose.pose, msg.twist.twist
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in fields[ODOM_POSITION])
+    pose.position.x, pose.position.y, pose.position.z = fields[ODOM_POSITION].tolist()
     q = pose.orientation
-    q.x, q.y, q.z, q.w = (float(v) for v in fields[ODOM_ORIENTATION_XYZW])
-    twist.linear.x, twist.linear.y, twist.linear.z = (float(v) for v in fields[ODOM_LINEAR])
-    twist.angular.x, twist.angular.y, twist.angular.z = (float(v) for v in fields[ODOM_ANGULAR])
+    q.x, q.y, q.z, q.w = fields[ODOM_ORIENTATION_XYZW].tolist()
+    twist.linear.x, twist.linear.y, twist.linear.z = fields[ODOM_LINEAR].tolist()
+    twist.angular.x, twist.angular.y, twist.angular.z = fields[ODOM_ANGULAR].tolist()
     msg.pose.covariance = np.ascontiguousarray(fields[ODOM_POSE_COVARIANCE])
     msg.twist.covariance = np.ascontiguousarray(fields[ODOM_TWIST_COVARIANCE])
     return msg
