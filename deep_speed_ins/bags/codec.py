@@ -230,7 +230,7 @@ def encode_vector_batch(
 # Decoding.
 
 
-def _raw_list(raws: Raws) -> Sequence[bytes | memoryview]:
+def _as_byte_strings(raws: Raws) -> Sequence[bytes | memoryview]:
     return [bytes(r) for r in raws] if isinstance(raws, np.ndarray) else raws
 
 
@@ -351,23 +351,26 @@ def decode_fields_batch(raws: Raws, msgtype: str) -> DecodedVectors:
         raise BagError(f"decode: {msgtype} is not one of {', '.join(sorted(_STRINGS_AND_DOUBLES))}")
     n_strings, n_doubles = _STRINGS_AND_DOUBLES[msgtype]
     fast = _decode_uniform_rows(raws, n_strings, n_doubles)
-    return fast if fast is not None else _decode_with_rosbags(_raw_list(raws), msgtype, n_doubles)
+    return fast if fast is not None else _decode_with_rosbags(_as_byte_strings(raws), msgtype, n_doubles)
 
 
-def _columns(decoded: DecodedVectors, *parts: slice) -> DecodedVectors:
+def _select_fields(decoded: DecodedVectors, *parts: slice) -> DecodedVectors:
+    """``decoded`` with only the fields ``parts`` (side by side, contiguous) as its values."""
     values = decoded.values
     return decoded._replace(values=np.ascontiguousarray(np.hstack([values[:, p] for p in parts])))
 
 
 def decode_imu_batch(raws: Raws) -> DecodedVectors:
     """``sensor_msgs/Imu`` CDR messages -> values (n, 6) ``[gx, gy, gz, ax, ay, az]`` (header stamps)."""
-    return _columns(decode_fields_batch(raws, MSGTYPE_IMU), IMU_ANGULAR_VELOCITY, IMU_LINEAR_ACCELERATION)
+    return _select_fields(
+        decode_fields_batch(raws, MSGTYPE_IMU), IMU_ANGULAR_VELOCITY, IMU_LINEAR_ACCELERATION
+    )
 
 
 def _decode_vector_part(raws: Raws, msgtype: str, parts: dict[str, slice], what: str) -> DecodedVectors:
     if msgtype not in parts:
         raise BagError(f"cannot read a {what} from {msgtype}; expected one of {', '.join(sorted(parts))}")
-    return _columns(decode_fields_batch(raws, msgtype), parts[msgtype])
+    return _select_fields(decode_fields_batch(raws, msgtype), parts[msgtype])
 
 
 def decode_accel_batch(raws: Raws, msgtype: str) -> DecodedVectors:

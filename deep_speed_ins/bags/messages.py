@@ -443,7 +443,8 @@ def _quaternion(xyzw: FloatArray) -> Message:
     return typestore().types["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
 
 
-def _one_covariance(cov: ArrayLike | None, size: int) -> FloatArray | None:
+def _covariance_row(cov: ArrayLike | None, size: int) -> FloatArray | None:
+    """One message's (size, size) or (size**2,) covariance as a (1, size**2) row; None -> None."""
     if cov is None:
         return None
     arr = np.asarray(cov, dtype=np.float64).reshape(-1)
@@ -473,10 +474,10 @@ def imu_message(
         np.reshape(np.asarray(gyro_rad_s, dtype=np.float64), (1, -1)),
         np.reshape(np.asarray(accel_mps2, dtype=np.float64), (1, -1)),
         1,
-        gyro_covariance=_one_covariance(gyro_covariance, 3),
-        accel_covariance=_one_covariance(accel_covariance, 3),
+        gyro_covariance=_covariance_row(gyro_covariance, 3),
+        accel_covariance=_covariance_row(accel_covariance, 3),
         orientation_wxyz=None if orientation_wxyz is None else np.reshape(orientation_wxyz, (1, -1)),
-        orientation_covariance=_one_covariance(orientation_covariance, 3),
+        orientation_covariance=_covariance_row(orientation_covariance, 3),
     )[0]
     vector = "geometry_msgs/msg/Vector3"
     return typestore().types[MSGTYPE_IMU](
@@ -511,8 +512,8 @@ def odometry_message(
         np.reshape(np.asarray(velocity_body_mps, dtype=np.float64), (1, -1)),
         np.reshape(np.asarray(angular_rate_body_rad_s, dtype=np.float64), (1, -1)),
         1,
-        pose_covariance=_one_covariance(pose_covariance, 6),
-        twist_covariance=_one_covariance(twist_covariance, 6),
+        pose_covariance=_covariance_row(pose_covariance, 6),
+        twist_covariance=_covariance_row(twist_covariance, 6),
     )[0]
     ts = typestore().types
     pose = ts["geometry_msgs/msg/Pose"](

@@ -175,7 +175,7 @@ class BagStream:
         if salvage is not None:
             salvage.close()
 
-    def _raw_rosbags(self) -> Iterator[RawMessage]:
+    def _rosbags_messages(self) -> Iterator[RawMessage]:
         assert self._reader is not None
         conns = [c for c in self._reader.connections if self._wanted is None or c.topic in self._wanted]
         if not conns:
@@ -188,7 +188,7 @@ class BagStream:
         for conn, t_ns, raw in self._reader.messages(connections=conns):
             yield RawMessage(conn.topic, conn.msgtype, int(t_ns), raw)
 
-    def _raw_sqlite_salvage(self) -> Iterator[RawMessage]:
+    def _salvaged_sqlite_messages(self) -> Iterator[RawMessage]:
         assert self._salvage is not None
         for name, msgtype, t_ns, raw in self._salvage.messages(self._wanted):
             yield RawMessage(name, msgtype, t_ns, raw)
@@ -235,7 +235,7 @@ class BagStream:
         """Lists of at most ``max_messages`` messages, in log-time order; stops early on damage."""
         if max_messages < 1:
             raise BagError(f"max_messages must be >= 1, got {max_messages}")
-        source = self._raw_sqlite_salvage() if self._salvage is not None else self._raw_rosbags()
+        source = self._salvaged_sqlite_messages() if self._salvage is not None else self._rosbags_messages()
         chunk: list[RawMessage] = []
         errors = stream_errors()
         while True:
