@@ -40,19 +40,18 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.bag_io import (
+from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_vector_batch
+from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_TWIST_STAMPED,
-    STORAGES,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
-    BagWriter,
-    encode_imu_batch,
-    encode_odometry_batch,
-    encode_vector_batch,
+    UNKNOWN_VARIANCE,
 )
+from deep_speed_ins.bags.storage import STORAGES
+from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.data.datasets import check_accel_convention, read_raw_sequence
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 from deep_speed_ins.geometry import quat_mul, quat_normalize
@@ -165,9 +164,9 @@ def _ground_truth_raws(t_ns: IntArray, p: FloatArray, q: FloatArray | None) -> l
     pose_cov = np.zeros((n, 6, 6))
     if q is None:
         q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
-        pose_cov[:, [3, 4, 5], [3, 4, 5]] = -1.0
+        pose_cov[:, [3, 4, 5], [3, 4, 5]] = UNKNOWN_VARIANCE
     twist_cov = np.zeros((6, 6))
-    twist_cov[np.arange(6), np.arange(6)] = -1.0
+    twist_cov[np.arange(6), np.arange(6)] = UNKNOWN_VARIANCE
     zeros = np.zeros((n, 3))
     return encode_odometry_batch(
         t_ns,
