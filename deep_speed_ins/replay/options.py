@@ -13,7 +13,8 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from deep_speed_ins.bags.bag_io import STORAGES, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.ekf.filter import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.stream import ImuStreamConfig
