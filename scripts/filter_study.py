@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from deep_speed_ins.ekf.filter import EkfConfig
+from deep_speed_ins.ekf.config import EkfConfig
 from deep_speed_ins.evaluation.consistency import (
     DEFAULT_SPEED_SOURCES,
     SPEED_SOURCES,
@@ -26,7 +26,7 @@ from deep_speed_ins.evaluation.consistency import (
     run_study,
     summarize,
 )
-from deep_speed_ins.sim.simulator import SCENARIOS
+from deep_speed_ins.sim.schedule import SCENARIOS
 
 
 def main() -> int:

@@ -414,7 +414,7 @@ def test_split_decoders_refuse_a_type_without_that_sensor() -> None:
 def test_odometry_of_ekf_node_is_byte_for_byte_the_codecs() -> None:
     from rclpy.serialization import serialize_message
 
-    from deep_speed_ins.ekf.filter import OdometryEstimate
+    from deep_speed_ins.ekf.records import OdometryEstimate
     from deep_speed_ins.nodes.conversions import estimate_to_odometry
 
     rng = np.random.default_rng(8)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from deep_speed_ins.data.datasets import mode_intervals
-from deep_speed_ins.ekf.filter import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EXTRA_PATH_MODES, PATH_MODES, EvalConfig
 from deep_speed_ins.evaluation.experiments import dead_reckoning, oracle_speeds, path_experiment

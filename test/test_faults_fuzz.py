@@ -28,7 +28,8 @@ from support.fault_injection import (
     inject_faults,
 )
 
-from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.imu.stream import COUNTER_NAMES
 from deep_speed_ins.pipeline.config import NODE_STREAM_DEFAULTS
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline

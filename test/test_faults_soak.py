@@ -25,7 +25,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.geometry import quat_from_euler_rpy
 
 CFG = EkfConfig(speed_mode=SpeedMode.CNN)

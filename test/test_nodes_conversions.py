@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from sensor_msgs.msg import Imu
 
 from deep_speed_ins.bags.messages import UNKNOWN_VARIANCE
-from deep_speed_ins.ekf.filter import OdometryEstimate
+from deep_speed_ins.ekf.records import OdometryEstimate
 from deep_speed_ins.geometry import quat_from_euler_rpy
 from deep_speed_ins.imu.stream import ImuWindow
 from deep_speed_ins.nodes.conversions import (

@@ -45,7 +45,9 @@ from test_nodes_harness import (
     wait_subscribed,
 )
 
-from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.config import EkfConfig
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
 from deep_speed_ins.nodes.conversions import ns_to_stamp, stamp_to_ns

@@ -11,7 +11,7 @@ import pytest
 import yaml
 from rcl_interfaces.msg import ParameterType
 
-from deep_speed_ins.ekf.filter import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.stream import ImuStreamConfig
 from deep_speed_ins.nodes.parameters import (

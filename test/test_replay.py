@@ -27,7 +27,7 @@ from deep_speed_ins.bags.messages import MSGTYPE_IMU, TOPIC_GROUND_TRUTH, TOPIC_
 from deep_speed_ins.bags.reader import read_odometry, read_speed, summarize_bag
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.bags.writer import BagWriter
-from deep_speed_ins.ekf.filter import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.geometry import quat_to_rotmat
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
@@ -391,7 +391,7 @@ def test_replay_speed_messages_are_byte_for_byte_the_speed_nodes() -> None:
 
     from deep_speed_ins.bags.codec import encode_speed_batch
     from deep_speed_ins.bags.messages import MSGTYPE_SPEED, speed_message, typestore
-    from deep_speed_ins.ekf.filter import SpeedMeasurement
+    from deep_speed_ins.ekf.records import SpeedMeasurement
     from deep_speed_ins.nodes.conversions import speed_measurement_to_msg
 
     t_end = np.array([1_700_000_002_000_000_000, 1_700_000_002_500_000_000], dtype=np.int64)

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from test_replay_harness import OraclePredictor, walk
 
-from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig

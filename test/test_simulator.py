@@ -11,12 +11,12 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_rotate, roll_pitch_from_accel
+from deep_speed_ins.sim.schedule import SCENARIOS
 from deep_speed_ins.sim.simulator import (
     MODE_ELEVATOR,
     MODE_NAMES,
     MODE_STAIRS,
     MODE_STANDING,
-    SCENARIOS,
     ImuNoiseConfig,
     SimConfig,
     SimRecording,

@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from deep_speed_ins.ekf import smoother_graph
-from deep_speed_ins.ekf.filter import EkfConfig, ForwardRecord, InsEkf, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.records import ForwardRecord, SpeedMeasurement
 from deep_speed_ins.ekf.smoother import SmoothedTrajectory, reconstruct_path, rts_smooth
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_exp, quat_from_rotmat, quat_to_rotmat

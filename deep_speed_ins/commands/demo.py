@@ -63,7 +63,7 @@ from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
-    from deep_speed_ins.ekf.filter import SpeedMeasurement
+    from deep_speed_ins.ekf.records import SpeedMeasurement
 
 __all__ = [
     "BASELINE_BAG_NAME",

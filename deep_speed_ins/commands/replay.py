@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.commands import positive_float
-from deep_speed_ins.ekf.filter import SpeedMode
+from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions, load_parameter_files, options_from_parameters

@@ -12,14 +12,8 @@ from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.commands import non_negative_int, positive_float
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.sim.recording_bag import write_recording
-from deep_speed_ins.sim.simulator import (
-    HOLDING_STYLES,
-    SCENARIOS,
-    ImuNoiseConfig,
-    SimConfig,
-    SimRecording,
-    simulate,
-)
+from deep_speed_ins.sim.schedule import SCENARIOS
+from deep_speed_ins.sim.simulator import HOLDING_STYLES, ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers

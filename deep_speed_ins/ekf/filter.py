@@ -48,7 +48,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.ekf import layout
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
-from deep_speed_ins.ekf.gating import chi2_quantile
 from deep_speed_ins.ekf.kernels import add_clone, imu_one, imu_run
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.records import ForwardRecord, MeasurementResult, OdometryEstimate, SpeedMeasurement
@@ -59,17 +58,7 @@ from deep_speed_ins.geometry import (
     quat_normalize,
 )
 
-__all__ = [
-    "EkfConfig",
-    "ForwardRecord",
-    "InsEkf",
-    "KernelBuffers",
-    "MeasurementResult",
-    "OdometryEstimate",
-    "SpeedMeasurement",
-    "SpeedMode",
-    "chi2_quantile",
-]
+__all__ = ["InsEkf", "KernelBuffers"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

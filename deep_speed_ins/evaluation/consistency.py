@@ -44,11 +44,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf.filter import EkfConfig, InsEkf, SpeedMeasurement, SpeedMode, chi2_quantile
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.gating import chi2_quantile
 from deep_speed_ins.ekf.layout import ErrorState, Nominal
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_to_euler_rpy
-from deep_speed_ins.sim.simulator import SCENARIOS, SimConfig, SimRecording, simulate
+from deep_speed_ins.sim.schedule import SCENARIOS
+from deep_speed_ins.sim.simulator import SimConfig, SimRecording, simulate
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [

@@ -64,7 +64,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.data.datasets import window_speed_labels
-from deep_speed_ins.ekf.filter import EkfConfig, SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EXTRA_PATH_MODES, PATH_MODES, EvalConfig
 from deep_speed_ins.evaluation.metrics import (

@@ -39,7 +39,7 @@ from deep_speed_ins.bags.messages import (
     speed_fields,
     speed_parts,
 )
-from deep_speed_ins.ekf.filter import OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.imu.stream import ImuWindow
 from deep_speed_ins.units import NS_PER_S
 

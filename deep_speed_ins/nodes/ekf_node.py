@@ -38,7 +38,7 @@ from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
-from deep_speed_ins.ekf.filter import SpeedMode
+from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.nodes.conversions import (
     estimate_to_odometry,
@@ -52,11 +52,9 @@ from deep_speed_ins.nodes.diagnostics import (
     LatencyStats,
 )
 from deep_speed_ins.nodes.imu_input import ImuInput
-from deep_speed_ins.nodes.node_main import EXIT_CONFIG_ERROR, run_node, send, start_diagnostics
+from deep_speed_ins.nodes.node_main import run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import EKF_NODE_SPECS, declare_and_read, ekf_node_parameters
 from deep_speed_ins.pipeline.odometry import OdometryPipeline, warm_up
-
-__all__ = ["EXIT_CONFIG_ERROR", "EkfNode", "main"]
 
 _REPORTED_FILTER_COUNTERS = (
     "zupts",

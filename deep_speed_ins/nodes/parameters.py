@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
-from deep_speed_ins.ekf.filter import EkfConfig
+from deep_speed_ins.ekf.config import EkfConfig
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.stream import ImuStreamConfig

@@ -43,13 +43,11 @@ from deep_speed_ins.nodes.diagnostics import (
     LatencyStats,
 )
 from deep_speed_ins.nodes.imu_input import ImuInput
-from deep_speed_ins.nodes.node_main import EXIT_CONFIG_ERROR, run_node, send, start_diagnostics
+from deep_speed_ins.nodes.node_main import run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
 from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.model_file import default_model_path
-
-__all__ = ["EXIT_CONFIG_ERROR", "SpeedNode", "main"]
 
 
 class _Queued:

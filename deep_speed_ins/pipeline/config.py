@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import fields, replace
 from typing import Any, Final
 
-from deep_speed_ins.ekf.filter import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.imu.stream import ImuStreamConfig
 
 __all__ = [

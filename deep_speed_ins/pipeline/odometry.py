@@ -61,16 +61,15 @@ from typing import TYPE_CHECKING, Final, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from deep_speed_ins.ekf.filter import (
-    EkfConfig,
-    InsEkf,
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.layout import ErrorState, Nominal
+from deep_speed_ins.ekf.records import (
     MeasurementResult,
     OdometryEstimate,
     SpeedMeasurement,
-    SpeedMode,
+    odometry_covariances,
 )
-from deep_speed_ins.ekf.layout import ErrorState, Nominal
-from deep_speed_ins.ekf.records import odometry_covariances
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.epochs import epoch_breaks
 from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig

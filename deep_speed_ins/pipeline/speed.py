@@ -17,7 +17,7 @@ from typing import Final, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf.filter import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig, ImuWindow
 from deep_speed_ins.pipeline.input import BodyFrameInput

@@ -71,7 +71,8 @@ from deep_speed_ins.bags.codec import (
 from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, typestore
 from deep_speed_ins.bags.stream import BagStream, RawBatch
 from deep_speed_ins.bags.writer import BagWriter
-from deep_speed_ins.ekf.filter import SpeedMeasurement, SpeedMode
+from deep_speed_ins.ekf.config import SpeedMode
+from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.imu.epochs import epoch_breaks
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline

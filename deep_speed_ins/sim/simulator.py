@@ -69,7 +69,6 @@ __all__ = [
     "MODE_STAIRS",
     "MODE_STANDING",
     "MODE_WALKING",
-    "SCENARIOS",
     "SEGMENT_KINDS",
     "ImuNoiseConfig",
     "SimConfig",
