@@ -87,7 +87,7 @@ def _warm_filter_kernels(request: pytest.FixtureRequest) -> None:
     if not any("dds" in item.keywords for item in request.session.items):
         return
     from deep_speed_ins.ekf.config import EkfConfig
-    from deep_speed_ins.imu.stream import ImuStreamConfig
+    from deep_speed_ins.imu.config import ImuStreamConfig
     from deep_speed_ins.pipeline.odometry import warm_up
 
     warm_up(ImuStreamConfig(), EkfConfig())

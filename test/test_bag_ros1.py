@@ -35,7 +35,7 @@ from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summ
 from deep_speed_ins.bags.storage import STORAGE_ROS1
 from deep_speed_ins.bags.stream import BagStream, RawMessage
 from deep_speed_ins.bags.writer import BagWriter
-from deep_speed_ins.data.datasets import load_bag
+from deep_speed_ins.data.loaders import load_bag
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.evaluation.recordings import load_recording
 from deep_speed_ins.replay.bag_replay import replay_bag

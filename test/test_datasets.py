@@ -13,12 +13,14 @@ from deep_speed_ins.data.datasets import (
     WindowingConfig,
     WindowSet,
     concat_window_sets,
+    resolve_data_dir,
+)
+from deep_speed_ins.data.loaders import (
     discover_sequences,
     load_aalto_sequence,
     load_advio_sequence,
     load_bag,
     load_many,
-    resolve_data_dir,
 )
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 

@@ -18,7 +18,8 @@ from deep_speed_ins.ekf.gating import chi2_quantile
 from deep_speed_ins.ekf.layout import boxminus, boxplus
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.geometry import quat_conj, quat_log, quat_mul, quat_to_euler_rpy
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins.data.datasets import mode_intervals
+from deep_speed_ins.data.loaders import mode_intervals
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EXTRA_PATH_MODES, PATH_MODES, EvalConfig

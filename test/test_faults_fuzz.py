@@ -623,7 +623,7 @@ def test_fuzzed_streams_over_dds_into_both_nodes(
 
 def test_fault_injection_is_seeded_and_validates_its_config() -> None:
     from deep_speed_ins.errors import ConfigError
-    from deep_speed_ins.imu.stream import ImuStreamConfig
+    from deep_speed_ins.imu.config import ImuStreamConfig
 
     noise = ImuNoiseConfig(dropout_probability=0.0)  # dropouts would make rejected samples gaps
     rec = simulate("walk_stops", 60.0, seed=1, config=SimConfig(imu_rate_hz=IMU_RATE_HZ, noise=noise))

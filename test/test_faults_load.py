@@ -41,7 +41,8 @@ import pytest
 from test_nodes_harness import REPO_ROOT, NodeProcess, RosTester, Status, child_env, node_command, wait_until
 
 from deep_speed_ins.errors import ModelFileError
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.nodes.conversions import stamp_to_ns
 from deep_speed_ins.speed.model_file import default_model_path
 

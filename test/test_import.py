@@ -20,11 +20,13 @@ from deep_speed_ins.bags.messages import (
     typestore,
 )
 from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
-from deep_speed_ins.data.datasets import WindowingConfig, load_advio_sequence
+from deep_speed_ins.data.datasets import WindowingConfig
 from deep_speed_ins.data.importers import TOPIC_ACCEL, TOPIC_GYRO, import_advio, y_up_to_z_up
+from deep_speed_ins.data.loaders import load_advio_sequence
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.geometry import quat_conj, quat_mul
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate

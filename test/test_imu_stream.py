@@ -12,13 +12,8 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu.stream import (
-    COUNTER_NAMES,
-    ImuSamples,
-    ImuStream,
-    ImuStreamConfig,
-    ImuWindow,
-)
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import COUNTER_NAMES, ImuSamples, ImuStream, ImuWindow
 
 T0_NS = 1_700_000_000_123_456_789  # a realistic Unix-time stamp: grid arithmetic must stay exact in int64
 PERIOD_NS = 10_000_000

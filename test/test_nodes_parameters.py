@@ -13,7 +13,7 @@ from rcl_interfaces.msg import ParameterType
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.nodes.parameters import (
     EKF_NODE_SPECS,
     SHARED_PARAMETERS,

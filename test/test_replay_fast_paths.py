@@ -13,7 +13,8 @@ from test_replay_harness import OraclePredictor, walk
 from deep_speed_ins.ekf.config import EkfConfig
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.records import SpeedMeasurement
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
 from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.sim.simulator import SimRecording

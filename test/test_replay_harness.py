@@ -29,7 +29,8 @@ from deep_speed_ins.bags.messages import (
     TOPIC_IMU,
 )
 from deep_speed_ins.bags.writer import BagWriter
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, SimRecording, simulate
 
 F32 = NDArray[np.float32]

@@ -16,7 +16,8 @@ from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline, odometry_from_states
 from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.sim.simulator import SimRecording

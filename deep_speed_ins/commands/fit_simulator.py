@@ -37,14 +37,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.data.datasets import (
-    WindowingConfig,
-    WindowSet,
-    concat_window_sets,
-    load_many,
-    load_simulation,
-    resolve_data_dir,
-)
+from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, concat_window_sets, resolve_data_dir
+from deep_speed_ins.data.loaders import load_many, load_simulation
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.sim.gait_stats import (
     STATISTIC_NAMES,

@@ -84,13 +84,8 @@ def _protocols(text: str) -> list[str]:
 
 
 def _load(args: argparse.Namespace, windowing: Any) -> Any:
-    from deep_speed_ins.data.datasets import (  # noqa: PLC0415
-        WindowSet,
-        concat_window_sets,
-        discover_sequences,
-        load_bag,
-        load_sequence,
-    )
+    from deep_speed_ins.data.datasets import WindowSet, concat_window_sets  # noqa: PLC0415
+    from deep_speed_ins.data.loaders import discover_sequences, load_bag, load_sequence  # noqa: PLC0415
 
     if args.cache is not None and args.cache.is_file():
         z = np.load(args.cache, allow_pickle=False)

@@ -28,40 +28,31 @@ from __future__ import annotations
 import csv
 import math
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.errors import BagError, ConfigError, DataError
+from deep_speed_ins.errors import ConfigError, DataError
+from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.feeding import stream_recording
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "DATA_ENV_VAR",
     "UNKNOWN_MODE",
     "AccelCheck",
-    "RawSequence",
     "SequenceReport",
     "WindowSet",
     "WindowingConfig",
     "check_accel_convention",
     "concat_window_sets",
-    "discover_sequences",
-    "load_aalto_sequence",
-    "load_advio_sequence",
-    "load_bag",
     "load_csv",
-    "load_many",
-    "load_sequence",
-    "load_simulation",
-    "mode_intervals",
     "read_labels",
-    "read_raw_sequence",
     "resolve_data_dir",
     "seconds_to_ns",
     "window_speed_labels",
@@ -73,8 +64,6 @@ UNKNOWN_MODE = "unknown"
 GRAVITY_MPS2 = 9.81
 _CHUNK_NS = NS_PER_S
 """Stamps pushed to the stream at a time when windowing a recording."""
-_AALTO_IMU_KIND = 34
-_AALTO_POSE_KIND = 7
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -516,334 +505,3 @@ def windows_from_arrays(
         rate_hz=cfg.rate_hz,
         reports=(report,),
     )
-
-
-# ------------------------------------------------------------------------------------------ loaders
-
-
-class RawSequence(NamedTuple):
-    """One recording folder as read from its CSV files, before any resampling.
-
-    Stamps are integer ns on the recording's clock, rows sorted by time; values are as recorded
-    (device frame, rad/s and m/s^2). The ground truth is y up, as both datasets store it:
-    ``truth_position_yup_m`` ``(k, 3)`` and, where the file has them, ``truth_orientation_wxyz``
-    ``(k, 4)`` (None for the Aalto pose rows). ``merged``: gyro and accel share their instants.
-    """
-
-    name: str
-    source: str
-    ground_truth: str
-    merged: bool
-    gyro_t_ns: I64
-    gyro_rad_s: F64
-    accel_t_ns: I64
-    accel_mps2: F64
-    truth_t_ns: I64
-    truth_position_yup_m: F64
-    truth_orientation_wxyz: F64 | None
-    labels: list[tuple[float, float, str]]
-
-
-def read_raw_sequence(
-    folder: str | os.PathLike[str], *, ground_truth: str = "pose", source: str | None = None
-) -> RawSequence:
-    """Read an ADVIO or Aalto sequence folder (module docstring, ``../shared/data/README.md``).
-
-    ``ground_truth`` (ADVIO only; Aalto recordings carry ARKit poses): ``"pose"``
-    (``ground-truth/pose.csv``) or ``"arkit"`` (``iphone/arkit.csv``). ``source``: ``"advio"`` or
-    ``"aalto"`` to read that layout (a missing file is then named), None to tell them apart by
-    their files. Raises :class:`DataError` with one line when a file is missing or malformed.
-    """
-    root = Path(folder)
-    if ground_truth not in ("pose", "arkit"):
-        raise ConfigError(f"ground_truth must be 'pose' or 'arkit', got {ground_truth!r}")
-    if source not in (None, "advio", "aalto"):
-        raise ConfigError(f"source must be 'advio', 'aalto' or None, got {source!r}")
-    labels_path = root / "labels.csv"
-    if source is None:
-        if (root / "iphone" / "accelerometer.csv").is_file():
-            source = "advio"
-        elif (root / "iphone" / "imu-gyro.csv").is_file():
-            source = "aalto"
-        else:
-            raise DataError(f"{root} is neither an ADVIO nor an Aalto sequence folder")
-    if source == "advio":
-        accel = load_csv(root / "iphone" / "accelerometer.csv", 4)
-        gyro = load_csv(root / "iphone" / "gyro.csv", 4)
-        truth_path = (
-            root / "ground-truth" / "pose.csv" if ground_truth == "pose" else root / "iphone" / "arkit.csv"
-        )
-        truth = load_csv(truth_path, 8)
-        t0_s = float(min(accel[0, 0], gyro[0, 0]))
-        t_last_s = float(max(accel[-1, 0], gyro[-1, 0]))
-        return RawSequence(
-            name=root.name,
-            source="advio",
-            ground_truth=ground_truth,
-            merged=False,
-            gyro_t_ns=seconds_to_ns(gyro[:, 0]),
-            gyro_rad_s=gyro[:, 1:4],
-            accel_t_ns=seconds_to_ns(accel[:, 0]),
-            accel_mps2=accel[:, 1:4],
-            truth_t_ns=seconds_to_ns(truth[:, 0]),
-            truth_position_yup_m=truth[:, 1:4],
-            truth_orientation_wxyz=truth[:, 4:8],
-            labels=read_labels(labels_path, t0_s, t_last_s) if labels_path.is_file() else [],
-        )
-    data = load_csv(root / "iphone" / "imu-gyro.csv", 6)
-    imu = data[data[:, 1] == _AALTO_IMU_KIND]
-    pose = data[data[:, 1] == _AALTO_POSE_KIND]
-    if imu.shape[0] < 2 or pose.shape[0] < 2 or data.shape[1] < 8:
-        raise DataError(
-            f"{root}: imu-gyro.csv needs >= 8 columns and IMU (34) and pose (7) rows, "
-            f"got {data.shape[1]} columns, {imu.shape[0]} and {pose.shape[0]} rows"
-        )
-    if not np.all(np.isfinite(imu[:, :8])):
-        raise DataError(f"{root}: imu-gyro.csv: non-finite IMU values")
-    t_ns = seconds_to_ns(imu[:, 0])
-    return RawSequence(
-        name=root.name,
-        source="aalto",
-        ground_truth="arkit",
-        merged=True,
-        gyro_t_ns=t_ns,
-        gyro_rad_s=imu[:, 2:5],
-        accel_t_ns=t_ns,
-        accel_mps2=imu[:, 5:8],
-        truth_t_ns=seconds_to_ns(pose[:, 0]),
-        truth_position_yup_m=pose[:, 3:6],
-        truth_orientation_wxyz=None,
-        labels=(
-            read_labels(labels_path, float(imu[0, 0]), float(imu[-1, 0])) if labels_path.is_file() else []
-        ),
-    )
-
-
-def _windows_of(raw: RawSequence, config: WindowingConfig | None) -> WindowSet:
-    return windows_from_arrays(
-        raw.name,
-        raw.gyro_t_ns,
-        raw.gyro_rad_s,
-        raw.accel_t_ns,
-        raw.accel_mps2,
-        truth_t_ns=raw.truth_t_ns,
-        position_m=raw.truth_position_yup_m,
-        config=config,
-        up_axis=1,
-        labels=raw.labels,
-        merged=raw.merged,
-        source=raw.source,
-        ground_truth=raw.ground_truth,
-    )
-
-
-def load_advio_sequence(
-    folder: str | os.PathLike[str],
-    *,
-    ground_truth: str = "pose",
-    config: WindowingConfig | None = None,
-) -> WindowSet:
-    """Load an ADVIO sequence folder (``iphone/accelerometer.csv``, ``iphone/gyro.csv``, ...).
-
-    ``ground_truth``: ``"pose"`` (``ground-truth/pose.csv``, the default) or ``"arkit"``
-    (``iphone/arkit.csv``; tracking losses screened out). Both have y up.
-    """
-    return _windows_of(read_raw_sequence(folder, ground_truth=ground_truth, source="advio"), config)
-
-
-def load_aalto_sequence(
-    folder: str | os.PathLike[str], *, config: WindowingConfig | None = None
-) -> WindowSet:
-    """Load an Aalto recording (``iphone/imu-gyro.csv``: kind 34 = IMU rows, kind 7 = ARKit pose rows).
-
-    IMU rows are ``t, 34, gx, gy, gz, ax, ay, az, ...`` (aligned gyro/accel); pose rows are
-    ``t, 7, frame, x, y, z, ...`` (ARKit, y up, tracking losses screened out).
-    """
-    return _windows_of(read_raw_sequence(folder, source="aalto"), config)
-
-
-_POSE_TYPES = (
-    "nav_msgs/msg/Odometry",
-    "geometry_msgs/msg/PoseStamped",
-    "geometry_msgs/msg/PoseWithCovarianceStamped",
-    "nav_msgs/Odometry",
-    "geometry_msgs/PoseStamped",
-    "geometry_msgs/PoseWithCovarianceStamped",
-)
-
-
-def _stamp_ns(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * NS_PER_S + int(msg.header.stamp.nanosec)
-
-
-def _position_of(msg: Any) -> Any:
-    pose = msg.pose
-    return pose.pose.position if hasattr(pose, "pose") else pose.position
-
-
-def load_bag(
-    path: str | os.PathLike[str],
-    *,
-    imu_topic: str,
-    pose_topic: str,
-    config: WindowingConfig | None = None,
-    name: str | None = None,
-    labels: Sequence[tuple[float, float, str]] = (),
-) -> WindowSet:
-    """Load a rosbag2 folder or ROS 1 ``.bag`` with a ``sensor_msgs/Imu`` and a pose topic.
-
-    The pose topic is ``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
-    ``PoseWithCovarianceStamped`` in an ENU (z up) frame; header stamps are used for both. The IMU is
-    taken as REP-145 (as ``sensor_msgs/Imu`` defines it) and checked like every other source.
-    """
-    from rosbags.highlevel import AnyReader  # noqa: PLC0415  (heavy import, only for bags)
-
-    bag = Path(path)
-    if not bag.exists():
-        raise BagError(f"bag {bag} does not exist")
-    try:
-        with AnyReader([bag]) as reader:
-            imu_conns = [c for c in reader.connections if c.topic == imu_topic]
-            pose_conns = [c for c in reader.connections if c.topic == pose_topic]
-            if not imu_conns:
-                raise BagError(f"{bag}: no topic {imu_topic!r}")
-            if not pose_conns:
-                raise BagError(f"{bag}: no topic {pose_topic!r}")
-            if pose_conns[0].msgtype not in _POSE_TYPES:
-                raise BagError(f"{bag}: {pose_topic!r} is {pose_conns[0].msgtype}, not a pose/odometry type")
-            n_imu = sum(c.msgcount for c in imu_conns)
-            n_pose = sum(c.msgcount for c in pose_conns)
-            imu_t = np.empty(n_imu, dtype=np.int64)
-            imu_v = np.empty((n_imu, 6))
-            pose_t = np.empty(n_pose, dtype=np.int64)
-            pose_p = np.empty((n_pose, 3))
-            i = j = 0
-            for conn, _, raw in reader.messages(connections=imu_conns + pose_conns):
-                msg: Any = reader.deserialize(raw, conn.msgtype)
-                if conn.topic == imu_topic:
-                    w, f = msg.angular_velocity, msg.linear_acceleration
-                    imu_t[i] = _stamp_ns(msg)
-                    imu_v[i] = (w.x, w.y, w.z, f.x, f.y, f.z)
-                    i += 1
-                else:
-                    p = _position_of(msg)
-                    pose_t[j] = _stamp_ns(msg)
-                    pose_p[j] = (p.x, p.y, p.z)
-                    j += 1
-    except BagError:
-        raise
-    except Exception as err:  # rosbags raises many reader/deserialisation error types
-        raise BagError(
-            f"{bag}: unreadable bag ({str(err).splitlines()[0] if str(err) else type(err).__name__})"
-        ) from err
-    imu_t, imu_v, pose_t, pose_p = imu_t[:i], imu_v[:i], pose_t[:j], pose_p[:j]
-    if i < 2 or j < 2:
-        raise BagError(f"{bag}: needs >= 2 IMU and pose messages, got {i} and {j}")
-    o_imu = np.argsort(imu_t, kind="stable")
-    o_pose = np.argsort(pose_t, kind="stable")
-    t_ns = imu_t[o_imu]
-    return windows_from_arrays(
-        name or bag.stem,
-        t_ns,
-        imu_v[o_imu, 0:3],
-        t_ns,
-        imu_v[o_imu, 3:6],
-        truth_t_ns=pose_t[o_pose],
-        position_m=pose_p[o_pose],
-        config=config,
-        up_axis=2,
-        labels=labels,
-        merged=True,
-        source="bag",
-        ground_truth=f"bag:{pose_topic}",
-    )
-
-
-def mode_intervals(
-    t_ns: I64, mode_index: NDArray[np.int64], names: Sequence[str]
-) -> list[tuple[float, float, str]]:
-    """Runs of equal ``mode_index`` ``(m,)`` at instants ``t_ns`` ``(m,)`` as ``(start_s, end_s, name)``."""
-    if t_ns.size == 0:
-        return []
-    change = np.flatnonzero(np.diff(mode_index) != 0) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [t_ns.size - 1]])
-    return [
-        (float(t_ns[a]) / NS_PER_S, float(t_ns[b]) / NS_PER_S + 1e-9, str(names[int(mode_index[a])]))
-        for a, b in zip(starts, ends, strict=True)
-    ]
-
-
-def load_simulation(
-    recording: Any, *, config: WindowingConfig | None = None, name: str | None = None
-) -> WindowSet:
-    """Windows and labels of a :class:`deep_speed_ins.sim.simulator.SimRecording` (ENU, z up)."""
-    from deep_speed_ins.sim.simulator import MODE_NAMES  # noqa: PLC0415
-
-    return windows_from_arrays(
-        name or f"sim-{recording.scenario}-{recording.seed}",
-        recording.imu_t_ns,
-        recording.gyro_rad_s,
-        recording.imu_t_ns,
-        recording.accel_mps2,
-        truth_t_ns=recording.truth_t_ns,
-        position_m=recording.position_m,
-        config=config,
-        up_axis=2,
-        labels=mode_intervals(recording.truth_t_ns, recording.mode, MODE_NAMES),
-        merged=True,
-        source="simulator",
-        ground_truth="simulator",
-    )
-
-
-def discover_sequences(root: str | os.PathLike[str]) -> list[Path]:
-    """ADVIO and Aalto sequence folders under ``root`` (itself a sequence, or a tree holding them)."""
-    base = Path(root)
-    if _kind_of(base) is not None:
-        return [base]
-    found = sorted(
-        p.parent.parent for p in base.rglob("iphone/*.csv") if _kind_of(p.parent.parent) is not None
-    )
-    return sorted(set(found))
-
-
-def _kind_of(folder: Path) -> str | None:
-    if (folder / "iphone" / "accelerometer.csv").is_file() and (folder / "iphone" / "gyro.csv").is_file():
-        return "advio"
-    if (folder / "iphone" / "imu-gyro.csv").is_file():
-        return "aalto"
-    return None
-
-
-def load_sequence(
-    folder: str | os.PathLike[str],
-    *,
-    config: WindowingConfig | None = None,
-    ground_truth: str = "pose",
-) -> WindowSet:
-    """Load an ADVIO or Aalto sequence folder, telling them apart by their files."""
-    p = Path(folder)
-    kind = _kind_of(p)
-    if kind == "advio":
-        return load_advio_sequence(p, ground_truth=ground_truth, config=config)
-    if kind == "aalto":
-        return load_aalto_sequence(p, config=config)
-    raise DataError(f"{p} is neither an ADVIO nor an Aalto sequence folder")
-
-
-def load_many(
-    folders: Iterable[str | os.PathLike[str]],
-    *,
-    config: WindowingConfig | None = None,
-    ground_truth: str = "pose",
-) -> WindowSet:
-    """All sequences found under ``folders`` (see :func:`discover_sequences`), concatenated."""
-    sets = [
-        load_sequence(seq, config=config, ground_truth=ground_truth)
-        for folder in folders
-        for seq in discover_sequences(folder)
-    ]
-    if not sets:
-        raise DataError("no ADVIO or Aalto sequences found")
-    return concat_window_sets(sets)

@@ -52,10 +52,12 @@ from deep_speed_ins.bags.messages import (
 )
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.bags.writer import BagWriter
-from deep_speed_ins.data.datasets import check_accel_convention, read_raw_sequence
+from deep_speed_ins.data.datasets import check_accel_convention
+from deep_speed_ins.data.loaders import read_raw_sequence
 from deep_speed_ins.errors import BagError, ConfigError, DataError
 from deep_speed_ins.geometry import quat_mul, quat_normalize
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [

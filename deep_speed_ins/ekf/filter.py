@@ -38,10 +38,7 @@ applied at that sample. The heavy lifting is in :mod:`deep_speed_ins.ekf.kernels
 
 from __future__ import annotations
 
-import bisect
 import math
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -51,74 +48,19 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.kernels import add_clone, imu_one, imu_run
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.records import ForwardRecord, MeasurementResult, OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.rollback import FixEvent, HeldMeasurement, Measurement, RollbackLog, Snapshot
 from deep_speed_ins.ekf.still_init import StillInitializer
 from deep_speed_ins.ekf.update_kernels import fix_update, nullspace_init, speed_update, zupt_update
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.geometry import (
-    quat_normalize,
-)
+from deep_speed_ins.geometry import quat_normalize
 
-__all__ = ["InsEkf", "KernelBuffers"]
+__all__ = ["InsEkf"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 _INT64_MIN = int(np.iinfo(np.int64).min)
 _INT64_MAX = int(np.iinfo(np.int64).max)
-
-
-class KernelBuffers(NamedTuple):
-    """The argument order of the measurement-update kernels (``zupt_update(*buffers, ...)``)."""
-
-    fstate: FloatArray
-    istate: IntArray
-    fparams: FloatArray
-    iparams: IntArray
-
-
-@dataclass
-class _Snapshot:
-    seq: int
-    fstate: FloatArray
-    istate: IntArray
-
-
-@dataclass(frozen=True, eq=False)
-class _FixEvent:
-    t_ns: int
-    position_m: FloatArray
-    covariance_m2: FloatArray
-
-
-@dataclass
-class _Pending:
-    t_apply_ns: int
-    event: SpeedMeasurement | _FixEvent
-
-
-_HOST_COUNTERS = (
-    "imu_before_init",
-    "initializations",
-    "resets",
-    "speed_in",
-    "speed_rejected_non_finite",
-    "speed_rejected_invalid",
-    "speed_ignored_mode",
-    "speed_not_initialized",
-    "speed_misaligned",
-    "speed_held",
-    "speed_pending_overflow",
-    "speed_too_late",
-    "fix_in",
-    "fix_rejected_non_finite",
-    "fix_rejected_invalid",
-    "fix_not_initialized",
-    "fix_held",
-    "fix_pending_overflow",
-    "fix_too_late",
-    "rollbacks",
-    "replayed_samples",
-)
 
 
 def _as_vec(name: str, value: ArrayLike, shape: tuple[int, ...]) -> FloatArray:
@@ -173,11 +115,9 @@ class InsEkf:
         self._arrivals = np.zeros(layout.ARRIVAL_COUNT, dtype=np.int64)
         self._log_t = np.zeros(cap, dtype=np.int64)
         self._log_u = np.zeros((cap, 6))
-        self._snapshots: list[_Snapshot] = []
-        self._snap_times: list[int] = []
-        self._events: list[tuple[int, SpeedMeasurement | _FixEvent]] = []
-        self._pending: list[_Pending] = []
-        self._host_counts = dict.fromkeys(_HOST_COUNTERS, 0)
+        self._history = RollbackLog()
+        self._pending: list[HeldMeasurement] = []
+        self._host_counts = dict.fromkeys(layout.HOST_COUNTER_NAMES, 0)
         self._initialized = False
         self._still_init = StillInitializer(self._cfg)
         self._record: ForwardRecord | None = ForwardRecord() if self._record_enabled else None
@@ -281,10 +221,10 @@ class InsEkf:
         n = layout.CORE_DIM + 3 * int(self._istate[layout.ISTATE_N_CLONES]) if full else layout.CORE_DIM
         return np.array(self._cov()[:n, :n])
 
-    def kernel_buffers(self) -> KernelBuffers:
+    def kernel_buffers(self) -> layout.KernelBuffers:
         """Copies of the kernels' state and configuration records (:mod:`deep_speed_ins.ekf.layout`), to
         time or test a kernel on this filter's state without touching it."""
-        return KernelBuffers(
+        return layout.KernelBuffers(
             self._fstate.copy(), self._istate.copy(), self._fparams.copy(), self._iparams.copy()
         )
 
@@ -371,9 +311,7 @@ class InsEkf:
             fstate[off_s : off_s + 6 * tail.shape[0]] = tail.ravel()
             istate[layout.ISTATE_STILL_COUNT] = tail.shape[0]
             istate[layout.ISTATE_STILL_IDX] = tail.shape[0] % nstill
-        self._snapshots = []
-        self._snap_times = []
-        self._events = []
+        self._history.clear()
         self._pending = []
         self._initialized = True
         self._host_counts["initializations"] += 1
@@ -587,27 +525,11 @@ class InsEkf:
     # ---- history ----
 
     def _take_snapshot(self, t_ns: int, seq: int) -> None:
-        snap = _Snapshot(seq, self._fstate.copy(), self._istate.copy())
-        j = bisect.bisect_left(self._snap_times, t_ns)
-        if j < len(self._snap_times) and self._snap_times[j] == t_ns:
-            self._snapshots[j] = snap
-            return
-        self._snap_times.insert(j, t_ns)
-        self._snapshots.insert(j, snap)
         oldest = t_ns - self._cfg.max_speed_delay_ns - self._cfg.clone_interval_ns
         newest_seq = int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1
         cap = int(self._iparams[layout.IPARAM_LOG_CAP])
-        drop = 0
-        while drop < len(self._snap_times) - 1 and (
-            self._snap_times[drop] < oldest or self._snapshots[drop].seq < newest_seq - cap + 1
-        ):
-            drop += 1
-        if drop:
-            del self._snap_times[:drop]
-            del self._snapshots[:drop]
-            first_seq = self._snapshots[0].seq
-            keep = bisect.bisect_left([e[0] for e in self._events], first_seq)
-            del self._events[:keep]
+        snapshot = Snapshot(seq, self._fstate.copy(), self._istate.copy())
+        self._history.take(t_ns, snapshot, oldest, newest_seq - cap + 1)
 
     def _log_times(self, seq_from: int, seq_to: int) -> IntArray:
         cap = int(self._iparams[layout.IPARAM_LOG_CAP])
@@ -625,37 +547,35 @@ class InsEkf:
         status = np.zeros(t.shape[0], dtype=np.int64)
         self._run_kernel(t, u, 0, status=status, live=False, seq_base=seq_from)
 
-    def _apply_event(self, event: SpeedMeasurement | _FixEvent) -> MeasurementResult:
+    def _apply_event(self, event: Measurement) -> MeasurementResult:
         if isinstance(event, SpeedMeasurement):
             return self._speed_now(event)
         return self._fix_now(event)
 
-    def _insert_late(self, target_seq: int, event: SpeedMeasurement | _FixEvent) -> MeasurementResult:
+    def _insert_late(self, target_seq: int, event: Measurement) -> MeasurementResult:
         """Roll back to the newest snapshot at or before ``target_seq``, replay up to that sample and
         the measurements already applied there, apply ``event``, replay the rest."""
-        seqs = [s.seq for s in self._snapshots]
-        j = bisect.bisect_right(seqs, target_seq) - 1
-        snap = self._snapshots[j]
+        snap = self._history.latest_at_or_before(target_seq)
+        events = self._history.events
         self._fstate[:] = snap.fstate
         self._istate[:] = snap.istate
         if self._record is not None:
             self._record.truncate(snap.seq - self._record_seq0 + 1)
         newest = int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1
-        ev_seqs = [e[0] for e in self._events]
-        ev_i = bisect.bisect_left(ev_seqs, snap.seq)
+        ev_i = self._history.first_event_at_or_after(snap.seq)
         cur = snap.seq
         result: MeasurementResult | None = None
         while True:
-            while ev_i < len(self._events) and self._events[ev_i][0] == cur:
-                self._apply_event(self._events[ev_i][1])
+            while ev_i < len(events) and events[ev_i][0] == cur:
+                self._apply_event(events[ev_i][1])
                 ev_i += 1
             if cur == target_seq and result is None:
                 result = self._apply_event(event)
-                self._events.insert(ev_i, (cur, event))
+                events.insert(ev_i, (cur, event))
                 ev_i += 1
             if cur >= newest:
                 break
-            nxt = self._events[ev_i][0] if ev_i < len(self._events) else newest
+            nxt = events[ev_i][0] if ev_i < len(events) else newest
             if result is None:
                 nxt = min(nxt, target_seq)
             nxt = min(nxt, newest)
@@ -675,15 +595,13 @@ class InsEkf:
             replayed_samples=replayed,
         )
 
-    def _apply_and_log(self, event: SpeedMeasurement | _FixEvent) -> MeasurementResult:
+    def _apply_and_log(self, event: Measurement) -> MeasurementResult:
         """Apply ``event`` at the newest sample and log it (a rollback replays it in order)."""
         result = self._apply_event(event)
-        self._events.append((int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1, event))
+        self._history.events.append((int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1, event))
         return result
 
-    def _hold_until_due(
-        self, t_apply_ns: int, event: SpeedMeasurement | _FixEvent, kind: str
-    ) -> MeasurementResult:
+    def _hold_until_due(self, t_apply_ns: int, event: Measurement, kind: str) -> MeasurementResult:
         """Hold a measurement for the future until the IMU reaches ``t_apply_ns``; it is applied inside
         that sample's step (:meth:`_apply_due`), before the caller sees the sample's state. The odometry
         pipeline never relies on this: it holds speeds itself so that the odometry of the sample at
@@ -691,7 +609,7 @@ class InsEkf:
         if len(self._pending) >= self._cfg.max_pending:
             self._host_counts[f"{kind}_pending_overflow"] += 1
             return MeasurementResult(False, "pending_overflow")
-        self._pending.append(_Pending(t_apply_ns, event))
+        self._pending.append(HeldMeasurement(t_apply_ns, event))
         self._host_counts[f"{kind}_held"] += 1
         return MeasurementResult(False, "held_until_imu_reaches_it", pending=True)
 
@@ -786,19 +704,15 @@ class InsEkf:
             return self._hold_until_due(m.t_end_ns, m, "speed")
         if m.t_end_ns == t_now:
             return self._apply_and_log(m)
-        j = bisect.bisect_left(self._snap_times, m.t_end_ns)
-        if (
-            t_now - m.t_end_ns > cfg.max_speed_delay_ns
-            or j == len(self._snap_times)
-            or self._snap_times[j] != m.t_end_ns
-        ):
+        snapshot = self._history.at_time(m.t_end_ns)
+        if t_now - m.t_end_ns > cfg.max_speed_delay_ns or snapshot is None:
             self._host_counts["speed_too_late"] += 1
             return MeasurementResult(False, "too_late")
-        return self._insert_late(self._snapshots[j].seq, m)
+        return self._insert_late(snapshot.seq, m)
 
     # ---- position fix ----
 
-    def _fix_now(self, e: _FixEvent) -> MeasurementResult:
+    def _fix_now(self, e: FixEvent) -> MeasurementResult:
         out = self._out
         res = int(
             fix_update(
@@ -834,19 +748,20 @@ class InsEkf:
             self._host_counts["fix_not_initialized"] += 1
             return MeasurementResult(False, "not_initialized")
         t = int(t_ns)
-        event = _FixEvent(t, z, np.ascontiguousarray(R))
+        event = FixEvent(t, z, np.ascontiguousarray(R))
         t_now = int(self._istate[layout.ISTATE_TIME_NS])
         if t > t_now:
             return self._hold_until_due(t, event, "fix")
         newest = int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1
-        first = self._snapshots[0]
-        if t_now - t > self._cfg.max_speed_delay_ns or t < self._snap_times[0]:
+        first = self._history.snapshots[0]
+        first_t_ns = self._history.times_ns[0]
+        if t_now - t > self._cfg.max_speed_delay_ns or t < first_t_ns:
             self._host_counts["fix_too_late"] += 1
             return MeasurementResult(False, "too_late")
         times = self._log_times(first.seq + 1, newest)
         k = int(np.searchsorted(times, t, side="left"))
         target = first.seq + 1 + k
-        if t == self._snap_times[0]:
+        if t == first_t_ns:
             target = first.seq
         if target >= newest:
             return self._apply_and_log(event)

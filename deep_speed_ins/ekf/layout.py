@@ -385,3 +385,38 @@ def build_buffers(cfg: EkfConfig, record: bool) -> Buffers:
     for m in range(1, 7):
         fparams[FPARAM_GATE + m] = chi2_quantile(cfg.gating_probability, m)
     return Buffers(iparams, fparams, fstate_size, istate_size)
+
+
+HOST_COUNTER_NAMES: Final[tuple[str, ...]] = (
+    "imu_before_init",
+    "initializations",
+    "resets",
+    "speed_in",
+    "speed_rejected_non_finite",
+    "speed_rejected_invalid",
+    "speed_ignored_mode",
+    "speed_not_initialized",
+    "speed_misaligned",
+    "speed_held",
+    "speed_pending_overflow",
+    "speed_too_late",
+    "fix_in",
+    "fix_rejected_non_finite",
+    "fix_rejected_invalid",
+    "fix_not_initialized",
+    "fix_held",
+    "fix_pending_overflow",
+    "fix_too_late",
+    "rollbacks",
+    "replayed_samples",
+)
+"""Counters the filter keeps on the host side (Python), reported beside :data:`COUNTER_NAMES`."""
+
+
+class KernelBuffers(NamedTuple):
+    """The argument order of the measurement-update kernels (``zupt_update(*buffers, ...)``)."""
+
+    fstate: FloatArray
+    istate: IntArray
+    fparams: FloatArray
+    iparams: IntArray

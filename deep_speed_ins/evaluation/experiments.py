@@ -82,7 +82,8 @@ from deep_speed_ins.evaluation.recordings import (
     truth_at,
     truth_valid_mask,
 )
-from deep_speed_ins.imu.stream import ImuSamples, ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuSamples
 from deep_speed_ins.pipeline.config import ekf_config_for_stream
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
 from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction

@@ -25,13 +25,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.data.datasets import (
-    WindowingConfig,
-    WindowSet,
-    discover_sequences,
-    read_raw_sequence,
-    windows_from_arrays,
-)
+from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, windows_from_arrays
+from deep_speed_ins.data.loaders import discover_sequences, read_raw_sequence
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EvalConfig
 from deep_speed_ins.geometry import quat_from_euler_rpy, roll_pitch_from_accel

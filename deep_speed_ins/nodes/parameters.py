@@ -44,7 +44,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from deep_speed_ins.ekf.config import EkfConfig
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
-from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.pipeline.config import EKF_DERIVED_FIELDS, NODE_STREAM_OVERRIDES, ekf_fields_from_stream
 
 if TYPE_CHECKING:

@@ -15,7 +15,7 @@ from dataclasses import fields, replace
 from typing import Any, Final
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
-from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
 
 __all__ = [
     "EKF_DERIVED_FIELDS",

@@ -71,8 +71,9 @@ from deep_speed_ins.ekf.records import (
     odometry_covariances,
 )
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.epochs import epoch_breaks
-from deep_speed_ins.imu.stream import ImuSamples, ImuStream, ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuSamples, ImuStream
 from deep_speed_ins.pipeline.input import BodyFrameInput
 from deep_speed_ins.units import NS_PER_S
 

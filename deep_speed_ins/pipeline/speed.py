@@ -19,7 +19,8 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu.stream import ImuStream, ImuStreamConfig, ImuWindow
+from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.stream import ImuStream, ImuWindow
 from deep_speed_ins.pipeline.input import BodyFrameInput
 
 __all__ = [

@@ -17,7 +17,7 @@ from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.pipeline.config import EKF_DERIVED_FIELDS, NODE_STREAM_DEFAULTS, ekf_config_for_stream
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
 

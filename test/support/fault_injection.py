@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.imu.stream import ImuStreamConfig
+from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.sim.simulator import SimRecording
 from deep_speed_ins.units import NS_PER_S
 
