@@ -23,10 +23,10 @@ import pytest
 from test_nodes_harness import NodeProcess, RosTester, node_command, wait_until
 from test_replay_harness import tiny_model, walk, write_imu_bag
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.bags.reader import OdometryArrays, SpeedArrays, read_odometry, read_speed
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.geometry import quat_to_rotmat
-from deep_speed_ins.nodes.conversions import stamp_to_ns
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary

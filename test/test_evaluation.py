@@ -16,15 +16,15 @@ from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EXTRA_PATH_MODES, PATH_MODES, EvalConfig
 from deep_speed_ins.evaluation.experiments import dead_reckoning, oracle_speeds, path_experiment
-from deep_speed_ins.evaluation.metrics import (
+from deep_speed_ins.evaluation.recordings import Recording, initial_state, recording_from_arrays
+from deep_speed_ins.evaluation.run import run_evaluation
+from deep_speed_ins.geometry import quat_to_euler_rpy
+from deep_speed_ins.metrics import (
     absolute_trajectory_error_m,
     path_length_m,
     rotate_yaw,
     start_yaw_alignment_rad,
 )
-from deep_speed_ins.evaluation.recordings import Recording, initial_state, recording_from_arrays
-from deep_speed_ins.evaluation.run import run_evaluation
-from deep_speed_ins.geometry import quat_to_euler_rpy
 from deep_speed_ins.sim.simulator import MODE_NAMES, ImuNoiseConfig, SimConfig, SimRecording, simulate
 from deep_speed_ins.speed.model_file import default_model_path, read_metadata
 from deep_speed_ins.speed.training import TrainConfig

@@ -40,10 +40,10 @@ import numpy as np
 import pytest
 from test_nodes_harness import REPO_ROOT, NodeProcess, RosTester, Status, child_env, node_command, wait_until
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream
-from deep_speed_ins.nodes.conversions import stamp_to_ns
 from deep_speed_ins.speed.model_file import default_model_path
 
 FEEDER = Path(__file__).resolve()

@@ -32,7 +32,7 @@ JUMP_S = 5.0
 
 def odometry_arrays(msgs: list[Any]) -> OdometryArrays:
     """Received ``nav_msgs/Odometry`` messages as arrays (copied from test_bag_replay_nodes)."""
-    from deep_speed_ins.nodes.conversions import stamp_to_ns
+    from deep_speed_ins.bags.messages import stamp_to_ns
 
     n = len(msgs)
     t = np.array([stamp_to_ns(m.header.stamp) for m in msgs], dtype=np.int64)
@@ -51,7 +51,7 @@ def odometry_arrays(msgs: list[Any]) -> OdometryArrays:
 
 def speed_arrays(msgs: list[Any]) -> SpeedArrays:
     """Received speed messages as arrays (copied from test_bag_replay_nodes)."""
-    from deep_speed_ins.nodes.conversions import stamp_to_ns
+    from deep_speed_ins.bags.messages import stamp_to_ns
 
     n = len(msgs)
     t = np.array([stamp_to_ns(m.header.stamp) for m in msgs], dtype=np.int64)

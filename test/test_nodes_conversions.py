@@ -13,7 +13,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from sensor_msgs.msg import Imu
 
-from deep_speed_ins.bags.messages import UNKNOWN_VARIANCE
+from deep_speed_ins.bags.messages import UNKNOWN_VARIANCE, stamp_to_ns
 from deep_speed_ins.ekf.records import OdometryEstimate
 from deep_speed_ins.geometry import quat_from_euler_rpy
 from deep_speed_ins.imu.stream import ImuWindow
@@ -26,7 +26,6 @@ from deep_speed_ins.nodes.conversions import (
     ns_to_stamp,
     speed_msg_to_measurement,
     speed_to_msg,
-    stamp_to_ns,
 )
 from deep_speed_ins.nodes.diagnostics import (
     LEVEL_ERROR,

@@ -45,13 +45,14 @@ from test_nodes_harness import (
     wait_subscribed,
 )
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.ekf.config import EkfConfig
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream
-from deep_speed_ins.nodes.conversions import ns_to_stamp, stamp_to_ns
+from deep_speed_ins.nodes.conversions import ns_to_stamp
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 EKF_NODE = "deep_speed_ins.nodes.ekf_node"

@@ -29,7 +29,8 @@ from geometry_msgs.msg import AccelStamped, TwistStamped, Vector3Stamped
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu
 
-from deep_speed_ins.nodes.conversions import ns_to_stamp, stamp_to_ns
+from deep_speed_ins.bags.messages import stamp_to_ns
+from deep_speed_ins.nodes.conversions import ns_to_stamp
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHARED_PARAMS = REPO_ROOT / "config" / "deep_speed_ins.yaml"

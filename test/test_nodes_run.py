@@ -27,8 +27,8 @@ from test_nodes_harness import (
 )
 from test_nodes_speed import offline_windows, save_small_model
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.commands.run import CONFIG_FILES, config_dir, default_params_files
-from deep_speed_ins.nodes.conversions import stamp_to_ns
 from deep_speed_ins.sim.simulator import simulate
 
 HOP_NS = 500_000_000

@@ -42,9 +42,9 @@ from test_nodes_harness import (
     wait_until,
 )
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream, ImuWindow
-from deep_speed_ins.nodes.conversions import stamp_to_ns
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 from deep_speed_ins.speed.inference import SpeedEstimator, SpeedPrediction
 from deep_speed_ins.speed.model_file import DEFAULT_MODEL_FILENAME, save_model

@@ -14,8 +14,7 @@ from test_nodes_harness import NodeProcess, RosTester, wait_until
 from test_replay_harness import raw_messages, walk, write_imu_bag, zero_padding
 
 from deep_speed_ins import cli
-from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_IMU
-from deep_speed_ins.nodes.conversions import stamp_to_ns
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_IMU, stamp_to_ns
 from deep_speed_ins.sim.simulator import SimRecording
 
 RATE = 4.0

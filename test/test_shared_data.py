@@ -14,7 +14,7 @@ from conftest import shared_data_dir
 
 from deep_speed_ins.data.datasets import WindowingConfig, resolve_data_dir
 from deep_speed_ins.data.loaders import load_aalto_sequence, load_advio_sequence
-from deep_speed_ins.evaluation.metrics import rmse
+from deep_speed_ins.metrics import rmse
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.model_file import default_model_path
 

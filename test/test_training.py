@@ -13,8 +13,8 @@ import torch
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, concat_window_sets
 from deep_speed_ins.data.loaders import load_simulation
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.evaluation.metrics import coverage, fit_variance_scale, regression_summary, rmse
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
+from deep_speed_ins.metrics import coverage, fit_variance_scale, regression_summary, rmse
 from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.training import (

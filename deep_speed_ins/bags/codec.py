@@ -40,7 +40,7 @@ from deep_speed_ins.bags.messages import (
     odometry_fields,
     odometry_parts,
     speed_fields,
-    stamp_ns,
+    stamp_to_ns,
     stamps_ns,
     typestore,
     vector_fields,
@@ -332,7 +332,7 @@ def _decode_with_rosbags(raws: Sequence[bytes | memoryview], msgtype: str, k: in
         try:
             msg: Message = store.deserialize_cdr(raw, msgtype)
             row = fields_of_message(msg, msgtype)
-            stamp = stamp_ns(msg.header)
+            stamp = stamp_to_ns(msg.header.stamp)
         except Exception:  # any malformed CDR: the message is dropped and counted
             continue
         if m == 0:

@@ -105,7 +105,7 @@ __all__ = [
     "speed_fields",
     "speed_message",
     "speed_parts",
-    "stamp_ns",
+    "stamp_to_ns",
     "stamps_ns",
     "typestore",
     "vector_fields",
@@ -185,9 +185,9 @@ def stamps_ns(where: str, t_ns: ArrayLike) -> IntArray:
     return np.asarray(t, dtype=np.int64)
 
 
-def stamp_ns(header: Message) -> int:
-    """The stamp of a ``std_msgs/Header`` (rosbags or rclpy) in integer nanoseconds."""
-    return int(header.stamp.sec) * NS_PER_S + int(header.stamp.nanosec)
+def stamp_to_ns(stamp: Message) -> int:
+    """A ``builtin_interfaces/Time`` (rosbags or rclpy) in integer nanoseconds."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def _checked_rows(where: str, what: str, value: ArrayLike, n: int, width: int) -> FloatArray:

@@ -34,7 +34,7 @@ from deep_speed_ins.bags.messages import (
     Message,
     odometry_parts,
     speed_parts,
-    stamp_ns,
+    stamp_to_ns,
     typestore,
 )
 from deep_speed_ins.bags.ros1 import Ros1Bag
@@ -200,7 +200,7 @@ def _read_messages(path: str | Path, topic: str | None, msgtype: str) -> tuple[s
 
 def _stamps_and_fields(msgs: list[Message], msgtype: str, k: int) -> tuple[IntArray, FloatArray]:
     """Header stamps (n,) and float64 fields (n, k) of deserialised messages."""
-    t = np.fromiter((stamp_ns(m.header) for m in msgs), dtype=np.int64, count=len(msgs))
+    t = np.fromiter((stamp_to_ns(m.header.stamp) for m in msgs), dtype=np.int64, count=len(msgs))
     fields = np.empty((len(msgs), k))
     for i, m in enumerate(msgs):
         fields[i] = fields_of_message(m, msgtype)

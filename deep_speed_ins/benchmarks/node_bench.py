@@ -30,8 +30,10 @@ from typing import Any
 
 import numpy as np
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.benchmarks.bench_model import bench_model_path
 from deep_speed_ins.sim.simulator import simulate
+from deep_speed_ins.units import NS_PER_S
 
 __all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "run"]
 
@@ -39,7 +41,6 @@ LATENCY_S = 8.0
 RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0)
 RATE_S = 2.0
 _DIAG_PERIOD_S = 0.25
-_NS = 1_000_000_000
 
 
 def _model(tmp: Path) -> Path:
@@ -97,7 +98,7 @@ class _Probe:
 
     @staticmethod
     def _age_ms(stamp: Any) -> float:
-        return (time.time_ns() - (int(stamp.sec) * _NS + int(stamp.nanosec))) / 1e6
+        return (time.time_ns() - stamp_to_ns(stamp)) / 1e6
 
     def _on_odom(self, msg: Any) -> None:
         with self.lock:
@@ -116,7 +117,7 @@ class _Probe:
 
     def imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> Any:
         msg = self.imu_type()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, _NS)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_ns, NS_PER_S)
         msg.header.frame_id = "imu"
         msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in gyro)
         msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = (
@@ -148,7 +149,7 @@ def _wait(pred: Any, timeout_s: float) -> bool:
 
 def _publish_real_time(probe: _Probe, rate_hz: float, duration_s: float, walk: Any) -> int:
     """Publish the walk resampled to ``rate_hz`` for ``duration_s``, each sample at its stamp's wall time."""
-    period_ns = round(_NS / rate_hz)
+    period_ns = round(NS_PER_S / rate_hz)
     start_ns = (time.time_ns() // period_ns + 2) * period_ns
     n = round(duration_s * rate_hz)
     rel_s = np.arange(n) / rate_hz

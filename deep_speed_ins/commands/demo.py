@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, TOPIC_ODOM, TOPIC_SPEED, stamp_to_ns
 from deep_speed_ins.bags.reader import OdometryArrays, SpeedArrays, read_odometry, read_speed
 from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.commands import non_negative_int
@@ -60,6 +60,7 @@ from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
+from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
@@ -176,7 +177,7 @@ def track_errors(rec: SimRecording, odom: OdometryArrays, speed: SpeedArrays | N
         sq = (speed.speed_mps[inside] - rec.window_speed_mps(t_end, 2.0)) ** 2
         rmse = float(np.sqrt(np.mean(sq)))
         # The mode at the middle of each window.
-        mid = np.clip(np.searchsorted(rec.truth_t_ns, t_end - 1_000_000_000), 0, rec.mode.shape[0] - 1)
+        mid = np.clip(np.searchsorted(rec.truth_t_ns, t_end - NS_PER_S), 0, rec.mode.shape[0] - 1)
         for k, name in enumerate(MODE_NAMES):
             sel = rec.mode[mid] == k
             if np.any(sel):
@@ -189,7 +190,7 @@ def oracle_speeds(
 ) -> list[SpeedMeasurement]:
     """The simulator's exact window speeds (total, horizontal, vertical) for the window ends
     ``t_end_ns`` ``(k,)`` whose window lies inside the truth span, each with sigma ``sigma_mps``."""
-    window_ns = round(window_s * 1_000_000_000)
+    window_ns = round(window_s * NS_PER_S)
     ends = t_end_ns[(t_end_ns - window_ns >= rec.truth_t_ns[0]) & (t_end_ns <= rec.truth_t_ns[-1])]
     total, horizontal, vertical = rec.window_speed_parts_mps(ends, window_s)
     return oracle_measurements(ends, window_ns, total, horizontal, vertical, sigma_mps=sigma_mps)
@@ -319,7 +320,7 @@ def _live_run(walk_bag: Path, out_bag: Path, logs: Path, expected: tuple[int, in
         # Best-effort subscriptions may miss the first samples after discovery: NaN primers (rejected
         # and counted by the nodes) until both report IMU input.
         primer = Imu()
-        primer.header.stamp.sec = max(0, first_ns // 1_000_000_000 - 10)
+        primer.header.stamp.sec = max(0, first_ns // NS_PER_S - 10)
         primer.linear_acceleration.x = math.nan
 
         def primed() -> bool:
@@ -382,9 +383,7 @@ def _live_run(walk_bag: Path, out_bag: Path, logs: Path, expected: tuple[int, in
             (TOPIC_SPEED, MSGTYPE_SPEED, speed_msgs),
             (TOPIC_ODOM, MSGTYPE_ODOMETRY, odom_msgs),
         ):
-            stamps = np.array(
-                [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in msgs], np.int64
-            )
+            stamps = np.array([stamp_to_ns(m.header.stamp) for m in msgs], np.int64)
             batches.append((topic, msgtype, stamps, [serialize_message(m) for m in msgs]))
         writer.write_raw(batches)
     return wall_s

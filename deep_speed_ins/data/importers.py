@@ -85,7 +85,7 @@ GROUND_TRUTH_FRAME: Final = "map"
 GROUND_TRUTH_CHILD_FRAME: Final = "ground_truth"
 _AALTO_IMU_KIND: Final = 34
 _AALTO_POSE_KIND: Final = 7
-_CHUNK_NS: Final = 10 * 1_000_000_000
+_CHUNK_NS: Final = 10 * NS_PER_S
 # +90 degrees about x: (x, y, z)_y-up -> (x, -z, y)_z-up.
 _Q_Y_UP_TO_Z_UP: Final = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
 

@@ -11,6 +11,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.data.datasets import (
     WindowingConfig,
     WindowSet,
@@ -195,10 +196,6 @@ _POSE_TYPES = (
 )
 
 
-def _stamp_ns(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * NS_PER_S + int(msg.header.stamp.nanosec)
-
-
 def _position_of(msg: Any) -> Any:
     pose = msg.pose
     return pose.pose.position if hasattr(pose, "pose") else pose.position
@@ -245,12 +242,12 @@ def load_bag(
                 msg: Any = reader.deserialize(raw, conn.msgtype)
                 if conn.topic == imu_topic:
                     w, f = msg.angular_velocity, msg.linear_acceleration
-                    imu_t[i] = _stamp_ns(msg)
+                    imu_t[i] = stamp_to_ns(msg.header.stamp)
                     imu_v[i] = (w.x, w.y, w.z, f.x, f.y, f.z)
                     i += 1
                 else:
                     p = _position_of(msg)
-                    pose_t[j] = _stamp_ns(msg)
+                    pose_t[j] = stamp_to_ns(msg.header.stamp)
                     pose_p[j] = (p.x, p.y, p.z)
                     j += 1
     except BagError:

@@ -40,7 +40,7 @@ of several ADVIO sequences start with ``walking`` while the person still stands)
 grid instant with valid ground truth (so the ARKit start-up jump of the Aalto recordings is skipped).
 The yaw is found by aligning the first ``align_distance_m`` metres of travel: a dead-reckoning pass with yaw 0
 (and zero horizontal velocity) is rotated about the vertical onto the ground truth
-(:func:`deep_speed_ins.evaluation.metrics.start_yaw_alignment_rad`); every run then starts with that yaw (and
+(:func:`deep_speed_ins.metrics.start_yaw_alignment_rad`); every run then starts with that yaw (and
 the
 full ground-truth velocity). The dead-reckoning numbers therefore use the ground truth of the first
 ``align_distance_m`` metres for the heading, and nothing after it. The filter is the node's
@@ -68,13 +68,6 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EXTRA_PATH_MODES, PATH_MODES, EvalConfig
-from deep_speed_ins.evaluation.metrics import (
-    absolute_trajectory_error_m,
-    coverage,
-    path_length_m,
-    rmse,
-    start_yaw_alignment_rad,
-)
 from deep_speed_ins.evaluation.recordings import (
     InitialState,
     Recording,
@@ -84,6 +77,13 @@ from deep_speed_ins.evaluation.recordings import (
 )
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuSamples
+from deep_speed_ins.metrics import (
+    absolute_trajectory_error_m,
+    coverage,
+    path_length_m,
+    rmse,
+    start_yaw_alignment_rad,
+)
 from deep_speed_ins.pipeline.config import ekf_config_for_stream
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
 from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction

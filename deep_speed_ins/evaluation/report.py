@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EXTRA_PATH_MODES, PATH_MODES
-from deep_speed_ins.evaluation.metrics import coverage, rmse
+from deep_speed_ins.metrics import coverage, rmse
 
 __all__ = ["REPORT_VERSION", "jsonable", "pool_results"]
 

@@ -38,6 +38,7 @@ from deep_speed_ins.bags.messages import (
     speed_component,
     speed_fields,
     speed_parts,
+    stamp_to_ns,
 )
 from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.imu.stream import ImuWindow
@@ -53,16 +54,10 @@ __all__ = [
     "speed_measurement_to_msg",
     "speed_msg_to_measurement",
     "speed_to_msg",
-    "stamp_to_ns",
     "vector3_to_array",
 ]
 
 FloatArray = NDArray[np.float64]
-
-
-def stamp_to_ns(stamp: Time) -> int:
-    """``builtin_interfaces/Time`` -> integer nanoseconds."""
-    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def ns_to_stamp(t_ns: int) -> Time:

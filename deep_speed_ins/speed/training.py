@@ -42,8 +42,8 @@ from torch import nn
 from deep_speed_ins import __version__
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet
 from deep_speed_ins.errors import ConfigError, DataError
-from deep_speed_ins.evaluation.metrics import fit_variance_scale, regression_summary
 from deep_speed_ins.geometry import quat_normalize, quat_to_rotmat
+from deep_speed_ins.metrics import fit_variance_scale, regression_summary
 from deep_speed_ins.speed.model_file import save_model
 from deep_speed_ins.speed.network import ARCHITECTURES, DefaultSpeedNetConfig, Normalization, build_model
 
