@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.forward_pass import ForwardPass
+from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
@@ -72,7 +73,7 @@ def _runs(mask: BoolArray) -> tuple[IntArray, IntArray]:
 def _pose(x: FloatArray) -> Any:
     gtsam = _gtsam()
 
-    return gtsam.Pose3(gtsam.Rot3(quat_to_rotmat(x[6:10])), x[0:3])
+    return gtsam.Pose3(gtsam.Rot3(quat_to_rotmat(x[Nominal.ORIENTATION])), x[Nominal.POSITION])
 
 
 def _ekf_jacobian(rot: FloatArray) -> FloatArray:
@@ -112,7 +113,7 @@ def prior_factor(keys: tuple[int, int, int], x0: FloatArray, P0: FloatArray) -> 
     """The filter's initial state ``x0`` (16,) with covariance ``P0`` (15, 15) in its error convention."""
     gtsam = _gtsam()
 
-    r0 = quat_to_rotmat(x0[6:10])
+    r0 = quat_to_rotmat(x0[Nominal.ORIENTATION])
 
     def error(this: Any, values: Any, H: list[FloatArray] | None) -> FloatArray:
         pose = values.atPose3(keys[0])
@@ -130,7 +131,14 @@ def prior_factor(keys: tuple[int, int, int], x0: FloatArray, P0: FloatArray) -> 
             hb = np.zeros((15, 6))
             hb[9:15] = np.eye(6)
             H[0], H[1], H[2] = hx, hv, hb
-        return np.concatenate([pose.translation() - x0[0:3], vel - x0[3:6], e_rot, bias - x0[10:16]])
+        return np.concatenate(
+            [
+                pose.translation() - x0[Nominal.POSITION],
+                vel - x0[Nominal.VELOCITY],
+                e_rot,
+                bias - x0[Nominal.BIASES],
+            ]
+        )
 
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(P0), list(keys), error)
 
@@ -214,8 +222,8 @@ def _initial_values(x_post: FloatArray, nodes: IntArray) -> Any:
     for j, r in enumerate(nodes):
         x = x_post[r]
         values.insert(X(j), _pose(x))
-        values.insert(V(j), x[3:6].copy())
-        values.insert(B(j), gtsam.imuBias.ConstantBias(x[10:13], x[13:16]))
+        values.insert(V(j), x[Nominal.VELOCITY].copy())
+        values.insert(B(j), gtsam.imuBias.ConstantBias(x[Nominal.ACCEL_BIAS], x[Nominal.GYRO_BIAS]))
     return values
 
 
@@ -247,7 +255,7 @@ def _add_motion_factors(graph: Any, fw: ForwardPass, cfg: EkfConfig, nodes: IntA
             noise = gtsam.noiseModel.Diagonal.Variances(rw)
             graph.add(gtsam.BetweenFactorConstantBias(B(j), B(j + 1), gtsam.imuBias.ConstantBias(), noise))
             continue
-        bias = gtsam.imuBias.ConstantBias(x_post[a, 10:13], x_post[a, 13:16])
+        bias = gtsam.imuBias.ConstantBias(x_post[a, Nominal.ACCEL_BIAS], x_post[a, Nominal.GYRO_BIAS])
         pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
         for r in range(a, b):
             pim.integrateMeasurement(mid[r, 3:6], mid[r, 0:3], float(dt[r]))
@@ -387,10 +395,10 @@ def _node_states(result: Any, count: int) -> FloatArray:
     for j in range(count):
         pose = result.atPose3(X(j))
         rots[j] = pose.rotation().matrix()
-        out[j, 0:3] = pose.translation()
-        out[j, 3:6] = result.atVector(V(j))
-        out[j, 10:16] = result.atConstantBias(B(j)).vector()
-    out[:, 6:10] = quat_from_rotmat(rots)
+        out[j, Nominal.POSITION] = pose.translation()
+        out[j, Nominal.VELOCITY] = result.atVector(V(j))
+        out[j, Nominal.BIASES] = result.atConstantBias(B(j)).vector()
+    out[:, Nominal.ORIENTATION] = quat_from_rotmat(rots)
     return out
 
 
@@ -403,7 +411,7 @@ def _node_covariances(graph: Any, result: Any, states: FloatArray) -> FloatArray
     out = np.empty((count, 15, 15))
     for j in range(count):
         C = bayes_tree.jointMarginalCovariance([X(j), V(j), B(j)]).fullMatrix()  # in this key order
-        J = _ekf_jacobian(quat_to_rotmat(states[j, 6:10]))
+        J = _ekf_jacobian(quat_to_rotmat(states[j, Nominal.ORIENTATION]))
         P = J @ C @ J.T
         out[j] = 0.5 * (P + P.T)
     return out
@@ -422,11 +430,11 @@ def interpolate_between_nodes(
     length = b - a
     if length.max(initial=0) <= 1:
         return out
-    p = states[:-1, 0:3].copy()
-    v = states[:-1, 3:6].copy()
-    q = states[:-1, 6:10].copy()
-    ba = states[:-1, 10:13]
-    bg = states[:-1, 13:16]
+    p = states[:-1, Nominal.POSITION].copy()
+    v = states[:-1, Nominal.VELOCITY].copy()
+    q = states[:-1, Nominal.ORIENTATION].copy()
+    ba = states[:-1, Nominal.ACCEL_BIAS]
+    bg = states[:-1, Nominal.GYRO_BIAS]
     g = np.array([0.0, 0.0, -gravity_mps2])
     pred = np.empty((n, 10))  # p, v, q predicted from the node before (rows that are not nodes)
     end_pred = np.empty((a.shape[0], 10))
@@ -450,9 +458,9 @@ def interpolate_between_nodes(
         pred[r[inner]] = row[inner]
         end_pred[act[~inner]] = row[~inner]
     # mismatch at the next node, spread back over the interval
-    dp = states[1:, 0:3] - end_pred[:, 0:3]
-    dv = states[1:, 3:6] - end_pred[:, 3:6]
-    dth = quat_log(quat_mul(states[1:, 6:10], quat_conj(end_pred[:, 6:10])))
+    dp = states[1:, Nominal.POSITION] - end_pred[:, Nominal.POSITION]
+    dv = states[1:, Nominal.VELOCITY] - end_pred[:, Nominal.VELOCITY]
+    dth = quat_log(quat_mul(states[1:, Nominal.ORIENTATION], quat_conj(end_pred[:, Nominal.ORIENTATION])))
     interior = np.setdiff1d(np.arange(n), nodes)
     j = np.searchsorted(nodes, interior) - 1
     span = ((t[b[j]] - t[a[j]]) * 1e-9)[:, None]
@@ -461,10 +469,14 @@ def interpolate_between_nodes(
     h11 = tau * tau * (tau - 1.0)
     d01 = 6.0 * tau * (1.0 - tau) / span
     d11 = tau * (3.0 * tau - 2.0)
-    out[interior, 0:3] = pred[interior, 0:3] + h01 * dp[j] + span * h11 * dv[j]
-    out[interior, 3:6] = pred[interior, 3:6] + d01 * dp[j] + d11 * dv[j]
-    out[interior, 6:10] = quat_normalize(quat_mul(quat_exp(tau * dth[j]), pred[interior, 6:10]))
-    out[interior, 10:16] = (1.0 - tau) * states[j, 10:16] + tau * states[j + 1, 10:16]
+    out[interior, Nominal.POSITION] = pred[interior, Nominal.POSITION] + h01 * dp[j] + span * h11 * dv[j]
+    out[interior, Nominal.VELOCITY] = pred[interior, Nominal.VELOCITY] + d01 * dp[j] + d11 * dv[j]
+    out[interior, Nominal.ORIENTATION] = quat_normalize(
+        quat_mul(quat_exp(tau * dth[j]), pred[interior, Nominal.ORIENTATION])
+    )
+    out[interior, Nominal.BIASES] = (1.0 - tau) * states[j, Nominal.BIASES] + tau * states[
+        j + 1, Nominal.BIASES
+    ]
     return out
 
 
