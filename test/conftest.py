@@ -5,7 +5,8 @@
   checked again here against ``/sys/class/net``). Without one they are skipped loudly, and under
   ``CI=true`` that is a failure instead.
 * Tests marked ``shared_data`` read the real recordings in ``../shared/data`` (or
-  ``$DEEP_SPEED_INS_DATA``) and are skipped with a reason when the folder is absent.
+  ``$DEEP_SPEED_INS_DATA``) and are skipped with a reason when the folder is absent; under ``CI=true``
+  (CI always has them) a missing folder stops the session with a failure instead.
 """
 
 from __future__ import annotations
@@ -65,7 +66,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         for item in items:
             if "dds" in item.keywords:
                 item.add_marker(skip_dds)
-    if not shared_data_dir().is_dir():
+    if not shared_data_dir().is_dir() and any("shared_data" in item.keywords for item in items):
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.exit(
+                f"CI=true and the shared recordings are missing at {shared_data_dir()}: CI must run the "
+                "shared_data tests (set DEEP_SPEED_INS_DATA or provide ../shared/data)",
+                returncode=1,
+            )
         skip_data = pytest.mark.skip(
             reason=f"shared recordings not found at {shared_data_dir()} (CC BY-NC, not shipped)"
         )
