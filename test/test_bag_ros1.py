@@ -330,3 +330,41 @@ def test_cli_refuses_a_truncated_ros1_bag_with_one_line(
         assert lines[0].startswith("deep-speed-ins: error: cannot open ROS 1 bag "), lines[0]
         assert "Traceback" not in captured.err
         assert not out.exists()
+
+
+# ------------------------------------------------------------------------------- real third-party bags
+
+REAL_BAGS = {
+    # name: (IMU messages, approximate IMU rate Hz) as the data README documents them
+    "robot_localization_test1.bag": (11_865, 30.0),
+    "robot_localization_test2.bag": (None, 50.0),
+}
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("name", sorted(REAL_BAGS))
+def test_real_ros1_bags_replay_without_losing_a_speed(tmp_path: Path, name: str) -> None:
+    """robot_localization's own test bags (real wheeled-robot IMUs, 30 and 50 Hz, among odometry and
+    GPS topics): replay reads every IMU message, writes finite odometry, and drops no speed. Test 1 once
+    reported ``speed dropped overflow 30``: its 30 Hz IMU put 130 s into one 4096-message chunk, more
+    window ends than the hold queue keeps. Windows ending before the filter starts are refused as such
+    (``speed_not_initialized``), not dropped."""
+    from conftest import shared_data_dir
+
+    bag = shared_data_dir() / "bags" / name
+    expected_imu, rate_hz = REAL_BAGS[name]
+    summary = _replay(bag, tmp_path / "out", imu_topic="/imu/data")
+    assert summary.complete, summary.format()
+    imu_in = summary.messages_in["/imu/data"]
+    if expected_imu is not None:
+        assert imu_in == expected_imu
+    assert summary.counters["speeds_dropped_overflow"] == 0, summary.format()
+    assert summary.counters["speeds_dropped_stale"] == 0, summary.format()
+    speeds = read_speed(tmp_path / "out")
+    assert summary.counters["speeds_in"] == speeds.t_ns.shape[0] == summary.messages_out[TOPIC_SPEED]
+    duration_s = imu_in / rate_hz
+    assert speeds.t_ns.shape[0] > 0.8 * (duration_s - 2.0) / 0.5  # a speed every hop, nearly all
+    odom = read_odometry(tmp_path / "out")
+    assert odom.t_ns.shape[0] > 0
+    assert np.all(np.isfinite(odom.position_m))
+    assert np.all(np.diff(odom.t_ns) > 0)

@@ -186,6 +186,28 @@ def test_output_does_not_depend_on_the_chunking(tmp_path: Path, rec: SimRecordin
         assert raw_messages(outs[0], topic) == raw_messages(outs[1], topic)
 
 
+def test_a_chunk_longer_than_the_hold_queue_drops_no_speed(tmp_path: Path) -> None:
+    """A chunk's speeds wait in the odometry pipeline's hold queue (256) until its IMU is processed; a
+    chunk spanning more window ends (here 40 000 messages of a sqlite3 bag, 200 s, 400 window ends; a
+    real 30 Hz ROS 1 bag did this at the default chunk size; an mcap bag is read an mcap chunk, about
+    30 s, at a time) once dropped the oldest 30-150 of them. Now every speed is applied, and the output
+    equals the replay in small chunks."""
+    rec = walk(200.0, seed=4)
+    bag = write_imu_bag(tmp_path / "long", rec, "sqlite3", ground_truth=False)
+    outs, summaries = [], []
+    for chunk in (40_000, 1024):
+        out = tmp_path / f"c{chunk}"
+        summaries.append(
+            replay_bag(bag, out, ReplayOptions(chunk_messages=chunk), predictor=OraclePredictor(rec))
+        )
+        outs.append(out)
+    for summary in summaries:
+        assert summary.counters["speeds_dropped_overflow"] == 0, summary.format()
+        assert summary.counters["speeds_in"] == summary.messages_out[TOPIC_SPEED] > 390
+    for topic in (TOPIC_SPEED, TOPIC_ODOM):
+        assert raw_messages(outs[0], topic) == raw_messages(outs[1], topic)
+
+
 def test_split_topics_are_found_and_replay_like_combined(
     tmp_path: Path, rec: SimRecording, bag: Path
 ) -> None:

@@ -341,6 +341,11 @@ class OdometryPipeline(BodyFrameInput):
     # ---- state ----
 
     @property
+    def max_held(self) -> int:
+        """How many speeds ahead of the IMU are held at most (the oldest is dropped beyond)."""
+        return self._max_held
+
+    @property
     def ekf(self) -> InsEkf:
         """The filter (read its state; feed it only through this pipeline)."""
         return self._ekf
@@ -645,6 +650,10 @@ class OdometryPipeline(BodyFrameInput):
             was_initialized = ekf.initialized
             used = ekf.on_imu(t, gyro[i], accel[i])
             if not ekf.initialized:
+                # A window ending before the filter starts: offered now, refused as not initialised
+                # (held on, it would reach the filter at its start and be refused as too late).
+                while self._held_speeds and self._held_speeds[0].t_end_ns <= t:
+                    self._apply_speed(self._held_speeds.pop(0).measurement, t)
                 continue
             if not was_initialized:
                 self._events.append(PipelineEvent(t, "initialized", "still interval found"))

@@ -31,7 +31,10 @@ Input topics: ``imu_topic`` (``sensor_msgs/Imu``) or split ``accel_topic`` and `
 found automatically (:func:`~deep_speed_ins.replay.topics.find_imu_topics`). Split topics are pushed in
 slices of at most :data:`SPLIT_SLICE_S` of stamps (gyro then accel), below the stream's lag bound, so no
 grid instant is lost to the order of the two pushes. A backward jump of the stamps (a looped bag) splits
-the pushes there, so every speed is held in its own epoch.
+the pushes there, so every speed is held in its own epoch. A chunk's speeds are pushed before its IMU
+is processed and wait in the odometry pipeline's hold queue, so every push also spans at most half as
+many hops as that queue holds (a 30 Hz IMU among other topics put 130 s, 260 window ends, into one
+4096-message chunk of a real ROS 1 bag, and 30 speeds were dropped): offline, no speed is ever dropped.
 
 Determinism: the same input and options give byte-identical outputs (no wall clock, no threads; one
 torch thread; batches fixed by the chunking).
@@ -185,7 +188,8 @@ class _Replayer:
         self.given_ends = [] if self.given is None else [m.t_end_ns for m in self.given]
         self.given_next = 0
         self.reset_ns = stream.backward_jump_reset_ns
-        self.slice_ns = round(SPLIT_SLICE_S * NS_PER_S)
+        self.hold_slice_ns = self.odometry.max_held // 2 * stream.hop_ns
+        self.slice_ns = min(round(SPLIT_SLICE_S * NS_PER_S), self.hold_slice_ns)
         self.newest_ns = -1
         self.epoch_start_ns = -1
         self.duration_ns = 0
@@ -280,20 +284,22 @@ class _Replayer:
             p.push_accel_batch(stamps[accel], values[accel, 0:3])
 
     def run_segment(self, kinds: IntArray, stamps: IntArray, values: FloatArray, out: _Collector) -> None:
-        """Push one epoch-consistent run of IMU messages, then process both chains."""
-        if self.topics.split:
-            # Slices of at most SPLIT_SLICE_S of stamps, so that neither stream lags the other.
-            start = 0
-            m = stamps.shape[0]
-            while start < m:
-                base = int(stamps[start])
-                stop = start + 1
-                while stop < m and 0 <= int(stamps[stop]) - base < self.slice_ns:
-                    stop += 1
-                self._run_once(kinds[start:stop], stamps[start:stop], values[start:stop], out)
-                start = stop
+        """Push one epoch-consistent run of IMU messages, then process both chains, in slices of at most
+        ``slice_ns`` of stamps (split topics: so that neither stream lags the other) or
+        ``hold_slice_ns`` (one topic: so that the speeds held for the slice fit the hold queue)."""
+        limit_ns = self.slice_ns if self.topics.split else self.hold_slice_ns
+        m = stamps.shape[0]
+        if not self.topics.split and (m == 0 or int(stamps[-1]) - int(stamps[0]) < limit_ns):
+            self._run_once(kinds, stamps, values, out)
             return
-        self._run_once(kinds, stamps, values, out)
+        start = 0
+        while start < m:
+            base = int(stamps[start])
+            stop = start + 1
+            while stop < m and 0 <= int(stamps[stop]) - base < limit_ns:
+                stop += 1
+            self._run_once(kinds[start:stop], stamps[start:stop], values[start:stop], out)
+            start = stop
 
     def _given_until(self, newest_ns: int) -> list[SpeedMeasurement]:
         """The given speeds not yet pushed whose window ends at or before ``newest_ns``."""
