@@ -2,7 +2,7 @@
 
 The ROS 1 bags are written independently of the package's encoders (``rosbags.rosbag1.Writer``, messages
 built and serialised with the ROS 1 Noetic type store, ``Header.seq`` counting up:
-:func:`support.fault_corpus.write_ros1_recording`); the rosbag2 twins are written with
+:func:`support.ros1_corpus.write_ros1_recording`); the rosbag2 twins are written with
 :class:`~deep_speed_ins.bags.writer.BagWriter`. The damaged-bag corpus of the ROS 1 format is in
 ``test_faults_bags.py``.
 """
@@ -16,7 +16,7 @@ import pytest
 from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.typesys import Stores, get_typestore
-from support.fault_corpus import write_ros1_recording
+from support.ros1_corpus import write_ros1_recording
 from test_replay_harness import OraclePredictor
 
 from deep_speed_ins import cli

@@ -1,11 +1,11 @@
 """Fault suite: damaged bags through ``deep-speed-ins replay`` (issue #8).
 
-The corpus (:mod:`support.fault_corpus`) damages a clean simulated bag of each format (rosbag2
-mcap and sqlite3, ROS 1 ``.bag``) in well over 50 ways. Every case goes through the real command line,
-in-process (``cli.main``, stdout and stderr captured, on a worker thread with a timeout so that a hang
-fails instead of blocking), and a
-representative handful through a subprocess (``python -m deep_speed_ins.cli``). Each case must end in one
-of the outcomes its generator allows (:class:`~support.fault_corpus.Outcome`):
+The corpus (:mod:`support.fault_corpus`; the ROS 1 cases in :mod:`support.ros1_corpus`) damages a clean
+simulated bag of each format (rosbag2 mcap and sqlite3, ROS 1 ``.bag``) in well over 50 ways. Every case
+goes through the real command line, in-process (``cli.main``, stdout and stderr captured, on a worker
+thread with a timeout so that a hang fails instead of blocking), and a representative handful through a
+subprocess (``python -m deep_speed_ins.cli``). Each case must end in one
+of the outcomes its generator allows (:class:`~support.corpus_cases.Outcome`):
 
 * refused: exit 2, exactly one ``deep-speed-ins: error: ...`` line, no traceback, no output bag;
 * partial: exit 2, one line saying the bag is damaged and where reading stopped, a finished output bag
@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import REPO_ROOT, FaultRecorder
-from support.fault_corpus import BagCase, Outcome, bag_corpus, write_clean_bag
+from support.corpus_cases import BagCase, Outcome
+from support.fault_corpus import bag_corpus, write_clean_bag
 
 from deep_speed_ins import cli
 from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED

@@ -1,6 +1,6 @@
 """Fault suite: attacked model files (issue #8).
 
-The corpus (:func:`support.fault_corpus.model_corpus`) attacks a copy of the shipped model: pickles
+The corpus (:func:`support.model_corpus.model_corpus`) attacks a copy of the shipped model: pickles
 whose unpickling would create a sentinel file, a ``torch.save`` file with the same payload, flipped bytes
 in the tensor data and in the header, wrong shapes, extra / missing tensors and non-finite weights (all
 with a valid recomputed hash), a wrong rate and window (valid hash), an unsupported format version,
@@ -20,7 +20,9 @@ from pathlib import Path
 
 import pytest
 from conftest import FaultRecorder
-from support.fault_corpus import ModelCase, model_corpus, write_clean_bag
+from support.corpus_cases import ModelCase
+from support.fault_corpus import write_clean_bag
+from support.model_corpus import model_corpus
 
 from deep_speed_ins import cli
 from deep_speed_ins.errors import ModelFileError
