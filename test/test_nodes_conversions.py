@@ -33,9 +33,11 @@ from deep_speed_ins.nodes.diagnostics import (
     LEVEL_WARN,
     LatencyStats,
     RateMeter,
+    StampAge,
     format_value,
     make_array,
     make_status,
+    rate_shortfall,
     worst_level,
 )
 
@@ -207,3 +209,31 @@ def test_status_and_array_building() -> None:
     assert worst_level(LEVEL_OK, LEVEL_ERROR, LEVEL_WARN) == LEVEL_ERROR
     assert worst_level() == LEVEL_OK
     assert format_value(1_700_000_000_123_456_789) == "1700000000123456789"
+
+
+def test_stamp_age_backlog_is_the_age_above_the_quickest_message() -> None:
+    """A constant offset between the sender's clock and the node's cancels; queueing does not."""
+    age = StampAge()
+    assert age.backlog_ns is None
+    offset = 3_600 * 1_000_000_000  # the sender's clock an hour behind the node's
+    t0 = 1_700_000_000_000_000_000
+    for k in range(100):  # taken in 1-3 ms after each stamp
+        stamp = t0 + k * 10_000_000
+        age.offer(stamp + offset + 1_000_000 + (k % 3) * 1_000_000, stamp)
+    backlog = age.backlog_ns
+    assert backlog is not None
+    assert 0 <= backlog <= 2_000_000
+    stamp = t0 + 100 * 10_000_000
+    age.offer(stamp + offset + 1_000_000 + 400_000_000, stamp)  # now 0.4 s late: a backlog
+    assert age.backlog_ns == 400_000_000
+    assert age.ages.percentile_ms(50.0) > 3.6e6  # raw ages hold the offset (ms)
+    age.restart()
+    assert age.backlog_ns is None
+
+
+def test_rate_shortfall_needs_a_known_expected_rate() -> None:
+    assert rate_shortfall(50.0, 100.0)
+    assert not rate_shortfall(85.0, 100.0)
+    assert not rate_shortfall(50.0, math.nan)
+    assert not rate_shortfall(math.nan, 100.0)
+    assert not rate_shortfall(0.0, 0.0)

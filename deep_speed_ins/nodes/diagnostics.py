@@ -6,6 +6,10 @@ status says is decided here, from plain numbers, so it can be tested without sta
 * :class:`RateMeter` turns a running message count into a rate between two reports (monotonic clock).
 * :class:`LatencyStats` keeps the last few hundred latencies in a preallocated ring buffer and reports
   p50 / p99 / max.
+* :class:`StampAge` judges how far behind its header stamps a stream is taken in: the age of each
+  message (the node clock at receipt minus its stamp) above the smallest age seen, so that a constant
+  offset between the sender's clock and the node's cancels and what remains is queueing (a backlog).
+* :func:`rate_shortfall` compares the intake rate with the rate the stamps say is sent.
 * :func:`make_status` builds one ``DiagnosticStatus`` with sorted, stringified key/values.
 
 Levels follow ``diagnostic_msgs/DiagnosticStatus``: ``OK`` (nothing to do), ``WARN`` (degraded: no input,
@@ -27,9 +31,11 @@ __all__ = [
     "LEVEL_WARN",
     "LatencyStats",
     "RateMeter",
+    "StampAge",
     "format_value",
     "make_array",
     "make_status",
+    "rate_shortfall",
     "worst_level",
 ]
 
@@ -101,6 +107,50 @@ class LatencyStats:
             f"{prefix}_p99_ms": self.percentile_ms(99.0),
             f"{prefix}_max_ms": self.max_ms(),
         }
+
+
+class StampAge:
+    """Ages of received messages relative to their header stamps: ``age = clock_ns - stamp_ns`` at
+    receipt, on the node's clock (ROS time: sim time under ``use_sim_time``).
+
+    The smallest age seen since the last :meth:`restart` is the baseline: it holds the offset between
+    the sender's clock and the node's plus the fastest transport, so :attr:`backlog_ns` (the newest
+    message's age above it) is how far the intake has fallen behind the stream. Ages themselves go to a
+    :class:`LatencyStats` (``input_age_*`` in the diagnostics); they mean latency only where the clocks
+    agree.
+    """
+
+    def __init__(self, capacity: int = 512) -> None:
+        self.ages = LatencyStats(capacity)
+        self._min_age_ns: int | None = None
+        self._last_age_ns: int | None = None
+
+    def restart(self) -> None:
+        """Forget the baseline (a clock reset: the sender's clock may have a new offset)."""
+        self._min_age_ns = None
+        self._last_age_ns = None
+
+    def offer(self, clock_ns: int, stamp_ns: int) -> None:
+        age = int(clock_ns) - int(stamp_ns)
+        self._last_age_ns = age
+        if self._min_age_ns is None or age < self._min_age_ns:
+            self._min_age_ns = age
+        self.ages.add(age / 1e6)
+
+    @property
+    def backlog_ns(self) -> int | None:
+        """The newest message's age above the baseline (None before the first message)."""
+        if self._last_age_ns is None or self._min_age_ns is None:
+            return None
+        return self._last_age_ns - self._min_age_ns
+
+
+def rate_shortfall(rate_hz: float, expected_hz: float, min_fraction: float = 0.8) -> bool:
+    """Whether ``rate_hz`` taken in falls short of ``min_fraction`` of the ``expected_hz`` the stamps
+    say is sent (False when either is unknown: NaN or not positive)."""
+    if not (math.isfinite(rate_hz) and math.isfinite(expected_hz)) or expected_hz <= 0.0:
+        return False
+    return rate_hz < min_fraction * expected_hz
 
 
 def format_value(value: object) -> str:

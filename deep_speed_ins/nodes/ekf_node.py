@@ -114,7 +114,8 @@ class EkfNode(Node):
         self._odom_published = 0
         self._speed_msgs_in = 0
         self._speed_errors = 0
-        self._latency = LatencyStats()
+        self._latency = LatencyStats()  # node clock at publishing minus the IMU stamp of the row
+        self._processing = LatencyStats()  # from the IMU message's arrival to publishing
 
         filter_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         self._odom_pub = self.create_publisher(Odometry, "odom", 50)
@@ -164,7 +165,10 @@ class EkfNode(Node):
             if self._tf is not None:
                 self._send(self._tf.sendTransform, estimate_to_transform(estimate, frame, child))
             self._odom_published += 1
-            self._latency.add((time.monotonic_ns() - arrival_ns) / 1e6)
+            self._processing.add((time.monotonic_ns() - arrival_ns) / 1e6)
+            clock_ns = int(self.get_clock().now().nanoseconds)
+            if clock_ns > 0:  # sim time is 0 until /clock arrives
+                self._latency.add((clock_ns - estimate.t_ns) / 1e6)
         self._log_events()
 
     def _on_speed(self, msg: TwistWithCovarianceStamped) -> None:
@@ -208,6 +212,7 @@ class EkfNode(Node):
             "time_resets": counters["time_resets"],
             "non_finite_resets": non_finite_resets,
             **self._latency.summary("odom_latency"),
+            **self._processing.summary("odom_processing"),
         }
         for key in _REPORTED_FILTER_COUNTERS:
             values[f"filter_{key}"] = counters.get(f"ekf_{key}", 0)

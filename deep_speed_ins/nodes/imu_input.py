@@ -49,7 +49,14 @@ from sensor_msgs.msg import Imu
 
 from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.nodes.conversions import accel_msg_to_arrays, gyro_msg_to_arrays, imu_msg_to_arrays
-from deep_speed_ins.nodes.diagnostics import LEVEL_OK, LEVEL_WARN, RateMeter, make_status
+from deep_speed_ins.nodes.diagnostics import (
+    LEVEL_OK,
+    LEVEL_WARN,
+    RateMeter,
+    StampAge,
+    make_status,
+    rate_shortfall,
+)
 from deep_speed_ins.nodes.parameters import InputConfig
 
 __all__ = ["STREAM_REJECTION_COUNTERS", "ImuInput", "ImuSink", "MissingCounter", "sensor_qos"]
@@ -67,6 +74,10 @@ STREAM_REJECTION_COUNTERS: tuple[str, ...] = (
 
 _WARN_REJECTED_FRACTION = 0.1
 _WARN_MISSING_FRACTION = 0.1
+WARN_BACKLOG_S = 0.25
+"""Input taken in this far behind its stamps (above the smallest delay seen) is a backlog: WARN."""
+WARN_RATE_FRACTION = 0.8
+"""Input taken in at less than this fraction of the rate its stamps say is sent: WARN."""
 
 
 class MissingCounter:
@@ -251,6 +262,10 @@ class ImuInput:
         self._on_time_reset = on_time_reset
         self._time_resets = 0
         self._rate = RateMeter()
+        self._clock = node.get_clock()
+        self._arrival_clock_ns = 0
+        self._rejected_before = 0
+        self.stamp_age = StampAge()
         self._prev_rejected = 0
         self._prev_offers = 0
         self._prev_missing = 0
@@ -287,6 +302,8 @@ class ImuInput:
 
     def _arrived(self, topic: str, frame_id: str, t_ns: int) -> int:
         now = time.monotonic_ns()
+        self._arrival_clock_ns = int(self._clock.now().nanoseconds)
+        self._rejected_before = self._rejected_total()
         self.messages_in += 1
         self.messages_by_topic[topic] += 1
         self._missing[topic].offer(t_ns)
@@ -295,12 +312,21 @@ class ImuInput:
             self.frame_id = frame_id
         return now
 
+    def _rejected_total(self) -> int:
+        counters = self._stream.counters
+        return sum(counters[k] for k in STREAM_REJECTION_COUNTERS)
+
     def _after_push(self, arrival_ns: int, t_ns: int) -> None:
+        # The age of an accepted sample only (a rejected stamp, e.g. garbage far ahead, says nothing
+        # about the intake), and only once the node clock runs (sim time is 0 until /clock arrives).
+        if self._arrival_clock_ns > 0 and self._rejected_total() == self._rejected_before:
+            self.stamp_age.offer(self._arrival_clock_ns, t_ns)
         resets = self._stream.counters["time_resets"]
         if resets != self._time_resets:
             self._time_resets = resets
             for counter in self._missing.values():
                 counter.restart(t_ns)  # the other topic's next stamp starts its new epoch too
+            self.stamp_age.restart()
             self._on_time_reset()
         self._on_output(arrival_ns)
 
@@ -328,9 +354,14 @@ class ImuInput:
     def status(self, now_ns: int | None = None) -> tuple[int, dict[str, object], str]:
         """``(level, values, message)`` of the input for the diagnostics (call about once a period).
 
-        WARN when no message arrived for ``no_input_timeout_s`` (or none ever), when more than 10 %
-        of the offers since the last call were rejected, or when more than 10 % of the messages due since
-        the last call are missing (``imu_missing``).
+        WARN when no message arrived for ``no_input_timeout_s`` (or none ever), when the newest message
+        was taken in more than :data:`WARN_BACKLOG_S` later after its stamp than the quickest one
+        (``input_backlog_ms``: a backlog, the node cannot keep up), when the intake since the last call
+        fell below :data:`WARN_RATE_FRACTION` of the rate the stamps say is sent (``input_rate_hz``
+        against ``expected_rate_hz``), when more than 10 % of the offers since the last call were
+        rejected, or when more than 10 % of the messages due since the last call are missing
+        (``imu_missing``). ``input_age_*_ms``: the node clock at receipt minus the stamp (a latency
+        where the sender's clock and the node's agree).
         """
         now = time.monotonic_ns() if now_ns is None else now_ns
         with self.lock:
@@ -341,6 +372,8 @@ class ImuInput:
             missing_by_topic = {topic: c.missing for topic, c in self._missing.items()}
             pauses = sum(c.pauses for c in self._missing.values())
             periods = [c.period_ns for c in self._missing.values() if c.period_ns is not None]
+            backlog_ns = self.stamp_age.backlog_ns
+            ages = self.stamp_age.ages.summary("input_age")
         rejected = sum(counters[k] for k in STREAM_REJECTION_COUNTERS)
         offers = counters["gyro_in"] + counters["accel_in"] if len(self.topics) == 2 else counters["gyro_in"]
         prev_rejected, prev_offers = self._prev_rejected, self._prev_offers
@@ -348,10 +381,15 @@ class ImuInput:
         prev_missing, prev_messages = self._prev_missing, self._prev_messages
         self._prev_missing = sum(missing_by_topic.values())
         self._prev_messages = messages
+        rate_hz = self._rate.rate_hz(messages, now)
+        expected_hz = sum(1e9 / p for p in periods) if len(periods) == len(self.topics) else math.nan
         values: dict[str, object] = {
             "topics": ", ".join(self._node.resolve_topic_name(t) for t in self.topics),
             "messages_in": messages,
-            "input_rate_hz": self._rate.rate_hz(messages, now),
+            "input_rate_hz": rate_hz,
+            "expected_rate_hz": expected_hz,
+            "input_backlog_ms": math.nan if backlog_ns is None else backlog_ns / 1e6,
+            **ages,
             "frame_id": self.frame_id,
             "rejected_total": rejected,
         }
@@ -375,6 +413,20 @@ class ImuInput:
         values["seconds_since_last_message"] = idle_s
         if now - last > timeout_ns:
             return LEVEL_WARN, values, f"no IMU input for {idle_s:.1f} s"
+        if backlog_ns is not None and backlog_ns > WARN_BACKLOG_S * 1e9:
+            return (
+                LEVEL_WARN,
+                values,
+                f"IMU input {backlog_ns / 1e9:.2f} s behind its stamps (a backlog: not keeping up)",
+            )
+        # Judged over a whole period of flowing input: messages before the last report, one just now.
+        flowing = prev_messages > 0 and idle_s * expected_hz < 2.0
+        if flowing and rate_shortfall(rate_hz, expected_hz, WARN_RATE_FRACTION):
+            return (
+                LEVEL_WARN,
+                values,
+                f"IMU input taken in at {rate_hz:.0f} of {expected_hz:.0f} messages/s sent",
+            )
         new_offers = offers - prev_offers
         if new_offers > 0 and (rejected - prev_rejected) > _WARN_REJECTED_FRACTION * new_offers:
             return (

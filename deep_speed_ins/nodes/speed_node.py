@@ -96,7 +96,8 @@ class SpeedNode(Node):
         self._errors_reported = 0
         self._dropped_reported = 0
         self._last_window_end_ns: int | None = None
-        self._latency = LatencyStats()
+        self._latency = LatencyStats()  # from the window's last IMU message's arrival to publishing
+        self._speed_latency = LatencyStats()  # node clock at publishing minus the window end
         self._model_time = LatencyStats()
 
         intake_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
@@ -171,6 +172,9 @@ class SpeedNode(Node):
                 self._speeds_published += 1
                 self._last_window_end_ns = measurement.t_end_ns
                 self._latency.add((time.monotonic_ns() - queued.arrival_ns) / 1e6)
+                clock_ns = int(self.get_clock().now().nanoseconds)
+                if clock_ns > 0:  # sim time is 0 until /clock arrives
+                    self._speed_latency.add((clock_ns - measurement.t_end_ns) / 1e6)
 
     # ------------------------------------------------------------------------------------- diagnostics
 
@@ -188,6 +192,7 @@ class SpeedNode(Node):
             "inference_errors": self._inference_errors,
             "speeds_non_finite": self._pipeline.counters["speeds_non_finite"],
             **self._latency.summary("inference_latency"),
+            **self._speed_latency.summary("speed_latency"),
             **self._model_time.summary("model_time"),
         }
         if self._last_window_end_ns is not None:
