@@ -581,7 +581,21 @@ def test_forward_jump_is_a_gap_and_a_looped_bag_resets_the_filter(fallback_run: 
 
 
 def test_ekf_node_does_not_import_torch() -> None:
-    code = "import sys, deep_speed_ins.nodes.ekf_node; print('torch' in sys.modules)"
+    """Nor anything else it does not use (memory: issue #14): plotting, the simulator, the smoother's
+    gtsam and scipy, rosbags (the nodes take only the message layouts from bags.messages)."""
+    unused = (
+        "torch",
+        "matplotlib",
+        "gtsam",
+        "scipy",
+        "rosbags",
+        "deep_speed_ins.sim",
+        "deep_speed_ins.speed",
+    )
+    code = (
+        "import sys, deep_speed_ins.nodes.ekf_node; "
+        f"print([m for m in sys.modules if m.split('.')[0] in {unused!r} or m.startswith({unused!r})])"
+    )
     out = subprocess.run(
         [sys.executable, "-c", code],
         cwd=REPO_ROOT,
@@ -590,7 +604,7 @@ def test_ekf_node_does_not_import_torch() -> None:
         text=True,
         check=True,
     )
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "[]"
 
 
 BAD_EKF_PARAMS: list[tuple[dict[str, object], str]] = [

@@ -47,12 +47,10 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.units import NS_PER_S
@@ -160,6 +158,9 @@ ACCEL_FIELDS = {MSGTYPE_ACCEL_STAMPED: slice(0, 3), MSGTYPE_VECTOR3_STAMPED: sli
 GYRO_FIELDS = {MSGTYPE_TWIST_STAMPED: slice(3, 6), MSGTYPE_VECTOR3_STAMPED: slice(0, 3)}
 """Where a gyroscope sample sits in the fields: ``twist.angular`` or ``vector``."""
 
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Typestore
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 Message = Any  # a rosbags message dataclass instance
@@ -167,7 +168,10 @@ Message = Any  # a rosbags message dataclass instance
 
 @functools.cache
 def typestore() -> Typestore:
-    """The ROS 2 Jazzy type store (created once)."""
+    """The ROS 2 Jazzy type store (created once; rosbags is imported here, so the nodes, which use only
+    the layouts, never load it)."""
+    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+
     return get_typestore(Stores.ROS2_JAZZY)
 
 
