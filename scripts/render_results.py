@@ -362,7 +362,7 @@ def _method_notes(cfg: dict[str, Any]) -> list[str]:
             f"{cfg['initial_yaw_sigma_rad']:g} rad, so the fixes can correct it)."
         ),
         (
-            "* **Path experiment** (`smoother.reconstruct_path`): forward EKF with ZUPTs, fixes every "
+            "* **Path experiment** (`fix_point.reconstruct_path`): forward EKF with ZUPTs, fixes every "
             f"{cfg['fix_interval_s']:g} s at"
         ),
         "  valid ground-truth instants (not inside ground-truth gaps or tracking-loss jumps), the batch",

@@ -15,8 +15,9 @@ from deep_speed_ins.ekf import smoother_graph
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.records import ForwardRecord, SpeedMeasurement
-from deep_speed_ins.ekf.smoother import SmoothedTrajectory, reconstruct_path, rts_smooth
+from deep_speed_ins.ekf.smoother import SmoothedTrajectory, rts_smooth
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.evaluation.fix_point import reconstruct_path
 from deep_speed_ins.geometry import quat_exp, quat_from_rotmat, quat_to_rotmat
 from deep_speed_ins.sim.simulator import MODE_STANDING, ImuNoiseConfig, SimConfig, SimRecording, simulate
 

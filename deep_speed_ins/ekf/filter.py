@@ -73,7 +73,7 @@ def _as_vec(name: str, value: ArrayLike, shape: tuple[int, ...]) -> FloatArray:
 class InsEkf:
     """The error-state EKF (module docstring); see :class:`EkfConfig` for every parameter.
 
-    ``record=True`` stores the forward pass (:attr:`record`) for the RTS smoother; samples are then
+    ``record=True`` stores the forward pass (:attr:`record`) for the smoothers; samples are then
     processed one by one (slower, same results).
 
     Speed measurements (``on_speed``, mode ``cnn``) are handled by time:
@@ -516,6 +516,7 @@ class InsEkf:
                 self._scratch(layout.SCRATCH_X_PRIOR),
                 self._scratch(layout.SCRATCH_P_PRIOR),
                 self._scratch(layout.SCRATCH_F),
+                still=bool(self._istate[layout.ISTATE_STILL]),
             )
         if st & layout.FLAG_CLONE:
             self._take_snapshot(int(self._istate[layout.ISTATE_TIME_NS]), seq)

@@ -1,4 +1,5 @@
-"""The EKF's records: measurements in, results and estimates out, and the forward-pass record."""
+"""The EKF's records: measurements in, results and estimates out, the forward-pass record and what the
+smoothers take (:class:`ForwardPass`)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from deep_speed_ins.ekf.layout import CORE_DIM, NOMINAL_DIM, ErrorState, Nominal
 from deep_speed_ins.geometry import quat_to_rotmat
 
 __all__ = [
+    "ForwardPass",
     "ForwardRecord",
     "MeasurementResult",
     "OdometryEstimate",
@@ -200,9 +202,10 @@ class ForwardRecord:
 
     Step ``k`` (0 = initialisation, then one per used IMU sample): time ``t_ns[k]``, nominal core
     prior/posterior (16,), core covariance prior (after propagation, before any update) and posterior
-    (after every update at that sample) (15, 15), and the transition ``F[k]`` (15, 15) from step
-    ``k - 1`` to ``k`` (identity for a gap). Covariances are stored packed (upper triangle) and ``F``
-    without its constant bias rows: about 3.3 kB per step (20 MB per minute at 100 Hz).
+    (after every update at that sample) (15, 15), the transition ``F[k]`` (15, 15) from step
+    ``k - 1`` to ``k`` (identity for a gap), and the still detector's decision at that sample
+    (``still[k]``; False at the initialisation). Covariances are stored packed (upper triangle) and
+    ``F`` without its constant bias rows: about 3.3 kB per step (20 MB per minute at 100 Hz).
     """
 
     def __init__(self) -> None:
@@ -214,22 +217,25 @@ class ForwardRecord:
         self._p_prior = np.zeros((0, _TRIU[0].shape[0]))
         self._p_post = np.zeros((0, _TRIU[0].shape[0]))
         self._f = np.zeros((0, _F_ROWS, CORE_DIM))
+        self._still = np.zeros(0, dtype=np.bool_)
 
     def __len__(self) -> int:
         return self._n
 
     def _grow(self) -> None:
         cap = max(1024, 2 * self._cap)
-        for name in ("_t", "_x_prior", "_x_post", "_p_prior", "_p_post", "_f"):
+        for name in ("_t", "_x_prior", "_x_post", "_p_prior", "_p_post", "_f", "_still"):
             old = getattr(self, name)
             new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
             new[: self._n] = old[: self._n]
             setattr(self, name, new)
         self._cap = cap
 
-    def append_step(self, t_ns: int, x_prior: FloatArray, p_prior: FloatArray, f: FloatArray) -> None:
-        """Append a step: its prior (16,), (15, 15) (also its posterior until :meth:`set_posterior`) and
-        its transition ``F`` (15, 15)."""
+    def append_step(
+        self, t_ns: int, x_prior: FloatArray, p_prior: FloatArray, f: FloatArray, *, still: bool = False
+    ) -> None:
+        """Append a step: its prior (16,), (15, 15) (also its posterior until :meth:`set_posterior`),
+        its transition ``F`` (15, 15) and the still decision at its sample."""
         if self._n == self._cap:
             self._grow()
         k = self._n
@@ -237,6 +243,7 @@ class ForwardRecord:
         self._x_prior[k] = x_prior
         self._p_prior[k] = _pack_cov(p_prior)
         self._f[k] = f[:_F_ROWS]
+        self._still[k] = still
         self._x_post[k] = x_prior
         self._p_post[k] = self._p_prior[k]
         self._n += 1
@@ -254,6 +261,11 @@ class ForwardRecord:
     def t_ns(self) -> IntArray:
         """Step times (n,)."""
         return self._t[: self._n].copy()
+
+    @property
+    def still(self) -> NDArray[np.bool_]:
+        """The still detector's decision at each step (n,)."""
+        return self._still[: self._n].copy()
 
     @property
     def x_prior(self) -> FloatArray:
@@ -278,3 +290,21 @@ class ForwardRecord:
         F = np.eye(CORE_DIM)
         F[:_F_ROWS] = self._f[k]
         return F
+
+
+@dataclass(frozen=True, eq=False)
+class ForwardPass:
+    """What the smoothers need from a forward filter run (``InsEkf(record=True)``), one row per record
+    step (n rows); made by :func:`deep_speed_ins.evaluation.forward.forward_pass`.
+
+    record: the filter's record; imu (n, 6) the raw ``[gyro, accel]`` sample of each step (step 0:
+    the sample the filter started at); still (n,) the still detector's decision at each step
+    (``record.still``); fixes: (step, position (3,), covariance (3, 3)) of every fix the filter
+    applied; speeds: the speeds handed to the filter (mode ``cnn``).
+    """
+
+    record: ForwardRecord
+    imu: FloatArray
+    still: NDArray[np.bool_]
+    fixes: list[tuple[int, FloatArray, FloatArray]]
+    speeds: list[SpeedMeasurement]

@@ -1,7 +1,9 @@
 """Smoothing of a recorded IMU pass with window speeds, ZUPTs and position fixes: the fix-point experiment.
 
-:func:`reconstruct_path` runs the forward :class:`~deep_speed_ins.ekf.filter.InsEkf` (its states are the
-``filtered_*`` fields and the starting point), then smooths with one of two methods:
+:func:`smooth` takes a forward pass of the :class:`~deep_speed_ins.ekf.filter.InsEkf` (a
+:class:`~deep_speed_ins.ekf.records.ForwardPass`: its record's states are the ``filtered_*`` fields and
+the starting point; the evaluation makes it through the odometry pipeline of replay and ``ekf_node``,
+:func:`deep_speed_ins.evaluation.forward.forward_pass`), then smooths with one of two methods:
 
 ``batch`` (default): the maximum a-posteriori trajectory of the filter's measurement model, a
 nonlinear least-squares problem solved by Levenberg-Marquardt over a factor graph (gtsam 4.3,
@@ -80,28 +82,28 @@ updates (which couple the present to past positions) is carried backwards wrongl
 speeds, the worse (real advio-20: 4.4 m path RMSE with ground-truth speeds, 0.56 m with the constant
 pseudo-speed; the batch smoother: 0.23 m and 0.32 m, 0.28 m with the CNN speeds).
 
-:func:`reconstruct_path` reproduces the fix-point experiment of Cortés et al. (MLSP 2018): speeds and
-position fixes (ground truth every 17 s in the paper), then the smoother.
+:func:`deep_speed_ins.evaluation.fix_point.reconstruct_path` reproduces the fix-point experiment of
+Cortés et al. (MLSP 2018): speeds and position fixes (ground truth every 17 s in the paper), the forward
+passes, then :func:`smooth`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
-from deep_speed_ins.ekf.forward_pass import forward_pass
+from deep_speed_ins.ekf.config import EkfConfig
 from deep_speed_ins.ekf.layout import Nominal, boxminus, boxplus
-from deep_speed_ins.ekf.records import ForwardRecord, SpeedMeasurement
+from deep_speed_ins.ekf.records import ForwardPass, ForwardRecord
 from deep_speed_ins.ekf.smoother_graph import batch_smooth
 from deep_speed_ins.errors import ConfigError
 
-__all__ = ["SmoothedTrajectory", "reconstruct_path", "rts_smooth"]
+__all__ = ["HUBER_K", "SmoothedTrajectory", "check_options", "rts_smooth", "smooth"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -178,99 +180,51 @@ def rts_smooth(record: ForwardRecord) -> SmoothedTrajectory:
     return _trajectory(record.t_ns, xs, ps, x_post)
 
 
-def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
-    t_ns: ArrayLike,
-    gyro_rad_s: ArrayLike,
-    accel_mps2: ArrayLike,
-    speeds: Sequence[SpeedMeasurement],
-    fix_t_ns: ArrayLike,
-    fix_position_m: ArrayLike,
-    config: EkfConfig | None = None,
-    *,
-    fix_sigma_m: float = 0.1,
-    gate_fixes: bool = False,
-    initial_position_m: ArrayLike | None = None,
-    initial_velocity_mps: ArrayLike | None = None,
-    initial_orientation_wxyz: ArrayLike | None = None,
-    initial_covariance: ArrayLike | None = None,
-    method: Literal["batch", "rts"] = "batch",
-    robust_k: float | None = HUBER_K,
-) -> SmoothedTrajectory:
-    """Forward pass (IMU, speeds, position fixes) plus smoothing: the fix-point experiment.
-
-    Args:
-        t_ns: (n,) grid IMU stamps; gyro_rad_s, accel_mps2: (n, 3).
-        speeds: window speeds, each applied when the IMU reaches its ``t_end_ns`` (on time).
-        fix_t_ns: (m,) fix times; fix_position_m: (m, 3) navigation-frame positions, each applied with
-            covariance ``fix_sigma_m^2 I`` after the first IMU sample at or after its time.
-        config: filter configuration (default :class:`EkfConfig`).
-        fix_sigma_m: standard deviation of each fix; gate_fixes: whether the fixes are Mahalanobis-gated
-            (off by default: in the experiment they are ground truth, to be trusted); the smoother uses
-            the fixes the filter applied.
-        initial_position_m, initial_velocity_mps, initial_orientation_wxyz, initial_covariance (15, 15):
-            with ``initial_orientation_wxyz`` the filter starts at ``t_ns[0]`` from that pose (position
-            default: the first fix if it is at ``t_ns[0]``, else the origin; velocity default zero).
-            Without it, the filter initialises from the first still interval, in its own frame
-            (``config.initial_yaw_rad``, origin at the start): the fixes must then be in that frame.
-        method: ``batch`` (the exact smoother) or ``rts`` (the approximate core RTS); module docstring.
-        robust_k: method ``batch``: Huber threshold (whitened residual norm) on the measurements the
-            filter gates: speeds, speed-ZUPTs and ZUPTs (default :data:`HUBER_K`); None for plain
-            least squares.
-
-    Returns:
-        The smoothed trajectory, one row per used IMU sample (with ``initial_orientation_wxyz`` the
-        first row is ``t_ns[0]``; otherwise the first row is the sample the filter started at).
+def check_options(method: str, robust_k: float | None) -> None:
+    """Validate :func:`smooth`'s ``method`` and ``robust_k`` (callers check before their forward passes).
 
     Raises:
-        ConfigError: for inconsistent or too short inputs, or a filter that never initialised.
+        ConfigError: for an unknown method or a ``robust_k`` that is not positive.
     """
-    t = np.asarray(t_ns, dtype=np.int64)
-    g = np.asarray(gyro_rad_s, dtype=np.float64)
-    a = np.asarray(accel_mps2, dtype=np.float64)
-    ft = np.asarray(fix_t_ns, dtype=np.int64).reshape(-1)
-    fp = np.asarray(fix_position_m, dtype=np.float64).reshape(-1, 3)
-    if ft.shape[0] != fp.shape[0]:
-        raise ConfigError(f"fix_t_ns ({ft.shape[0]}) and fix_position_m ({fp.shape[0]}) differ in length")
-    if t.ndim != 1 or t.shape[0] < 2:
-        raise ConfigError("reconstruct_path needs at least 2 IMU samples")
-    if g.shape != (t.shape[0], 3) or a.shape != (t.shape[0], 3):
-        raise ConfigError(f"gyro and accel must have shape ({t.shape[0]}, 3), got {g.shape} and {a.shape}")
-    if not (np.isfinite(fix_sigma_m) and fix_sigma_m > 0.0):
-        raise ConfigError(f"fix_sigma_m must be positive, got {fix_sigma_m!r}")
     if method not in ("batch", "rts"):
         raise ConfigError(f"method must be batch or rts, got {method!r}")
     if robust_k is not None and not (math.isfinite(robust_k) and robust_k > 0.0):
         raise ConfigError(f"robust_k must be positive or None, got {robust_k!r}")
-    cfg = replace(config if config is not None else EkfConfig(), gate_fix=gate_fixes)
-    initial = None
-    if initial_orientation_wxyz is not None:
-        if initial_position_m is not None:
-            p0 = np.asarray(initial_position_m, dtype=np.float64)
-        elif ft.shape[0] > 0 and ft[0] == t[0]:
-            p0 = fp[0]
-        else:
-            p0 = np.zeros(3)
-        v0 = (
-            np.zeros(3)
-            if initial_velocity_mps is None
-            else np.asarray(initial_velocity_mps, dtype=np.float64)
-        )
-        initial = (p0, v0, np.asarray(initial_orientation_wxyz, dtype=np.float64), initial_covariance)
-    fix_cov = np.eye(3) * fix_sigma_m**2
-    fw = forward_pass(t, g, a, speeds, ft, fp, cfg, fix_cov, initial)
+
+
+def smooth(
+    fw: ForwardPass,
+    config: EkfConfig,
+    *,
+    method: Literal["batch", "rts"] = "batch",
+    robust_k: float | None = HUBER_K,
+    other_starts: Sequence[FloatArray] = (),
+) -> SmoothedTrajectory:
+    """Smooth the forward pass ``fw`` of the filter ``config`` (module docstring).
+
+    Args:
+        fw: the forward pass (the filter's record, every step's IMU sample and still decision, the
+            fixes it applied, the speeds it was given).
+        config: the filter that made it.
+        method: ``batch`` (the exact smoother) or ``rts`` (the approximate core RTS).
+        robust_k: method ``batch``: Huber threshold (whitened residual norm) on the measurements the
+            filter gates: speeds, speed-ZUPTs and ZUPTs (default :data:`HUBER_K`); None for plain
+            least squares.
+        other_starts: method ``batch``: further starting trajectories (n, 16) for Levenberg-Marquardt,
+            tried before the filter's own states (the one with the lower cost is kept), e.g. the
+            filter run without speeds (:func:`deep_speed_ins.evaluation.fix_point.reconstruct_path`).
+
+    Returns:
+        The smoothed trajectory, one row per record step.
+
+    Raises:
+        ConfigError: for bad options or an empty forward pass.
+    """
+    check_options(method, robust_k)
     if len(fw.record) == 0:
-        raise ConfigError("reconstruct_path: the filter never initialised (no still interval?)")
+        raise ConfigError("smooth: the forward pass is empty (was the filter initialised?)")
     if method == "rts":
         return rts_smooth(fw.record)
-    starts = []
-    if cfg.speed_mode != SpeedMode.NONE:
-        # Another start first: the filter without speeds. With tight speeds the filter can end up far
-        # from the optimum (its one-shot linearisations, known overconfidence), in another basin
-        # (real advio-20, ground-truth speeds: 1.2 m path RMSE from it, 0.28 m from this start).
-        plain = forward_pass(t, g, a, [], ft, fp, replace(cfg, speed_mode=SpeedMode.NONE), fix_cov, initial)
-        if np.array_equal(plain.record.t_ns, fw.record.t_ns):
-            starts.append(plain.record.x_post)
-        del plain
-    starts.append(fw.record.x_post)
-    xs, cov = batch_smooth(fw, cfg, robust_k, starts)
+    starts = [*other_starts, fw.record.x_post]
+    xs, cov = batch_smooth(fw, config, robust_k, starts)
     return _trajectory(fw.record.t_ns, xs, cov, fw.record.x_post)

@@ -13,8 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
-from deep_speed_ins.ekf.forward_pass import ForwardPass
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import ForwardPass, SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
     quat_conj,

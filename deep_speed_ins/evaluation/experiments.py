@@ -10,8 +10,10 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   :class:`~deep_speed_ins.imu.stream.ImuStream` onto the 100 Hz grid, the filter started from the
   ground truth at the first sample the ground truth covers, position fixes sampled from the ground
   truth every ``fix_interval_s`` (17 s), speeds ``none`` / ``constant`` / ``cnn`` (CNN speeds from every
-  window, delivered at their ``t_end``; ``oracle``: the ground-truth window speeds), then the batch
-  smoother of the filter's measurement model (:func:`deep_speed_ins.ekf.smoother.reconstruct_path`).
+  window, delivered at their ``t_end``; ``oracle``: the ground-truth window speeds), the filter's
+  forward pass through the :class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline` of replay and
+  ``ekf_node`` (:func:`deep_speed_ins.evaluation.forward.forward_pass`), then the batch smoother of the
+  filter's measurement model (:func:`deep_speed_ins.evaluation.fix_point.reconstruct_path`).
   ``path_rmse_m``: RMSE of the 3-D position error of the smoothed track over every grid sample with
   valid ground truth. ZUPTs stay on in all three modes (they are part of the filter);
   ``ins_only`` is mode ``none`` with the ZUPTs off as well, the paper's pure-INS baseline, and
@@ -23,10 +25,12 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   any speed model can give this filter. It needs no model.
 * **dead reckoning**: the forward filter alone (mode ``cnn``, no fixes), run by the
   :class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline` of replay and ``ekf_node`` (its fallback
-  pseudo-speed off; each speed given once the filter has reached its window end), from the same initial
-  state: the final position error, the same as a percentage of the ground-truth distance travelled, and
-  the ATE (RMSE of the 3-D position error; translation aligned at the start by construction, yaw aligned
-  only at the start, see below; no best-fit rotation over the whole track, which would hide drift).
+  pseudo-speed off; each speed given once the filter has reached its window end, by the same loop as
+  the path experiment's forward pass, :func:`deep_speed_ins.evaluation.forward.run_on_time`), from the
+  same initial state: the final position error, the same as a percentage of the ground-truth distance
+  travelled, and the ATE (RMSE of the 3-D position error; translation aligned at the start by
+  construction, yaw aligned only at the start, see below; no best-fit rotation over the whole track,
+  which would hide drift).
   ``dead_reckoning_oracle``: the same with the oracle speeds (its own start-yaw alignment).
 
 Initial state. The ground-truth orientations of ADVIO/Aalto are not in the IMU frame (see
@@ -68,6 +72,7 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EXTRA_PATH_MODES, PATH_MODES, EvalConfig
+from deep_speed_ins.evaluation.forward import ROWS_RATE_HZ, run_on_time
 from deep_speed_ins.evaluation.recordings import (
     InitialState,
     Recording,
@@ -107,10 +112,6 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 Log = Callable[[str], None]
-
-_ROWS_RATE_HZ = 1.0
-"""Odometry rows the dead reckoning's pipeline makes (unused: positions are read right after each
-speed), kept few."""
 
 
 # ------------------------------------------------------------------------------------------ speeds
@@ -287,28 +288,21 @@ def _forward(
 ) -> tuple[I64, F64, dict[str, int]]:
     """Forward filter from ``init`` through an :class:`~deep_speed_ins.pipeline.odometry.OdometryPipeline`
     (the replay's and ``ekf_node``'s, without the fallback pseudo-speed: these speeds are all there are):
-    positions ``(k, 3)`` right after every speed (given when the filter has reached its window end)
-    and at the end, and the filter's counters."""
+    positions ``(k, 3)`` right after every speed (given right after the first sample at or after its
+    window end, :func:`~deep_speed_ins.evaluation.forward.run_on_time`) and at the end, and the
+    filter's counters."""
     t = rec.imu_t_ns[init.start : init.stop]
-    g = rec.gyro_rad_s[init.start : init.stop]
-    a = rec.accel_mps2[init.start : init.stop]
-    pipe = OdometryPipeline(stream, cfg, speed_timeout_s=None, publish_rate_hz=_ROWS_RATE_HZ)
+    samples = ImuSamples(t, rec.gyro_rad_s[init.start : init.stop], rec.accel_mps2[init.start : init.stop])
+    pipe = OdometryPipeline(stream, cfg, speed_timeout_s=None, publish_rate_hz=ROWS_RATE_HZ)
     pipe.initialize(int(t[0]), np.array(init.position_m), velocity_mps, init.orientation_wxyz())
     use = [m for m in speeds if t[0] < m.t_end_ns <= t[-1]]
     out_t = np.empty(len(use) + 2, dtype=np.int64)
     out_p = np.empty((len(use) + 2, 3))
     out_t[0], out_p[0] = t[0], np.array(init.position_m)
-    i, k = 1, 1
-    for m in use:
-        j = int(np.searchsorted(t, m.t_end_ns, side="right"))
-        if j > i:
-            pipe.process_grid(ImuSamples(t[i:j], g[i:j], a[i:j]))
-            i = j
-        pipe.push_speed(m)
+    k = 1
+    for _ in run_on_time(pipe, samples, 1, use):
         out_t[k], out_p[k] = pipe.ekf.t_ns, pipe.ekf.estimate().position_m
         k += 1
-    if i < t.shape[0]:
-        pipe.process_grid(ImuSamples(t[i:], g[i:], a[i:]))
     out_t[k], out_p[k] = pipe.ekf.t_ns, pipe.ekf.estimate().position_m
     counters = {key.removeprefix("ekf_"): v for key, v in pipe.counters.items() if key.startswith("ekf_")}
     return out_t[: k + 1], out_p[: k + 1], counters
@@ -377,7 +371,7 @@ def path_experiment(
 ) -> PathResult:
     """The fix-point experiment for one speed ``mode`` (:data:`PATH_MODES`, :data:`EXTRA_PATH_MODES`);
     ``speeds`` are used by the modes the filter runs as ``cnn`` (``cnn``, ``cnn_no_gate``, ``oracle``)."""
-    from deep_speed_ins.ekf.smoother import reconstruct_path  # noqa: PLC0415
+    from deep_speed_ins.evaluation.fix_point import reconstruct_path  # noqa: PLC0415
 
     if mode not in PATH_MODES + EXTRA_PATH_MODES:
         raise ConfigError(f"mode must be one of {PATH_MODES + EXTRA_PATH_MODES}, got {mode!r}")

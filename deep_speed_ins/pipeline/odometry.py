@@ -1,9 +1,10 @@
 """The odometry chain (no rclpy, no torch): IMU -> :class:`~deep_speed_ins.imu.stream.ImuStream` grid
 samples -> :class:`~deep_speed_ins.ekf.filter.InsEkf`; speed measurements in; :class:`OdometryBatch` es out.
 
-``ekf_node``, ``deep-speed-ins replay`` and the evaluation's dead reckoning run
-:class:`OdometryPipeline`, so a bag replayed offline, the same bag played into the node and a recording
-evaluated are processed by the same code. IMU input (per sample or batch, one combined stream or split
+``ekf_node``, ``deep-speed-ins replay`` and the evaluation (its dead reckoning and the forward pass of
+its fix-point experiment, :mod:`deep_speed_ins.evaluation.forward`) run :class:`OdometryPipeline`, so a
+bag replayed offline, the same bag played into the node and a recording evaluated are processed by the
+same code. IMU input (per sample or batch, one combined stream or split
 gyro/accel, the device-to-body rotation): :mod:`deep_speed_ins.pipeline.input`; the speeds usually come
 from :class:`~deep_speed_ins.pipeline.speed.SpeedPipeline`.
 
@@ -37,6 +38,11 @@ Clock resets
     pushed IMU stamp but no later than that old stamp (plus a window) is an old epoch's speed still in
     flight and is refused as stale. Otherwise a speed ahead of the IMU (the IMU topic lags) is held, at
     most ``max_held`` of them. A non-finite filter state also resets the filter.
+
+Position fixes (:meth:`OdometryPipeline.push_fix`; the evaluation's fix-point experiment)
+    Given to the filter at once, under its rule (:meth:`~deep_speed_ins.ekf.filter.InsEkf.on_position_fix`:
+    applied after the first sample at or after the fix time; late: by rollback). The evaluation pushes
+    each fix once the filter has reached it.
 
 Odometry
     One :class:`OdometryBatch` row per processed grid sample once the filter is initialised, or, with
@@ -214,7 +220,8 @@ class _HeldSpeed:
     the clock epochs (held speeds of an old epoch are dropped at a backward jump) and bounds the batch
     runs (:meth:`OdometryPipeline._batch_run_end`). So the filter's own hold is never used by the
     pipeline (every speed it passes on ends at or before the filter's newest sample); it serves callers
-    that drive :class:`~deep_speed_ins.ekf.filter.InsEkf` directly (the smoother's forward pass, fixes).
+    that drive :class:`~deep_speed_ins.ekf.filter.InsEkf` directly, and a position fix pushed ahead of
+    the IMU (:meth:`OdometryPipeline.push_fix`).
     """
 
     t_end_ns: int
@@ -235,6 +242,8 @@ class OdometryPipeline(BodyFrameInput):
         device_to_body_rpy_rad: fixed device-to-body rotation applied to every input vector.
         max_held: speeds held for the future at most (the oldest is dropped and counted beyond).
         max_events: events kept for :meth:`pop_events` at most (older ones are dropped; counters stay).
+        record: keep the filter's forward-pass record (``InsEkf(record=True)``, :attr:`InsEkf.record`)
+            for the smoothers (the evaluation's fix-point experiment); same results, more memory.
 
     Counters (:attr:`counters`): ``samples`` (grid samples processed), ``odometry_out``, ``time_resets``,
     ``speeds_in``, ``speeds_held``, ``speeds_dropped_stale`` (an old epoch's, after a clock reset),
@@ -256,6 +265,7 @@ class OdometryPipeline(BodyFrameInput):
         device_to_body_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
         max_held: int = _DEFAULT_MAX_HELD,
         max_events: int = 256,
+        record: bool = False,
     ) -> None:
         if not isinstance(stream_config, ImuStreamConfig):
             raise ConfigError(f"stream_config must be an ImuStreamConfig, got {type(stream_config).__name__}")
@@ -298,7 +308,7 @@ class OdometryPipeline(BodyFrameInput):
             ImuStream(stream_config, emit_samples=True, emit_windows=False), device_to_body_rpy_rad
         )
         self._ekf_config = ekf_config
-        self._ekf = InsEkf(ekf_config)
+        self._ekf = InsEkf(ekf_config, record=record)
         self._cnn = ekf_config.speed_mode == SpeedMode.CNN
         self._watchdog_on = self._cnn and speed_timeout_s is not None  # the fallback may start
         self._timeout_ns = 0 if speed_timeout_s is None else round(float(speed_timeout_s) * NS_PER_S)
@@ -388,15 +398,22 @@ class OdometryPipeline(BodyFrameInput):
     # ---- input ----
 
     def initialize(
-        self, t_ns: int, position_m: ArrayLike, velocity_mps: ArrayLike, orientation_wxyz: ArrayLike
+        self,
+        t_ns: int,
+        position_m: ArrayLike,
+        velocity_mps: ArrayLike,
+        orientation_wxyz: ArrayLike,
+        *,
+        covariance: ArrayLike | None = None,
     ) -> None:
         """Start the filter at grid instant ``t_ns`` from a given state (position (3,), navigation
-        velocity (3,), ``q_nb`` (4,); :meth:`~deep_speed_ins.ekf.filter.InsEkf.initialize`) instead of
-        the still interval; the evaluation starts from the ground truth. Samples processed afterwards
-        must be later than ``t_ns``."""
+        velocity (3,), ``q_nb`` (4,), optionally its covariance (15, 15);
+        :meth:`~deep_speed_ins.ekf.filter.InsEkf.initialize`) instead of the still interval; the
+        evaluation starts from the ground truth. Samples processed afterwards must be later than
+        ``t_ns``."""
         t = int(t_ns)
         self._on_stamps_pushed(np.array([t], dtype=np.int64))
-        self._ekf.initialize(t, position_m, velocity_mps, orientation_wxyz)
+        self._ekf.initialize(t, position_m, velocity_mps, orientation_wxyz, covariance=covariance)
         self._t_last = t
         self._events.append(PipelineEvent(t, "initialized", "initialised from a given state"))
 
@@ -459,6 +476,11 @@ class OdometryPipeline(BodyFrameInput):
             self._counts["speeds_held"] += 1
             return MeasurementResult(False, "held_until_imu_reaches_it", pending=True)
         return self._apply_speed(measurement, self._t_last)
+
+    def push_fix(self, t_ns: int, position_m: ArrayLike, covariance_m2: ArrayLike) -> MeasurementResult:
+        """A navigation-frame position fix (3,) with covariance (3, 3) at ``t_ns``, given to the filter
+        at once (module docstring; counted by the filter: ``ekf_fix_in``, ``ekf_fix_rejected_*``, ...)."""
+        return self._ekf.on_position_fix(t_ns, position_m, covariance_m2)
 
     def _apply_speed(self, m: SpeedMeasurement, now_ns: int) -> MeasurementResult:
         result = self._ekf.on_speed(m)
