@@ -8,6 +8,8 @@ raised: the stream and the filter reject and count them.
 from __future__ import annotations
 
 __all__ = [
+    "PROG_ENV",
+    "READY_FILE_ENV",
     "BagError",
     "ConfigError",
     "DataError",
@@ -34,3 +36,12 @@ class DataError(DeepSpeedInsError):
 
 class BagError(DeepSpeedInsError):
     """A bag is unreadable, corrupt, truncated, or lacks the topics asked for."""
+
+
+PROG_ENV = "DEEP_SPEED_INS_PROG"
+"""Environment variable naming the program in a refused start-up's one error line (``deep-speed-ins
+run`` sets it for its two node processes); unset, a node names itself."""
+
+READY_FILE_ENV = "DEEP_SPEED_INS_READY_FILE"
+"""Environment variable with a path a node creates once it has started (``deep-speed-ins run`` waits for
+both before it shows their output, so a refused start-up prints only its error line)."""

@@ -64,7 +64,19 @@ def test_run_starts_both_nodes_that_talk_and_stops_cleanly(tmp_path: Path) -> No
         speeds = tester.collect(TwistWithCovarianceStamped, "speed", depth=500)
         odom = tester.collect(Odometry, "odom", depth=5000)
         pub = tester.publisher(Imu, "imu")
-        wait_until(lambda: pub.get_subscription_count() >= 2 or not proc.running, 60.0)
+        # Both nodes' IMU subscriptions, and the EKF's speed subscription (the nodes are two processes:
+        # a speed published before discovery matched the pair would be lost).
+        wait_until(
+            lambda: (
+                (
+                    pub.get_subscription_count() >= 2
+                    and tester.node.count_subscribers("/speed") >= 2
+                    and tester.node.count_publishers("/speed") >= 1
+                )
+                or not proc.running
+            ),
+            60.0,
+        )
         assert proc.running, proc.log()
         nan3 = [math.nan] * 3
         t0 = int(rec.imu_t_ns[0])
@@ -100,6 +112,67 @@ def test_run_starts_both_nodes_that_talk_and_stops_cleanly(tmp_path: Path) -> No
     assert rc == 0, log
     assert seconds < 2.0, log
     assert "Traceback" not in log
+
+
+@pytest.mark.dds
+def test_run_started_into_a_streaming_bridge_keeps_up(tmp_path: Path) -> None:
+    """A phone bridge is usually streaming already when ``run`` starts. Measured before ``run`` started
+    two processes: in 2 of 3 such starts the one-process pair published odometry at 14-45 % of the IMU
+    rate and stayed behind. Here a 100 Hz ``Imu`` stream on the system clock (+-3 ms stamp jitter) runs
+    from 2 s before the start; within 12 s of the start, the odometry must come at the IMU rate (at
+    least 90 % over the last 3 s) and the EKF's input must not lag its stamps."""
+    import threading
+    import time
+
+    tester = RosTester("bridge_tester")
+    stop = threading.Event()
+    odom_arrivals: list[float] = []
+    proc: NodeProcess | None = None
+    try:
+        tester.node.create_subscription(
+            Odometry, "odom", lambda _m: odom_arrivals.append(time.monotonic()), 5000
+        )
+        pub = tester.publisher(Imu, "imu")
+        rng = np.random.default_rng(1)
+
+        def bridge() -> None:
+            t_next = time.time_ns()
+            while not stop.is_set():
+                wait_ns = t_next - time.time_ns()
+                if wait_ns > 0:
+                    time.sleep(wait_ns / 1e9)
+                    continue
+                stamp = t_next + int(rng.integers(-3_000_000, 3_000_001))
+                accel = [float(v) for v in rng.normal(0.0, 0.02, 3) + np.array([0.0, 0.0, 9.81])]
+                pub.publish(imu_msg(stamp, [float(v) for v in rng.normal(0.0, 1e-3, 3)], accel))
+                t_next += 10_000_000
+
+        threading.Thread(target=bridge, daemon=True).start()
+        time.sleep(2.0)
+        proc = NodeProcess(
+            _run_command("--ros-args", "-p", "diagnostics_period_s:=0.5"), tmp_path / "run.log"
+        )
+        started = time.monotonic()
+
+        def keeping_up() -> bool:
+            now = time.monotonic()
+            recent = sum(1 for t in odom_arrivals[-400:] if t > now - 3.0)
+            return now - started > 4.0 and recent >= 270
+
+        caught_up = wait_until(lambda: keeping_up() or not proc.running, 12.0, 0.1)
+        assert proc.running, proc.log()
+        recent = sum(1 for t in odom_arrivals if t > time.monotonic() - 3.0)
+        assert caught_up, f"{recent} odometry messages in the last 3 s (100 Hz input); {proc.log()[-2000:]}"
+        status = tester.wait_status("/ekf_node: IMU input", lambda s: True, 5.0)
+        assert status is not None
+        assert float(status.values["input_backlog_ms"]) < 250.0, status.values
+    finally:
+        stop.set()
+        tester.close()
+        if proc is not None:
+            rc, _seconds = proc.stop(signal.SIGINT)
+            proc.kill()
+    assert rc == 0
 
 
 @pytest.mark.dds

@@ -13,9 +13,11 @@ about once a second.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -27,11 +29,19 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
-from deep_speed_ins.errors import DeepSpeedInsError
+from deep_speed_ins.errors import PROG_ENV, READY_FILE_ENV, DeepSpeedInsError
 from deep_speed_ins.nodes.diagnostics import make_array, make_status
 from deep_speed_ins.nodes.imu_input import ImuInput
 
-__all__ = ["EXIT_CONFIG_ERROR", "run_node", "send", "spin_nodes", "start_diagnostics", "stop_worker_pool"]
+__all__ = [
+    "EXIT_CONFIG_ERROR",
+    "PROG_ENV",
+    "run_node",
+    "send",
+    "spin_nodes",
+    "start_diagnostics",
+    "stop_worker_pool",
+]
 
 EXIT_CONFIG_ERROR = 2
 """Exit status of a node that refused to start (bad parameter, bad or mismatching model, missing tf2_ros)."""
@@ -104,12 +114,16 @@ def run_node(
     try:
         node = make_node()
     except (DeepSpeedInsError, OSError) as err:
-        print(f"{prog}: error: {' '.join(str(err).split())}", file=sys.stderr)
+        name = os.environ.get(PROG_ENV) or prog
+        print(f"{name}: error: {' '.join(str(err).split())}", file=sys.stderr)
         try_shutdown()
         raise SystemExit(EXIT_CONFIG_ERROR) from None
     except (KeyboardInterrupt, ExternalShutdownException):
         try_shutdown()
         return
+    ready_file = os.environ.get(READY_FILE_ENV)
+    if ready_file:
+        Path(ready_file).touch()
     spin_nodes([node], num_threads=num_threads)
 
 
