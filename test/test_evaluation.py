@@ -382,3 +382,39 @@ def test_cli_reports_a_missing_input_in_one_line(tmp_path: Path, capsys: pytest.
     assert err.startswith("deep-speed-ins: error:")
     assert "does not exist" in err
     assert "\n" not in err
+
+
+def test_a_diverging_smoother_is_reported_not_fatal(
+    walk: tuple[SimRecording, Recording], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A real 44 s, 200 Hz walk once crashed ``evaluate`` with a traceback (``quat_normalize: cannot
+    normalise a zero or non-finite quaternion`` from the smoother). That recording is not available
+    here, so the smoother is made to fail the same way for one mode: the sequence is still evaluated,
+    that mode has no path and says why (the report names it and leaves it out of the pools), and
+    nothing is raised."""
+    from deep_speed_ins.errors import ConfigError
+    from deep_speed_ins.evaluation import fix_point
+
+    sim, rec = walk
+    cfg = EvalConfig()
+    real = fix_point.reconstruct_path
+
+    def diverging(*args: Any, **kwargs: Any) -> Any:
+        if args[3]:  # the modes given speeds: constant has none, cnn has the true speeds
+            raise ValueError("cannot normalise a zero or non-finite quaternion")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fix_point, "reconstruct_path", diverging)
+    init = initial_state(rec, cfg)
+    speeds = _true_speeds(sim, rec)
+    failed = path_experiment(rec, init, "cnn", speeds, config=cfg, window_s=2.0)
+    ok = path_experiment(rec, init, "none", speeds, config=cfg, window_s=2.0)
+    assert failed.failure == "ValueError: cannot normalise a zero or non-finite quaternion"
+    assert math.isnan(failed.rmse_m)
+    assert failed.t_ns.size == 0
+    assert failed.fix_t_ns.size == 5  # the fixes it would have had
+    assert ok.failure is None
+    assert math.isfinite(ok.rmse_m)
+    # a configuration mistake is still raised, not reported as a divergence
+    with pytest.raises(ConfigError, match="mode must be one of"):
+        path_experiment(rec, init, "fast", speeds, config=cfg, window_s=2.0)

@@ -132,4 +132,9 @@ def run(args: argparse.Namespace) -> int:
         f"{fmt(pooled['dead_reckoning_final_error_pct_median'], '.1f')} % "
         f"(oracle {fmt(pooled['dead_reckoning_oracle_final_error_pct_median'], '.1f')} %)"
     )
+    for mode, names in pooled.get("path_failures", {}).items():
+        log(f"warning: path {mode} diverged on {len(names)} sequence(s), not pooled: {', '.join(names)}")
+    resets = pooled.get("dead_reckoning_non_finite_resets", 0)
+    if resets:
+        log(f"warning: dead reckoning restarted a non-finite filter {resets} time(s)")
     return 0

@@ -237,6 +237,8 @@ class PathResult:
     fix_t_ns: I64
     fix_position_m: F64
     rmse_m: float
+    failure: str | None = None
+    """Why the run gave no path (the filter or the smoother diverged numerically), else None."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -256,6 +258,9 @@ class DeadReckoningResult:
     speeds_in: int = 0
     speeds_applied: int = 0
     speeds_rejected_gate: int = 0
+    non_finite_resets: int = 0
+    """Times the pipeline restarted a filter whose state went non-finite (positions are NaN until it
+    is running again: the metrics are then NaN)."""
 
 
 def _stream_config(config: EvalConfig, window_s: float) -> ImuStreamConfig:
@@ -300,11 +305,17 @@ def _forward(
     out_p = np.empty((len(use) + 2, 3))
     out_t[0], out_p[0] = t[0], np.array(init.position_m)
     k = 1
+
+    def position() -> F64:
+        # A filter restarted after a non-finite state (the pipeline's reset) has no estimate.
+        return pipe.ekf.estimate().position_m if pipe.ekf.initialized else np.full(3, np.nan)
+
     for _ in run_on_time(pipe, samples, 1, use):
-        out_t[k], out_p[k] = pipe.ekf.t_ns, pipe.ekf.estimate().position_m
+        out_t[k], out_p[k] = pipe.ekf.t_ns, position()
         k += 1
-    out_t[k], out_p[k] = pipe.ekf.t_ns, pipe.ekf.estimate().position_m
+    out_t[k], out_p[k] = pipe.ekf.t_ns, position()
     counters = {key.removeprefix("ekf_"): v for key, v in pipe.counters.items() if key.startswith("ekf_")}
+    counters["non_finite_resets"] = int(pipe.counters["non_finite_resets"])
     return out_t[: k + 1], out_p[: k + 1], counters
 
 
@@ -329,7 +340,7 @@ def dead_reckoning(
     v = np.array(init.velocity_mps)
     t1, p1, _ = _forward(rec, init, speeds, np.array([0.0, 0.0, v[2]]), stream=stream, cfg=cfg)
     truth1 = truth_at(rec, t1)
-    valid1 = truth_valid_mask(rec, t1, config)
+    valid1 = truth_valid_mask(rec, t1, config) & np.isfinite(p1).all(axis=1)
     yaw = (
         start_yaw_alignment_rad(p1[valid1], truth1[valid1], config.align_distance_m) if valid1.any() else 0.0
     )
@@ -356,6 +367,7 @@ def dead_reckoning(
         speeds_in=int(counters.get("speed_in", 0)),
         speeds_applied=int(counters.get("speed_applied", 0)),
         speeds_rejected_gate=int(counters.get("speed_rejected_gate", 0)),
+        non_finite_resets=int(counters.get("non_finite_resets", 0)),
     )
     return result, init2
 
@@ -384,19 +396,29 @@ def path_experiment(
     cfg = _ekf_config(mode, config, window_s)
     takes_speeds = _FILTER_MODE.get(mode, mode) == SpeedMode.CNN.value
     use = [m for m in speeds if t[0] < m.t_end_ns <= t[-1]] if takes_speeds else []
-    traj = reconstruct_path(
-        t,
-        rec.gyro_rad_s[init.start : init.stop],
-        rec.accel_mps2[init.start : init.stop],
-        use,
-        fix_t,
-        fix_p,
-        cfg,
-        fix_sigma_m=config.fix_sigma_m,
-        initial_position_m=np.array(init.position_m),
-        initial_velocity_mps=np.array(init.velocity_mps),
-        initial_orientation_wxyz=init.orientation_wxyz(),
-    )
+    try:
+        traj = reconstruct_path(
+            t,
+            rec.gyro_rad_s[init.start : init.stop],
+            rec.accel_mps2[init.start : init.stop],
+            use,
+            fix_t,
+            fix_p,
+            cfg,
+            fix_sigma_m=config.fix_sigma_m,
+            initial_position_m=np.array(init.position_m),
+            initial_velocity_mps=np.array(init.velocity_mps),
+            initial_orientation_wxyz=init.orientation_wxyz(),
+        )
+    except (DataError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as failure:
+        # A filter or smoother that diverged numerically (a non-finite state, a zero quaternion, a
+        # singular system, gtsam's indeterminate system) gives no path for this mode; the run goes on
+        # and the report says why. ConfigError (a ValueError) is the caller's mistake: raised.
+        if isinstance(failure, ConfigError) and "never initialised" not in str(failure):
+            raise
+        reason = f"{type(failure).__name__}: {' '.join(str(failure).split())}"[:240]
+        empty = np.zeros(0, dtype=np.int64)
+        return PathResult(mode, empty, np.zeros((0, 3)), np.zeros(0), fix_t, fix_p, math.nan, reason)
     valid = truth_valid_mask(rec, traj.t_ns, config)
     err = np.full(traj.t_ns.shape[0], np.nan)
     err[valid] = np.linalg.norm(traj.position_m[valid] - truth_at(rec, traj.t_ns[valid]), axis=1)
@@ -458,7 +480,12 @@ def evaluate_recording(
             rec, init, mode, given.get(mode, speeds), config=config, window_s=window_s
         )
         if log:
-            log(f"{rec.name}: path {mode} RMSE {paths[mode].rmse_m:.2f} m")
+            failure = paths[mode].failure
+            log(
+                f"{rec.name}: path {mode} RMSE {paths[mode].rmse_m:.2f} m"
+                if failure is None
+                else f"{rec.name}: path {mode} failed (diverged): {failure}"
+            )
     truth_all = truth_at(rec, rec.imu_t_ns[init.start : init.stop])
     ok_all = truth_valid_mask(rec, rec.imu_t_ns[init.start : init.stop], config)
     entry: dict[str, Any] = {
@@ -469,6 +496,7 @@ def evaluate_recording(
         "distance_m": dr.distance_m,
         "speed": speed,
         "path_rmse_m": {m: paths[m].rmse_m for m in PATH_MODES + EXTRA_PATH_MODES},
+        "path_failures": {m: p.failure for m, p in paths.items() if p.failure is not None},
         "path": {
             "duration_s": float(rec.imu_t_ns[init.stop - 1] - rec.imu_t_ns[init.start]) / NS_PER_S,
             "n_samples": int(init.stop - init.start),
@@ -488,6 +516,7 @@ def evaluate_recording(
             "speeds_in": dr.speeds_in,
             "speeds_applied": dr.speeds_applied,
             "speeds_rejected_gate": dr.speeds_rejected_gate,
+            "non_finite_resets": dr.non_finite_resets,
         },
         "dead_reckoning_no_gate": {
             "final_error_m": dr_ng.final_error_m,

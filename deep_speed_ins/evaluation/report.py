@@ -14,10 +14,12 @@ removed or renamed), the stable keys::
                               "by_mode": {mode: rmse_mps}, "by_mode_n_windows": {mode: n},
                               "by_mode_const_mps": {mode: rmse_mps}},
                     "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
+                    "path_failures": {mode: reason} (modes whose run diverged numerically: no path),
                     "path": {"duration_s", "n_fixes", "n_samples", "init_still", "imu_quiet_at_start",
                              "initial_yaw_rad", "fix_interval_s"},
                     "dead_reckoning": {"final_error_m", "final_error_pct", "ate_m", "distance_m",
-                                       "speeds_in", "speeds_applied", "speeds_rejected_gate"},
+                                       "speeds_in", "speeds_applied", "speeds_rejected_gate",
+                                       "non_finite_resets"},
                     "dead_reckoning_no_gate": {"final_error_m", "final_error_pct", "ate_m"},
                     "dead_reckoning_oracle": {"final_error_m", "final_error_pct", "ate_m", "speeds_in",
                                               "speeds_applied", "speeds_rejected_gate"},
@@ -26,6 +28,7 @@ removed or renamed), the stable keys::
                 "coverage_2sigma", "n_windows", "by_mode": {mode: {"rmse_mps", "rmse_const_mps", "n"}},
                 "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
                 "path_rmse_m_all", "path_rmse_m_median", "path_pool_excluded",
+                "path_failures": {mode: [sequence names]}, "dead_reckoning_non_finite_resets",
                 "path_rmse_ratio_cnn_constant", "path_rmse_ratio_oracle_constant",
                 "dead_reckoning_final_error_pct_median", "dead_reckoning_ate_m_median",
                 "dead_reckoning_no_gate_final_error_pct_median",
@@ -36,7 +39,9 @@ Speeds in m/s, distances in m, times in s. Pooled speed numbers are over all win
 pooled path RMSEs over all valid grid samples of the sequences that start standing
 (``path_pool_excluded`` lists the others: without a still start roll and pitch cannot be initialised
 from the accelerometer and the filter may diverge; ``path_rmse_m_all`` pools every sequence), so long
-sequences weigh more; medians are over all sequences.
+sequences weigh more; medians are over all sequences. A run whose filter or smoother diverged
+numerically has no path (``path_failures`` says why; its RMSE is null) and is left out of the pools;
+the command still writes the report, warns, and exits with status 0.
 """
 
 from __future__ import annotations
@@ -117,6 +122,15 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
         out[key] = path_k
     path = out["path_rmse_m"]
     out["path_pool_excluded"] = [e["name"] for e, ok in zip(entries, still, strict=True) if not ok]
+    # Runs that diverged numerically give no path; they are named here and left out of the pools.
+    out["path_failures"] = {
+        mode: names
+        for mode in PATH_MODES + EXTRA_PATH_MODES
+        if (names := [e["name"] for e in entries if mode in e.get("path_failures", {})])
+    }
+    out["dead_reckoning_non_finite_resets"] = sum(
+        int(e["dead_reckoning"].get("non_finite_resets", 0)) for e in entries
+    )
     out["path_rmse_m_median"] = {
         m: _median([e["path_rmse_m"][m] for e in entries]) for m in PATH_MODES + EXTRA_PATH_MODES
     }
