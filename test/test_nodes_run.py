@@ -64,20 +64,15 @@ def test_run_starts_both_nodes_that_talk_and_stops_cleanly(tmp_path: Path) -> No
         speeds = tester.collect(TwistWithCovarianceStamped, "speed", depth=500)
         odom = tester.collect(Odometry, "odom", depth=5000)
         pub = tester.publisher(Imu, "imu")
-        # Both nodes' IMU subscriptions, and the EKF's speed subscription (the nodes are two processes:
-        # a speed published before discovery matched the pair would be lost).
-        wait_until(
-            lambda: (
-                (
-                    pub.get_subscription_count() >= 2
-                    and tester.node.count_subscribers("/speed") >= 2
-                    and tester.node.count_publishers("/speed") >= 1
-                )
-                or not proc.running
-            ),
-            60.0,
-        )
+        wait_until(lambda: pub.get_subscription_count() >= 2 or not proc.running, 60.0)
         assert proc.running, proc.log()
+        # The nodes are two processes: a speed published before the speed node's publisher matched the
+        # EKF's subscription would be lost (the topic is volatile), so wait until it counts both
+        # subscribers, the EKF and this tester.
+        matched = tester.wait_status(
+            "/speed_node: speed inference", lambda s: s.number("speed_subscribers") >= 2, 30.0
+        )
+        assert matched is not None, proc.log()
         nan3 = [math.nan] * 3
         t0 = int(rec.imu_t_ns[0])
         prime(

@@ -240,7 +240,7 @@ class EkfNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Entry point (``ros2 run deep_speed_ins ekf_node``, ``python -m deep_speed_ins.nodes.ekf_node``)."""
-    run_node(EkfNode, "ekf_node", num_threads=2, args=args)
+    run_node(EkfNode, "ekf_node", num_threads=1, args=args)
 
 
 if __name__ == "__main__":

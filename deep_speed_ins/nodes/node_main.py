@@ -25,7 +25,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
@@ -89,7 +89,7 @@ def start_diagnostics(
     )
 
 
-def stop_worker_pool(executor: MultiThreadedExecutor) -> None:
+def stop_worker_pool(executor: Executor) -> None:
     """Drop the callbacks still queued in the executor's thread pool and wait for the running ones.
 
     rclpy 7.1 (Jazzy) never shuts that pool down: at interpreter exit its workers first run every
@@ -130,7 +130,13 @@ def run_node(
 def spin_nodes(nodes: Sequence[Node], *, num_threads: int) -> None:
     """Spin ``nodes`` on one executor of ``num_threads`` threads until Ctrl-C, SIGTERM or shutdown,
     then destroy them and shut rclpy down (returns normally in each of those cases)."""
-    executor = MultiThreadedExecutor(num_threads=num_threads)
+    # One thread: a SingleThreadedExecutor. rclpy 7.1's MultiThreadedExecutor re-yields tasks queued in
+    # its pool while the spin thread holds the GIL (fixed upstream in rclpy PR #1547): a node whose
+    # callbacks share one exclusive group gains nothing from it and was measured starving, taking in
+    # 40 of 100 IMU messages/s and falling seconds behind.
+    executor: Executor = (
+        SingleThreadedExecutor() if num_threads == 1 else MultiThreadedExecutor(num_threads=num_threads)
+    )
     for node in nodes:
         executor.add_node(node)
     try:

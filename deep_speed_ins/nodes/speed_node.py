@@ -7,11 +7,12 @@ Topics (all remappable):
   :mod:`deep_speed_ins.nodes.conversions`), ``header.stamp`` = window end, ``frame_id`` = IMU frame;
 * out ``/diagnostics`` about once a second.
 
-Threads: the IMU callbacks (one mutually exclusive group) only feed the stream core and queue complete
-windows; a guard condition wakes the inference callback (its own group), which runs the model on all
-queued windows as one batch and publishes. Under the ``MultiThreadedExecutor`` of :func:`main`, IMU intake
-never waits for inference. When inference falls behind, at most ``max_pending_windows`` wait; older ones
-are dropped and counted.
+Threads: the IMU callbacks (a SingleThreadedExecutor, with the diagnostics timer) only feed the stream
+core and queue complete windows, then wake the inference thread (a plain thread of this node), which runs
+the model on all queued windows as one batch and publishes; so IMU intake never waits for inference (torch
+releases the GIL while it computes). rclpy's MultiThreadedExecutor is not used: in rclpy 7.1 it re-yields
+queued tasks while its spin thread holds the GIL and was measured starving the intake. When inference
+falls behind, at most ``max_pending_windows`` wait; older ones are dropped and counted.
 
 Start-up refuses (one line on stderr, exit status 2) bad parameters and a model whose window length or
 rate differs from the shared ``window_s`` / ``rate_hz``.
@@ -101,9 +102,13 @@ class SpeedNode(Node):
         self._model_time = LatencyStats()
 
         intake_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
-        inference_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         self._speed_pub = self.create_publisher(TwistWithCovarianceStamped, "speed", 10)
-        self._wake = self.create_guard_condition(self._run_inference, callback_group=inference_group)
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._inference_thread = threading.Thread(
+            target=self._inference_loop, name="speed_inference", daemon=True
+        )
+        self._inference_thread.start()
         self._input = ImuInput(
             self,
             params.inputs,
@@ -138,7 +143,7 @@ class SpeedNode(Node):
                     self._pending.popleft()
                     self._windows_dropped += 1
                 self._pending.append(_Queued(window, frame_id, arrival_ns))
-        self._wake.trigger()  # type: ignore[no-untyped-call]
+        self._wake.set()
 
     def _on_time_reset(self) -> None:
         """The IMU clock jumped back (looped bag): drop the windows of the old epoch."""
@@ -148,6 +153,20 @@ class SpeedNode(Node):
         self._log.warning("IMU stamps jumped backward (clock reset, e.g. a looped bag): stream reset")
 
     # --------------------------------------------------------------------------------------- inference
+
+    def _inference_loop(self) -> None:
+        """The inference thread: wait for queued windows, predict and publish them, until stopped."""
+        while not self._stopping.is_set():
+            if self._wake.wait(timeout=0.1):
+                self._wake.clear()
+                self._run_inference()
+
+    def destroy_node(self) -> None:
+        """Stop the inference thread (it finishes the batch it is running), then destroy the node."""
+        self._stopping.set()
+        self._wake.set()
+        self._inference_thread.join(timeout=2.0)
+        super().destroy_node()  # type: ignore[no-untyped-call]
 
     def _run_inference(self) -> None:
         """Run the model on every queued window (one batch at a time) and publish the speeds."""
@@ -186,6 +205,7 @@ class SpeedNode(Node):
             "architecture": self._estimator.architecture,
             "provides_components": self._estimator.provides_components,
             "speeds_published": self._speeds_published,
+            "speed_subscribers": self._speed_pub.get_subscription_count(),
             "windows_pending": pending,
             "windows_dropped_backlog": self._windows_dropped,
             "windows_dropped_time_reset": self._windows_dropped_reset,
@@ -211,7 +231,7 @@ class SpeedNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Entry point (``ros2 run deep_speed_ins speed_node``, ``python -m deep_speed_ins.nodes.speed_node``)."""
-    run_node(SpeedNode, "speed_node", num_threads=3, args=args)
+    run_node(SpeedNode, "speed_node", num_threads=1, args=args)
 
 
 if __name__ == "__main__":
