@@ -3,10 +3,15 @@
 ``run()`` starts ``speed_node`` and ``ekf_node`` as processes and an in-process publisher node, all in
 the loopback-only network namespace (``make bench`` arranges it; refused elsewhere):
 
-1. **Latency** (``LATENCY_S`` of a simulated walk in real time at 100 Hz): each IMU sample is published
-   at the wall time of its header stamp (a 10 ms grid instant), so ``odom`` latency is receive time -
-   odom stamp (intake, resampling, EKF, publish, DDS) and ``speed`` latency is receive time - window end
-   (plus inference).
+1. **Latency** (``WARMUP_S`` then ``LATENCY_S`` of a simulated walk in real time at 100 Hz): each IMU
+   sample is published at the wall time of its header stamp (a 10 ms grid instant), so ``odom`` latency
+   is receive time - odom stamp (intake, resampling, EKF, publish, DDS) and ``speed`` latency is receive
+   time - window end (plus inference): p50 / p99 / max over the ``LATENCY_S`` after the warm-up, and the
+   warm-up second (the filter's first second after it initialised) separately (``*_first_s_*``). Per
+   stage, from the nodes' own diagnostics (stamp-based, each report over the last 512 messages; the
+   median of the reports' p50, the largest p99 and max): ``ekf_input_age_*`` (stamp -> ekf_node has
+   the message), ``ekf_odom_publish_*`` (stamp -> odometry published), ``ekf_processing_*`` (message
+   arrival -> published), ``speed_input_age_*``, ``speed_publish_*`` (window end -> speed published).
 2. **Intake limit**: the same walk resampled to each rate of ``RATES_HZ`` for ``RATE_S`` each, in real
    time; a rate passes when both nodes' diagnostics count every message sent. The highest passing
    rate is ``max_imu_rate_hz_no_drop`` (0 if none).
@@ -35,11 +40,20 @@ from deep_speed_ins.benchmarks.bench_model import bench_model_path
 from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.units import NS_PER_S
 
-__all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "run"]
+__all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "WARMUP_S", "run"]
 
-LATENCY_S = 8.0
-RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0)
-RATE_S = 2.0
+_STAGES = {  # benchmark key prefix: (status name, diagnostics key prefix)
+    "ekf_input_age": ("/ekf_node: IMU input", "input_age"),
+    "ekf_odom_publish": ("/ekf_node: filter", "odom_latency"),
+    "ekf_processing": ("/ekf_node: filter", "odom_processing"),
+    "speed_input_age": ("/speed_node: IMU input", "input_age"),
+    "speed_publish": ("/speed_node: speed inference", "speed_latency"),
+}
+
+WARMUP_S = 1.0
+LATENCY_S = 60.0
+RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 4000.0)
+RATE_S = 30.0
 _DIAG_PERIOD_S = 0.25
 
 
@@ -83,9 +97,11 @@ class _Probe:
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("node_bench_probe", context=self.context)
         self.lock = threading.Lock()
-        self.odom_latency_ms: list[float] = []
-        self.speed_latency_ms: list[float] = []
+        self.odom_latency_ms: list[tuple[int, float]] = []  # (stamp, latency)
+        self.speed_latency_ms: list[tuple[int, float]] = []
         self.messages_in: dict[str, int] = {}
+        self.stage_reports: dict[str, list[dict[str, float]]] = {}
+        self.record_stages = False
         self.node.create_subscription(Odometry, "odom", self._on_odom, 1000)
         self.node.create_subscription(TwistWithCovarianceStamped, "speed", self._on_speed, 100)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 100)
@@ -97,23 +113,32 @@ class _Probe:
         self._thread.start()
 
     @staticmethod
-    def _age_ms(stamp: Any) -> float:
-        return (time.time_ns() - stamp_to_ns(stamp)) / 1e6
+    def _age(stamp: Any) -> tuple[int, float]:
+        t = stamp_to_ns(stamp)
+        return t, (time.time_ns() - t) / 1e6
 
     def _on_odom(self, msg: Any) -> None:
         with self.lock:
-            self.odom_latency_ms.append(self._age_ms(msg.header.stamp))
+            self.odom_latency_ms.append(self._age(msg.header.stamp))
 
     def _on_speed(self, msg: Any) -> None:
         with self.lock:
-            self.speed_latency_ms.append(self._age_ms(msg.header.stamp))
+            self.speed_latency_ms.append(self._age(msg.header.stamp))
 
     def _on_diag(self, msg: Any) -> None:
         for status in msg.status:
-            if status.name.endswith(": IMU input"):
-                values = {kv.key: kv.value for kv in status.values}
-                with self.lock:
+            values = {kv.key: kv.value for kv in status.values}
+            with self.lock:
+                if status.name.endswith(": IMU input"):
                     self.messages_in[status.name] = int(values["messages_in"])
+                if self.record_stages:
+                    numbers = {}
+                    for key, value in values.items():
+                        try:
+                            numbers[key] = float(value)
+                        except ValueError:
+                            continue
+                    self.stage_reports.setdefault(status.name, []).append(numbers)
 
     def imu(self, t_ns: int, gyro: np.ndarray, accel: np.ndarray) -> Any:
         msg = self.imu_type()
@@ -191,11 +216,26 @@ def run() -> dict[str, float]:
                     raise RuntimeError("nodes received no IMU within 30 s")
                 probe.imu_pub.publish(probe.imu(time.time_ns(), nan3, nan3))
                 time.sleep(0.05)
+            # The filter initialises after its first still second; then WARMUP_S more before measuring.
+            _publish_real_time(probe, 100.0, 2.0 + WARMUP_S, walk)
+            with probe.lock:
+                probe.stage_reports.clear()
+                probe.record_stages = True
+            measured_from_ns = time.time_ns()
             _publish_real_time(probe, 100.0, LATENCY_S, walk)
             time.sleep(1.0)
             with probe.lock:
-                odom = np.array(probe.odom_latency_ms[200:])  # after initialisation settles
-                speed_lat = np.array(probe.speed_latency_ms)
+                probe.record_stages = False
+                odom_all = np.array(probe.odom_latency_ms).reshape(-1, 2)
+                speed_all = np.array(probe.speed_latency_ms).reshape(-1, 2)
+                reports = {k: list(v) for k, v in probe.stage_reports.items()}
+            odom_first = odom = speed_lat = np.zeros(0)
+            if odom_all.size:  # the warm-up second: the first second of odometry after initialisation
+                first = odom_all[:, 0] < odom_all[0, 0] + WARMUP_S * NS_PER_S
+                odom_first = odom_all[first, 1]
+                odom = odom_all[odom_all[:, 0] >= measured_from_ns, 1]
+            if speed_all.size:
+                speed_lat = speed_all[speed_all[:, 0] >= measured_from_ns, 1]
             best_rate = 0.0
             for rate in RATES_HZ:
                 time.sleep(3 * _DIAG_PERIOD_S)
@@ -217,13 +257,35 @@ def run() -> dict[str, float]:
                     proc.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-    return {
-        "odom_latency_ms_p50": float(np.percentile(odom, 50)) if odom.size else math.nan,
-        "odom_latency_ms_p99": float(np.percentile(odom, 99)) if odom.size else math.nan,
-        "speed_latency_ms_p99": float(np.percentile(speed_lat, 99)) if speed_lat.size else math.nan,
+    out: dict[str, float] = {
+        **_percentiles("odom_latency", odom),
+        **_percentiles("odom_latency_first_s", odom_first),
+        **_percentiles("speed_latency", speed_lat),
+        "latency_measured_s": LATENCY_S,
         "max_imu_rate_hz_no_drop": best_rate,
+        "intake_step_s": RATE_S,
         "ekf_node_rss_mb": rss["ekf"],
         "speed_node_rss_mb": rss["speed"],
+    }
+    for key, (status, prefix) in _STAGES.items():
+        rows = reports.get(status, [])
+        p50 = [r[f"{prefix}_p50_ms"] for r in rows if math.isfinite(r.get(f"{prefix}_p50_ms", math.nan))]
+        p99 = [r[f"{prefix}_p99_ms"] for r in rows if math.isfinite(r.get(f"{prefix}_p99_ms", math.nan))]
+        mx = [r[f"{prefix}_max_ms"] for r in rows if math.isfinite(r.get(f"{prefix}_max_ms", math.nan))]
+        out[f"{key}_ms_p50"] = float(np.median(p50)) if p50 else math.nan
+        out[f"{key}_ms_p99"] = max(p99) if p99 else math.nan
+        out[f"{key}_ms_max"] = max(mx) if mx else math.nan
+    return out
+
+
+def _percentiles(key: str, values: np.ndarray) -> dict[str, float]:
+    """``{key}_ms_p50``, ``_p99``, ``_max`` of ``values`` (NaN when empty)."""
+    if values.size == 0:
+        return {f"{key}_ms_p50": math.nan, f"{key}_ms_p99": math.nan, f"{key}_ms_max": math.nan}
+    return {
+        f"{key}_ms_p50": float(np.percentile(values, 50)),
+        f"{key}_ms_p99": float(np.percentile(values, 99)),
+        f"{key}_ms_max": float(np.max(values)),
     }
 
 
