@@ -108,24 +108,12 @@ def _speed_arrays(msgs: list) -> SpeedArrays:  # type: ignore[type-arg]
     return SpeedArrays(t, lin[:, 0], cov[:, 0], lin[:, 1], cov[:, 7], lin[:, 2], cov[:, 14], frame)
 
 
-LIVE_ATTEMPTS = 2
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> NodesRun:
-    """The live run, repeated once (in a fresh folder, fresh node processes) when it lost odometry.
-
-    On this 2-core machine a node starved by the rest of the machine during play can lose IMU samples
-    at the start of a session (seen once or twice in a full fresh-clone suite, never when the module
-    runs alone); a second attempt must then be complete. Every test below asserts on the run returned.
-    """
-    result = _run_once(tmp_path_factory)
-    for attempt in range(2, LIVE_ATTEMPTS + 1):
-        if result.live_odom.t_ns.shape[0] == int(result.offline.counters["odometry_out"]):
-            break
-        print(f"live run lost odometry ({result.accounting()}); attempt {attempt}")
-        result = _run_once(tmp_path_factory)
-    return result
+    """The live run, once: a node that loses IMU samples fails the tests below (the start-up losses a
+    repeat once covered came from rclpy's MultiThreadedExecutor starving the intake; the nodes spin a
+    SingleThreadedExecutor now)."""
+    return _run_once(tmp_path_factory)
 
 
 def _run_once(tmp_path_factory: pytest.TempPathFactory) -> NodesRun:

@@ -47,7 +47,6 @@ from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.speed.model_file import default_model_path
 
 FEEDER = Path(__file__).resolve()
-LOAD_ATTEMPTS = 2
 NS = 1_000_000_000
 HOP_NS = 500_000_000
 WINDOW_NS = 2_000_000_000
@@ -407,15 +406,12 @@ def _summary(run: LoadRun) -> dict[str, dict[str, Any]]:
 @pytest.mark.faults
 def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_record: Any) -> None:
     duration_s = 60.0
-    # A run is repeated once, in a fresh folder with fresh nodes, when a node lost messages: late in a
-    # full suite the ekf_node has twice lost messages in bursts although its queue (2000) never filled
-    # and Fast DDS reported no loss (an open problem, see the README's status). Both runs are printed.
-    for attempt in range(1, LOAD_ATTEMPTS + 1):
-        run = _load_run(tmp_path / f"attempt-{attempt}", 100.0, duration_s, small_queue_node=False)
-        summary = _summary(run)
-        print(f"attempt {attempt}:", summary)
-        if all(received_data(s) == int(run.feeder["published"]) for s in run.statuses.values()):
-            break
+    # One run, no repeat: the bursty losses late in a full suite (ekf_node missing thousands of
+    # messages with its queue never full and no DDS loss) were rclpy's MultiThreadedExecutor starving
+    # the intake; the nodes spin a SingleThreadedExecutor now (nodes/node_main.py).
+    run = _load_run(tmp_path / "run", 100.0, duration_s, small_queue_node=False)
+    summary = _summary(run)
+    print(summary)
     published = int(run.feeder["published"])
     assert published == round(duration_s * 100.0)
     for status in run.statuses.values():
@@ -438,8 +434,7 @@ def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_reco
         "live load",
         "100 Hz IMU for 60 s into both nodes with inference running",
         published * len(run.statuses),
-        "every message received by both nodes (imu_missing 0), one speed per 0.5 s hop, odometry finite"
-        + ("" if attempt == 1 else f" (on attempt {attempt}; attempt 1 lost messages)"),
+        "every message received by both nodes (imu_missing 0), one speed per 0.5 s hop, odometry finite",
     )
 
 
@@ -447,15 +442,11 @@ def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_reco
 @pytest.mark.faults
 def test_1_khz_for_60_s_counts_every_drop_and_memory_stays_flat(tmp_path: Path, fault_record: Any) -> None:
     duration_s = 60.0
-    # Repeated once, like the 100 Hz run, when a node's accounting misses messages: in three of five runs
-    # of this session one node stopped receiving for its last ~30 s ("no IMU input for 32 s") with Fast
-    # DDS reporting no loss, the open problem of the README's status. Both runs are printed.
-    for attempt in range(1, LOAD_ATTEMPTS + 1):
-        run = _load_run(tmp_path / f"attempt-{attempt}", 1000.0, duration_s, small_queue_node=True)
-        summary = _summary(run)
-        print(f"attempt {attempt}:", summary)
-        if all(accounted(s) == int(run.feeder["published"]) for s in run.statuses.values()):
-            break
+    # One run, no repeat (see the 100 Hz test: the node that stopped receiving for its last ~30 s was
+    # the MultiThreadedExecutor's starvation).
+    run = _load_run(tmp_path / "run", 1000.0, duration_s, small_queue_node=True)
+    summary = _summary(run)
+    print(summary)
     published = int(run.feeder["published"])
     assert published == round(duration_s * 1000.0)
     for key, status in run.statuses.items():

@@ -2,7 +2,8 @@
 stream that arrives behind its stamps (a backlog: here the publisher sends each message 0.6 s after its
 stamp) is a WARN within about a second (a node that starts behind on a loaded machine says so too,
 until it has caught up: measured 1.5 s behind once during a full suite run), with the backlog in
-``input_backlog_ms``; the stamp-based ``input_age`` and ``odom_latency`` are reported. Real ekf_node process, loopback DDS, system clock."""
+``input_backlog_ms``; the stamp-based ``input_age`` and ``odom_latency`` are reported. Real ekf_node
+process, loopback DDS, system clock."""
 
 from __future__ import annotations
 
@@ -56,8 +57,6 @@ def test_a_backlog_is_a_warn_within_a_second(tmp_path: Path) -> None:
             stream(0.5, 0)
             ok = tester.latest_status("/ekf_node: IMU input")
             caught_up = ok is not None and ok.level == 0 and float(ok.values["input_backlog_ms"]) < 100.0
-            if ok is not None:
-                print(round(time.monotonic() - begin, 2), ok.level, ok.message, ok.values["input_backlog_ms"], ok.values["input_age_p50_ms"], ok.values["input_age_max_ms"], ok.values["messages_in"])
             if caught_up and time.monotonic() > begin + 3.0:
                 break
         assert ok is not None
