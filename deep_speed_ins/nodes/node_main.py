@@ -2,9 +2,10 @@
 
 :func:`run_node` is the whole ``main()`` of ``speed_node`` and ``ekf_node``: ``rclpy.init``, the node
 (a refused start-up prints one line ``<prog>: error: ...`` and exits with :data:`EXIT_CONFIG_ERROR`), a
-``MultiThreadedExecutor``, and on Ctrl-C / SIGTERM (rclpy's signal handlers shut the context down,
-which ends the spin with ``ExternalShutdownException``, or with an ``RCLError`` when the shutdown races
-the executor's wait set) a clean shutdown and exit status 0, as in the Jazzy examples.
+``SingleThreadedExecutor`` (both nodes; see :func:`spin_nodes`), and on Ctrl-C / SIGTERM (rclpy's
+signal handlers shut the context down, which ends the spin with ``ExternalShutdownException``, or with an
+``RCLError`` when the shutdown races the executor's wait set) a clean shutdown and exit status 0, as in
+the Jazzy examples.
 
 :func:`send` publishes unless the context is already going down (a SIGTERM racing a callback), and
 :func:`start_diagnostics` publishes a node's ``/diagnostics`` array (its IMU input status and its own)
