@@ -11,7 +11,8 @@
     input_mode: imu                 # imu: sensor_msgs/Imu on 'imu'; split: 'accel' + 'gyro' topics
     accel_msg_type: accel_stamped   # split 'accel': accel_stamped | vector3_stamped
     gyro_msg_type: twist_stamped    # split 'gyro': twist_stamped | vector3_stamped
-    accel_units: mps2               # mps2 | g
+    accel_units: mps2               # mps2 | g (the nodes say which one the data looks like)
+    gyro_units: rad_s               # rad_s (REP 103) | deg_s
     device_to_body_rpy_rad: [0.0, 0.0, 0.0]  # fixed device-to-body rotation (roll, pitch, yaw)
     imu_queue_depth: 2000           # IMU subscription depth (20 s at 100 Hz); overflow is counted in imu_missing
     # Sensor clip levels: a reading with a component at or beyond one is dropped like a missing

@@ -335,8 +335,11 @@ def test_bad_topics_and_arguments_exit_2_with_one_line(
                 "none",
             ]
         )
-        == 0
+        == 3  # the topic is read (50 messages), but half a second is too short to initialise
     )
+    out = capsys.readouterr()
+    assert "/imu_b 50" in out.out
+    assert "never initialised" in _one_error_line(out.err)
 
 
 def test_a_damaged_sqlite_bag_yields_what_could_be_read(

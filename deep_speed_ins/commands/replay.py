@@ -10,7 +10,9 @@ by reason, warnings) and optionally writes it as JSON.
 Exit status: 0 when the whole bag was replayed; 2 with one error line when the bag cannot be read
 (corrupt, truncated, unknown format, missing topic, wrong message type), also when it was damaged
 part-way: the output then holds what could be read and the summary says where reading stopped;
-130 on Ctrl-C, after closing the output bag properly.
+3 with one error line when the filter never initialised (no odometry: no IMU message, no still start,
+or an accelerometer in the wrong units, named with the option to set); 130 on Ctrl-C, after closing
+the output bag properly.
 """
 
 from __future__ import annotations
@@ -25,16 +27,17 @@ from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.commands import positive_float
 from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.errors import BagError
-from deep_speed_ins.replay.bag_replay import replay_bag
+from deep_speed_ins.replay.bag_replay import NEVER_INITIALISED, NO_IMU, replay_bag
 from deep_speed_ins.replay.options import ReplayOptions, load_parameter_files, options_from_parameters
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
 
-__all__ = ["EXIT_DAMAGED", "EXIT_INTERRUPTED", "register", "run"]
+__all__ = ["EXIT_DAMAGED", "EXIT_INTERRUPTED", "EXIT_NOT_INITIALISED", "register", "run"]
 
 EXIT_DAMAGED = 2
 EXIT_INTERRUPTED = 130
+EXIT_NOT_INITIALISED = 3
 
 
 def register(subparsers: Subparsers) -> None:
@@ -88,6 +91,19 @@ def register(subparsers: Subparsers) -> None:
     parser.add_argument(
         "--speed-timeout-s", type=positive_float, default=None, metavar="S", help="cnn fallback timeout"
     )
+    parser.add_argument(
+        "--accel-units",
+        choices=("mps2", "g"),
+        default=None,
+        help="unit of the bag's accelerometer (default: the parameters', mps2); the summary says which "
+        "one the data looks like",
+    )
+    parser.add_argument(
+        "--gyro-units",
+        choices=("rad_s", "deg_s"),
+        default=None,
+        help="unit of the bag's gyroscope (default: the parameters', rad_s as REP 103 says)",
+    )
     parser.add_argument("--include-inputs", action="store_true", help="copy the input topics to the output")
     parser.add_argument(
         "--chunk-messages",
@@ -103,6 +119,9 @@ def register(subparsers: Subparsers) -> None:
 
 def _main(args: argparse.Namespace) -> int:
     values = load_parameter_files(list(args.params_file)) if args.params_file else {}
+    for name in ("accel_units", "gyro_units"):
+        if getattr(args, name) is not None:
+            values = {**values, name: str(getattr(args, name))}
     overrides: dict[str, object] = {
         "storage": str(args.storage),
         "include_inputs": bool(args.include_inputs),
@@ -152,4 +171,10 @@ def run(
         return EXIT_INTERRUPTED
     if summary.damage is not None:
         raise BagError(f"{summary.damage}; {out} holds what could be read")
+    if summary.counters.get("ekf_initializations", 0) == 0:
+        reason = next(
+            (w for w in summary.warnings if w.startswith((NEVER_INITIALISED, NO_IMU))), NEVER_INITIALISED
+        )
+        print(f"deep-speed-ins: error: {reason}", file=sys.stderr)
+        return EXIT_NOT_INITIALISED
     return 0

@@ -66,6 +66,7 @@ class ImuStreamConfig:
     hop_s: float = 0.5
     max_gap_s: float = 0.1
     accel_units: str = "mps2"
+    gyro_units: str = "rad_s"
     standard_gravity_mps2: float = 9.80665
     backward_jump_reset_s: float = 1.0
     max_stream_lag_s: float | None = None
@@ -94,6 +95,10 @@ class ImuStreamConfig:
             )
         if self.accel_units not in ("mps2", "g"):
             raise ConfigError(f"ImuStreamConfig.accel_units must be 'mps2' or 'g', got {self.accel_units!r}")
+        if self.gyro_units not in ("rad_s", "deg_s"):
+            raise ConfigError(
+                f"ImuStreamConfig.gyro_units must be 'rad_s' or 'deg_s', got {self.gyro_units!r}"
+            )
         _positive_real("standard_gravity_mps2", self.standard_gravity_mps2)
         _positive_real("backward_jump_reset_s", self.backward_jump_reset_s)
         _positive_real("accel_saturation_mps2", self.accel_saturation_mps2)

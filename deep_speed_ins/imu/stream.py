@@ -40,8 +40,10 @@ Inputs and validation
     ``accepted_gyro``/``accepted_accel`` both count it when accepted. A bad half rejects both halves and
     counts ONE rejection. Its stamp is judged against the newer of the two streams' last accepted stamps.
     With one kind of push only, ``offers == accepted + sum(rejected_*)`` holds exactly (``push_imu``:
-    offers = ``gyro_in`` = ``accel_in``; split: offers = ``gyro_in + accel_in``). Accelerometer magnitudes
-    are not judged here; ``accel_units="g"`` multiplies by ``standard_gravity_mps2``.
+    offers = ``gyro_in`` = ``accel_in``; split: offers = ``gyro_in + accel_in``). ``accel_units="g"``
+    multiplies by ``standard_gravity_mps2``, ``gyro_units="deg_s"`` by ``pi / 180``. Magnitudes are not
+    judged sample by sample; :attr:`ImuStream.units` judges the units from the first seconds of finite
+    offers (:mod:`deep_speed_ins.imu.units_check`) and reports, never changes, the data.
 
 Resampling
     Each stream is linearly interpolated onto the grid: for a grid instant ``t`` the bracket is the last
@@ -99,6 +101,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
+from deep_speed_ins.imu.units_check import UnitsCheck
 
 __all__ = [
     "COUNTER_NAMES",
@@ -342,6 +345,8 @@ class ImuStream:
         self._reset_ns = cfg.backward_jump_reset_ns
         self._lag_ns = cfg.max_stream_lag_ns
         self._accel_scale = float(cfg.standard_gravity_mps2) if cfg.accel_units == "g" else 1.0
+        self._gyro_scale = math.pi / 180.0 if cfg.gyro_units == "deg_s" else 1.0
+        self._units = UnitsCheck(cfg.rate_hz, cfg.standard_gravity_mps2, cfg.accel_units)
         self._accel_sat = float(cfg.accel_saturation_mps2)
         self._gyro_sat = float(cfg.gyro_saturation_rad_s)
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
@@ -383,7 +388,7 @@ class ImuStream:
             self._counters["accel_in"] += 1
             self._counters["rejected_malformed"] += 1
             return
-        self._push_one("imu", t_ns, gyro, acc * self._accel_scale)
+        self._push_one("imu", t_ns, self._scaled_gyro(gyro), acc * self._accel_scale)
 
     def push_gyro(self, t_ns: int, gyro_rad_s: ArrayLike) -> None:
         """Offer one gyro sample ``(3,)`` rad/s of a split stream."""
@@ -392,7 +397,7 @@ class ImuStream:
             self._counters["gyro_in"] += 1
             self._counters["rejected_malformed"] += 1
             return
-        self._push_one("gyro", t_ns, gyro, None)
+        self._push_one("gyro", t_ns, self._scaled_gyro(gyro), None)
 
     def push_accel(self, t_ns: int, accel: ArrayLike) -> None:
         """Offer one accelerometer sample ``(3,)`` in ``config.accel_units`` of a split stream."""
@@ -407,14 +412,14 @@ class ImuStream:
         """Offer ``(n,)`` stamps, ``(n, 3)`` gyro and accel; same result as ``n`` calls of ``push_imu``."""
         stamps, ok = _stamp_array(t_ns)
         n = stamps.shape[0]
-        gyro = _vector_array(gyro_rad_s, n, "gyro_rad_s")
+        gyro = self._scaled_gyro(_vector_array(gyro_rad_s, n, "gyro_rad_s"))
         acc = _vector_array(accel, n, "accel") * self._accel_scale
         self._ingest("imu", stamps, gyro, acc, self._codes(ok, gyro, acc))
 
     def push_gyro_batch(self, t_ns: ArrayLike, gyro_rad_s: ArrayLike) -> None:
         """Offer ``(n,)`` stamps with ``(n, 3)`` gyro; same result as ``n`` calls of ``push_gyro``."""
         stamps, ok = _stamp_array(t_ns)
-        gyro = _vector_array(gyro_rad_s, stamps.shape[0], "gyro_rad_s")
+        gyro = self._scaled_gyro(_vector_array(gyro_rad_s, stamps.shape[0], "gyro_rad_s"))
         self._ingest("gyro", stamps, gyro, None, self._codes(ok, gyro, None))
 
     def push_accel_batch(self, t_ns: ArrayLike, accel: ArrayLike) -> None:
@@ -422,6 +427,14 @@ class ImuStream:
         stamps, ok = _stamp_array(t_ns)
         acc = _vector_array(accel, stamps.shape[0], "accel") * self._accel_scale
         self._ingest("accel", stamps, None, acc, self._codes(ok, None, acc))
+
+    def _scaled_gyro(self, gyro: FloatArray) -> FloatArray:
+        return gyro if self._gyro_scale == 1.0 else gyro * self._gyro_scale
+
+    @property
+    def units(self) -> UnitsCheck:
+        """Units verdicts from the first seconds of input (:mod:`deep_speed_ins.imu.units_check`)."""
+        return self._units
 
     # ---------------------------------------------------------------------------------------------- output
 
@@ -506,6 +519,8 @@ class ImuStream:
         c["rejected_non_finite"] += int(np.count_nonzero(code == _NON_FINITE))
         c["rejected_saturated"] += int(np.count_nonzero(code == _SATURATED))
         c["rejected_malformed"] += int(np.count_nonzero(code == _MALFORMED))
+        if not self._units.done:
+            self._units.offer(gyro, acc)
         if n == 1:  # the live path: the same rules as below, without the array machinery
             if code[0] != _OK:
                 return

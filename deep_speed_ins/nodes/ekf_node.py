@@ -133,9 +133,14 @@ class EkfNode(Node):
             )
         period_s = params.inputs.diagnostics_period_s
         start_diagnostics(self, self._input, "filter", self._filter_status, period_s)
+        speeds = f" from {self.resolve_topic_name('speed')}" if self._mode is SpeedMode.CNN else ""
+        rate = (
+            f"{params.node.publish_rate_hz:g} Hz" if params.node.publish_rate_hz > 0 else "every grid sample"
+        )
         self._log.info(
-            f"speed_mode {self._mode.value}, odom {params.node.odom_frame_id} -> {params.node.base_frame_id} "
-            f"on {self.resolve_topic_name('odom')}, tf {'on' if self._tf is not None else 'off'}"
+            f"{self._input.describe()}; speed_mode {self._mode.value}{speeds}; odom "
+            f"{params.node.odom_frame_id} -> {params.node.base_frame_id} on "
+            f"{self.resolve_topic_name('odom')} at {rate}, tf {'on' if self._tf is not None else 'off'}"
         )
 
     # ------------------------------------------------------------------------------------------ filter
@@ -195,6 +200,7 @@ class EkfNode(Node):
             fallback = pipe.fallback_active
             speed_age_s = pipe.last_speed_age_s if initialized else math.nan
             held = pipe.held_speeds
+            units_problems = pipe.stream.units.problems()
         non_finite_resets = counters["non_finite_resets"]
         values: dict[str, object] = {
             "speed_mode": self._mode.value,
@@ -222,6 +228,8 @@ class EkfNode(Node):
         if initialized:
             values["filter_time_ns"] = t_ns
         if not initialized:
+            if units_problems:
+                return LEVEL_ERROR, values, f"not initialised: {units_problems[0].message}"
             return LEVEL_WARN, values, "not initialised: hold the device still for initialisation"
         if fallback:
             return (

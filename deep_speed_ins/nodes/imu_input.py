@@ -35,7 +35,7 @@ import threading
 import time
 from collections.abc import Callable
 from functools import partial
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -50,6 +50,7 @@ from sensor_msgs.msg import Imu
 from deep_speed_ins.imu.stream import ImuStream
 from deep_speed_ins.nodes.conversions import accel_msg_to_arrays, gyro_msg_to_arrays, imu_msg_to_arrays
 from deep_speed_ins.nodes.diagnostics import (
+    LEVEL_ERROR,
     LEVEL_OK,
     LEVEL_WARN,
     RateMeter,
@@ -59,7 +60,16 @@ from deep_speed_ins.nodes.diagnostics import (
 )
 from deep_speed_ins.nodes.parameters import InputConfig
 
-__all__ = ["STREAM_REJECTION_COUNTERS", "ImuInput", "ImuSink", "MissingCounter", "sensor_qos"]
+__all__ = [
+    "STREAM_REJECTION_COUNTERS",
+    "ImuInput",
+    "ImuSink",
+    "MissingCounter",
+    "TopicExpectation",
+    "sensor_qos",
+    "topic_type_hints",
+    "topics_elsewhere_hints",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -211,6 +221,55 @@ class MissingCounter:
             self.missing += round(d / period) - 1
 
 
+class TopicExpectation(NamedTuple):
+    """One subscribed topic: its name in the node (``local``, what a remap names) and resolved, the ROS
+    type name it is read as (``pkg/msg/Type``), the parameter that chooses the type (None: fixed) and
+    that parameter's value for each type it accepts."""
+
+    local: str
+    topic: str
+    type_name: str
+    parameter: str | None
+    accepted: dict[str, str]
+
+
+def topic_type_hints(expected: list[TopicExpectation], graph: list[tuple[str, list[str]]]) -> list[str]:
+    """One line for each expected topic that ``graph`` (``(name, [type names])`` of the topics with
+    publishers) lists only with other message types: what it carries and the parameter value that
+    reads it (or that no setting does). Topics absent from the graph give no line (nothing is
+    published there yet)."""
+    types_of = dict(graph)
+    hints: list[str] = []
+    for e in expected:
+        types = types_of.get(e.topic)
+        if not types:
+            continue
+        if e.type_name in types:
+            continue
+        fix = next(
+            (f"set {e.parameter}:={e.accepted[t]}" for t in types if t in e.accepted and e.parameter), None
+        )
+        hints.append(
+            f"topic {e.topic} carries {', '.join(types)}, not {e.type_name}: "
+            + (fix if fix is not None else "no setting reads that type here; remap the topic or convert it")
+        )
+    return hints
+
+
+def topics_elsewhere_hints(expected: list[TopicExpectation], graph: list[tuple[str, list[str]]]) -> list[str]:
+    """For each expected topic absent from ``graph``, the other topics that carry its message type, as
+    the remap that would read them (``remap imu:=/phone/imu``)."""
+    present = {name for name, _ in graph}
+    hints: list[str] = []
+    for e in expected:
+        if e.topic in present:
+            continue
+        others = sorted(name for name, types in graph if e.type_name in types and name != e.topic)
+        if others:
+            hints.append(f"{e.type_name} is published on {', '.join(others)}: remap {e.local}:={others[0]}")
+    return hints
+
+
 class ImuSink(Protocol):
     """Where the IMU goes: the push methods and the stream of a :mod:`deep_speed_ins.pipeline` chain."""
 
@@ -219,6 +278,12 @@ class ImuSink(Protocol):
     def push_imu(self, t_ns: int, gyro_rad_s: FloatArray, accel: FloatArray) -> None: ...
     def push_gyro(self, t_ns: int, gyro_rad_s: FloatArray) -> None: ...
     def push_accel(self, t_ns: int, accel: FloatArray) -> None: ...
+
+
+def _type_name(msg_type: Any) -> str:
+    """``pkg/msg/Type`` of a generated message class (as the ROS graph names it)."""
+    module = msg_type.__module__.split(".")[0]
+    return f"{module}/msg/{msg_type.__name__}"
 
 
 def sensor_qos(depth: int) -> QoSProfile:
@@ -278,11 +343,37 @@ class ImuInput:
         if inputs.input_mode == "imu":
             self.topics: tuple[str, ...] = ("imu",)
             subscriptions: list[tuple[str, Any, Callable[[Any], None]]] = [("imu", Imu, self._on_imu)]
+            self._expected = [
+                TopicExpectation("imu", node.resolve_topic_name("imu"), _type_name(Imu), None, {})
+            ]
         else:
             self.topics = ("accel", "gyro")
             accel_type = AccelStamped if inputs.accel_msg_type == "accel_stamped" else Vector3Stamped
             gyro_type = TwistStamped if inputs.gyro_msg_type == "twist_stamped" else Vector3Stamped
             subscriptions = [("accel", accel_type, self._on_accel), ("gyro", gyro_type, self._on_gyro)]
+            self._expected = [
+                TopicExpectation(
+                    "accel",
+                    node.resolve_topic_name("accel"),
+                    _type_name(accel_type),
+                    "accel_msg_type",
+                    {
+                        _type_name(AccelStamped): "accel_stamped",
+                        _type_name(Vector3Stamped): "vector3_stamped",
+                    },
+                ),
+                TopicExpectation(
+                    "gyro",
+                    node.resolve_topic_name("gyro"),
+                    _type_name(gyro_type),
+                    "gyro_msg_type",
+                    {
+                        _type_name(TwistStamped): "twist_stamped",
+                        _type_name(Vector3Stamped): "vector3_stamped",
+                    },
+                ),
+            ]
+        self._logged: set[str] = set()
         self.messages_by_topic = dict.fromkeys(self.topics, 0)
         self._missing = {topic: MissingCounter() for topic in self.topics}
         self._dds_lost = dict.fromkeys(self.topics, 0)
@@ -296,6 +387,27 @@ class ImuInput:
     def stream(self) -> ImuStream:
         """The stream core (read it under :attr:`lock`)."""
         return self._stream
+
+    def describe(self) -> str:
+        """The input in one line: mode, topics with their message types, units, grid."""
+        cfg = self._stream.config
+        topics = ", ".join(f"{e.topic} ({e.type_name})" for e in self._expected)
+        return (
+            f"input {self._inputs.input_mode}: {topics}; accel_units {cfg.accel_units}, gyro_units "
+            f"{cfg.gyro_units}; grid {cfg.rate_hz:g} Hz, window {cfg.window_s:g} s every {cfg.hop_s:g} s"
+        )
+
+    def _topic_hints(self) -> tuple[list[str], list[str]]:
+        """From rclpy's graph of publishers (this node's own subscriptions do not count): subscribed
+        topics published with another message type only, and remaps to topics published with the type
+        of one that has no publisher."""
+        node = self._node
+        published = [
+            (name, sorted({info.topic_type for info in node.get_publishers_info_by_topic(name)}))
+            for name, _ in node.get_topic_names_and_types()
+        ]
+        graph = [(name, types) for name, types in published if types]
+        return topic_type_hints(self._expected, graph), topics_elsewhere_hints(self._expected, graph)
 
     def _on_message_lost(self, topic: str, info: QoSMessageLostInfo) -> None:
         self._dds_lost[topic] = int(info.total_count)
@@ -374,6 +486,8 @@ class ImuInput:
             periods = [c.period_ns for c in self._missing.values() if c.period_ns is not None]
             backlog_ns = self.stamp_age.backlog_ns
             ages = self.stamp_age.ages.summary("input_age")
+            units = self._stream.units
+            accel_finding, gyro_finding, problems = units.accel, units.gyro, units.problems()
         rejected = sum(counters[k] for k in STREAM_REJECTION_COUNTERS)
         offers = counters["gyro_in"] + counters["accel_in"] if len(self.topics) == 2 else counters["gyro_in"]
         prev_rejected, prev_offers = self._prev_rejected, self._prev_offers
@@ -406,9 +520,25 @@ class ImuInput:
             values[key] = counters[key]
         values["grid_samples_out"] = counters["samples_out"]
         values["windows_out"] = counters["windows_out"]
+        cfg = self._stream.config
+        values["accel_units"] = cfg.accel_units
+        values["gyro_units"] = cfg.gyro_units
+        values["accel_magnitude_mps2"] = math.nan if accel_finding is None else accel_finding.value
+        values["gyro_max_rad_s"] = math.nan if gyro_finding is None else gyro_finding.value
         timeout_ns = round(self._inputs.no_input_timeout_s * 1e9)
+        elsewhere: list[str] = []
+        if any(count == 0 for count in by_topic.values()):
+            wrong_type, elsewhere = self._topic_hints()
+            if wrong_type:
+                self._log_once("topic:" + wrong_type[0], wrong_type[0])
+                return LEVEL_ERROR, values, wrong_type[0]
         if last is None:
-            return LEVEL_WARN, values, f"no IMU input yet on {values['topics']}"
+            hint = f"; {elsewhere[0]}" if elsewhere else ""
+            return LEVEL_WARN, values, f"no IMU input yet on {values['topics']}{hint}"
+        for finding in problems:
+            self._log_once(finding.code, finding.message)
+        if problems:
+            return LEVEL_ERROR, values, problems[0].message
         idle_s = (now - last) / 1e9
         values["seconds_since_last_message"] = idle_s
         if now - last > timeout_ns:
@@ -442,6 +572,11 @@ class ImuInput:
                 f"{new_missing} IMU messages missing (stamp gaps; queue overflow or lost on the way)",
             )
         return LEVEL_OK, values, "IMU input OK"
+
+    def _log_once(self, key: str, message: str) -> None:
+        if key not in self._logged:
+            self._logged.add(key)
+            self._node.get_logger().error(message)  # type: ignore[no-untyped-call]
 
     def diagnostic(self, name: str, hardware_id: str) -> DiagnosticStatus:
         """The input ``DiagnosticStatus`` (see :meth:`status`)."""

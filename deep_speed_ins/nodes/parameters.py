@@ -273,6 +273,9 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
     "hop_s": FieldDoc("SHARED: time between window ends (= speed rate and EKF clone interval)", 0.01, 30.0),
     "max_gap_s": FieldDoc("SHARED: longest input spacing interpolated across; longer is a gap", 0.0005, 10.0),
     "accel_units": FieldDoc("unit of the incoming accelerometer (m/s^2 or g)", choices=("mps2", "g")),
+    "gyro_units": FieldDoc(
+        "unit of the incoming gyroscope (rad/s, as REP 103 says, or deg/s)", choices=("rad_s", "deg_s")
+    ),
     "standard_gravity_mps2": FieldDoc("g used to convert accel_units g to m/s^2", 9.0, 10.5),
     "backward_jump_reset_s": FieldDoc(
         "a stamp this far behind the last one is a clock reset (looped bag): buffers and filter are reset",

@@ -19,7 +19,9 @@ rate differs from the shared ``window_s`` / ``rate_hz``.
 
 The node is a shell around :class:`~deep_speed_ins.pipeline.speed.SpeedPipeline` (the code ``deep-speed-ins
 replay`` runs offline): the intake takes its windows, the inference thread has it predict them. A model
-output that is not finite is not published (counted as ``speeds_non_finite``).
+output that is not finite is not published (counted as ``speeds_non_finite``), nor is a speed of a window
+whose gravity is far off (``windows_refused_gravity``, WARN: input in the wrong units). The IMU input's
+diagnostic judges the units from the first seconds (ERROR with the parameter to set).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ from deep_speed_ins.nodes.diagnostics import (
 from deep_speed_ins.nodes.imu_input import ImuInput
 from deep_speed_ins.nodes.node_main import run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
-from deep_speed_ins.pipeline.speed import SpeedPipeline
+from deep_speed_ins.pipeline.speed import WINDOW_GRAVITY_FRACTION, SpeedPipeline
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.model_file import default_model_path
 
@@ -121,10 +123,10 @@ class SpeedNode(Node):
         start_diagnostics(self, self._input, "speed inference", self._inference_status, period_s)
         components = "yes" if self._estimator.provides_components else "no"
         self._log.info(
-            f"model {model_path} ({self._estimator.architecture}, window {stream_cfg.window_s:g} s at "
-            f"{stream_cfg.rate_hz:g} Hz, components {components}); "
-            f"speed every {stream_cfg.hop_s:g} s on {self.resolve_topic_name('speed')}"
+            f"{self._input.describe()}; model {model_path} ({self._estimator.architecture}, components "
+            f"{components}); speed every {stream_cfg.hop_s:g} s on {self.resolve_topic_name('speed')}"
         )
+        self._refused_reported = 0
 
     # ------------------------------------------------------------------------------------------ intake
 
@@ -200,6 +202,8 @@ class SpeedNode(Node):
     def _inference_status(self) -> tuple[int, dict[str, object], str]:
         with self._pending_lock:
             pending = len(self._pending)
+        counters = self._pipeline.counters
+        refused = counters["windows_refused_gravity"]
         values: dict[str, object] = {
             "model_path": self._model_path,
             "architecture": self._estimator.architecture,
@@ -210,7 +214,8 @@ class SpeedNode(Node):
             "windows_dropped_backlog": self._windows_dropped,
             "windows_dropped_time_reset": self._windows_dropped_reset,
             "inference_errors": self._inference_errors,
-            "speeds_non_finite": self._pipeline.counters["speeds_non_finite"],
+            "speeds_non_finite": counters["speeds_non_finite"],
+            "windows_refused_gravity": refused,
             **self._latency.summary("inference_latency"),
             **self._speed_latency.summary("speed_latency"),
             **self._model_time.summary("model_time"),
@@ -222,8 +227,15 @@ class SpeedNode(Node):
             self._windows_dropped - self._dropped_reported,
             self._windows_dropped,
         )
+        new_refused, self._refused_reported = refused - self._refused_reported, refused
         if errors > 0:
             return LEVEL_ERROR, values, f"inference failed {errors} time(s)"
+        if new_refused > 0:
+            message = (
+                f"{new_refused} window(s) not used: their mean accelerometer magnitude is more than "
+                f"{WINDOW_GRAVITY_FRACTION:.0%} off gravity (check accel_units); no speed published for them"
+            )
+            return LEVEL_WARN, values, message
         if dropped > 0:
             return LEVEL_WARN, values, f"inference behind, {dropped} window(s) dropped"
         return LEVEL_OK, values, f"{self._speeds_published} speeds published"

@@ -21,9 +21,11 @@ from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream, ImuWindow
+from deep_speed_ins.imu.units_check import UnitsCheck
 from deep_speed_ins.pipeline.input import BodyFrameInput
 
 __all__ = [
+    "WINDOW_GRAVITY_FRACTION",
     "SpeedPipeline",
     "SpeedPredictionLike",
     "SpeedPredictor",
@@ -33,6 +35,10 @@ __all__ = [
 F32 = NDArray[np.float32]
 
 _DEFAULT_MAX_BATCH: Final = 256
+WINDOW_GRAVITY_FRACTION: Final = 0.25
+"""A window whose mean ``|a|`` is further than this fraction of ``g`` from ``g`` is refused. Over two
+seconds of hand-held motion the mean stays within a few percent of gravity (the shared recordings:
+9.44-10.52 m/s^2 over every 2 s); an accelerometer in g reads 1.0."""
 
 
 class SpeedPredictionLike(Protocol):
@@ -149,8 +155,17 @@ class SpeedPipeline(BodyFrameInput):
         self._max_batch = max_batch
         self._max_pending = max_pending_windows
         self._counts = dict.fromkeys(
-            ("windows", "windows_dropped", "predict_calls", "speeds_out", "speeds_non_finite"), 0
+            (
+                "windows",
+                "windows_dropped",
+                "windows_refused_gravity",
+                "predict_calls",
+                "speeds_out",
+                "speeds_non_finite",
+            ),
+            0,
         )
+        self._gravity_mps2 = float(stream_config.standard_gravity_mps2)
 
     @property
     def config(self) -> ImuStreamConfig:
@@ -178,13 +193,28 @@ class SpeedPipeline(BodyFrameInput):
         self._counts["windows"] += len(windows)
         return windows
 
+    @property
+    def units(self) -> UnitsCheck:
+        """The stream's units verdicts (:mod:`deep_speed_ins.imu.units_check`)."""
+        return self._stream.units
+
     def predict(self, windows: Sequence[ImuWindow]) -> list[SpeedMeasurement]:
-        """Speeds of ``windows`` (batches of at most ``max_batch``), in their order; a model output that
-        is not finite is dropped and counted (``speeds_non_finite``). Model errors propagate."""
+        """Speeds of ``windows`` (batches of at most ``max_batch``), in their order; a window whose
+        gravity is far off is refused (``windows_refused_gravity``), a model output that is not finite
+        dropped (``speeds_non_finite``). Model errors propagate."""
         out: list[SpeedMeasurement] = []
+        g = self._gravity_mps2
         for start in range(0, len(windows), self._max_batch):
-            part = windows[start : start + self._max_batch]
+            part = list(windows[start : start + self._max_batch])
             batch = np.stack([w.data for w in part])
+            mean_norm = np.linalg.norm(batch[:, :, 3:6].astype(np.float64), axis=2).mean(axis=1)
+            sane = np.abs(mean_norm - g) <= WINDOW_GRAVITY_FRACTION * g
+            if not bool(sane.all()):
+                self._counts["windows_refused_gravity"] += int(np.count_nonzero(~sane))
+                part = [w for w, keep in zip(part, sane.tolist(), strict=True) if keep]
+                if not part:
+                    continue
+                batch = batch[sane]
             prediction = self._predictor.predict(batch)
             self._counts["predict_calls"] += 1
             for m in speed_measurements_from_prediction(

@@ -79,17 +79,21 @@ from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.imu.epochs import epoch_breaks
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
-from deep_speed_ins.pipeline.speed import SpeedPipeline, SpeedPredictor
+from deep_speed_ins.pipeline.speed import WINDOW_GRAVITY_FRACTION, SpeedPipeline, SpeedPredictor
 from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.replay.topics import ImuTopics, find_imu_topics
 from deep_speed_ins.units import NS_PER_S
 
-__all__ = ["SPLIT_SLICE_S", "replay_bag"]
+__all__ = ["NEVER_INITIALISED", "NO_IMU", "SPLIT_SLICE_S", "replay_bag"]
 
 IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 
+NEVER_INITIALISED: Final = "the filter never initialised"
+"""How the summary's warning starts when the filter never initialised (``replay`` then exits 3)."""
+NO_IMU: Final = "no IMU messages on"
+"""How the summary's warning starts when no IMU message was read."""
 SPLIT_SLICE_S: Final = 0.5
 """Longest stamp span of one gyro/accel batch pair when the input is split (below the lag bound)."""
 _KIND_IMU, _KIND_ACCEL, _KIND_GYRO = 0, 1, 2
@@ -566,12 +570,22 @@ def _summary(
     rejected["speed dropped stale"] = counters["speeds_dropped_stale"]
     rejected["speed dropped overflow"] = counters["speeds_dropped_overflow"]
     rejected = {k: v for k, v in rejected.items() if v}
+    units = odo.stream.units.problems()
+    warnings.extend(f.message for f in units)
     if replayer.imu_messages == 0:
-        warnings.append(f"no IMU messages on {', '.join(topics.names)}")
+        warnings.append(f"{NO_IMU} {', '.join(topics.names)}")
     elif counters["ekf_initializations"] == 0:
+        cause = (
+            units[0].message
+            if units
+            else f"it needs the device still for {opts.ekf_config.init_still_window_s:g} s"
+        )
+        warnings.append(f"{NEVER_INITIALISED}, no odometry: {cause}")
+    refused = counters.get("speed_pipeline_windows_refused_gravity", 0)
+    if refused:
         warnings.append(
-            "the filter never initialised (it needs the device still for "
-            f"{opts.ekf_config.init_still_window_s:g} s): no odometry"
+            f"{refused} window(s) got no speed: their mean accelerometer magnitude is more than "
+            f"{WINDOW_GRAVITY_FRACTION:.0%} off gravity (check the accelerometer units)"
         )
     if counters["stream_gaps"]:
         warnings.append(
