@@ -26,13 +26,13 @@ from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.speed.model_file import default_model_path
 
 DEMO_PINS = {
-    "cnn": "c2d63f4368852683b0bdce56ec54266834039a76c20de8f72048e9dcffbd9812",
-    "constant": "c49df955e95bf958f89307a0e21db1ff2a773dbb929ca287ea891cbe5ae91e95",
+    "cnn": "a8f63a45f78a84a7148c83c8cd8b89efef890742b81b02a2434f423f40fb5063",
+    "constant": "57301229fe065070d5f53853d61358a5a9338ffb63b24e6243b4bc4e26d299f9",
 }
 ADVIO_SEQUENCE = "advio-05"
 ADVIO_PINS = {
-    "cnn": "1f9002121238e47a5c7da32dcb6ac64a252265d69acddd3803392524ead93ba0",
-    "constant": "679606a44c78f6c13773fd51f6a353a07af46ef2ef4d832d07cb75af0450cdf3",
+    "cnn": "9335bdb76d7bd9c7bb5342fb137a59f74d12805930dbce2e3b670cc716522f3f",
+    "constant": "7a3f39455ccf8c3cf799896088595283a18421c2c2f38c260099a8730b6c2256",
 }
 
 
