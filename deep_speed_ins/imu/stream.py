@@ -224,6 +224,29 @@ class _InputBuffer:
         """``(n, 3)`` view of the held values."""
         return self._v[self._start : self._end]
 
+    def interpolate_one(self, t_ns: int, max_gap_ns: int) -> FloatArray | None:
+        """:func:`_interpolate` at one instant: the value ``(3,)``, or None when there is no valid
+        bracket (the same operations, so the same bits)."""
+        stamps, start = self._t, self._start
+        i = self._end - 1
+        while i >= start and stamps[i] > t_ns:
+            i -= 1
+        if i < start:
+            return None
+        t_left = int(stamps[i])
+        values: FloatArray = self._v
+        if t_left == t_ns:
+            out: FloatArray = values[i].copy()
+            return out
+        if i + 1 >= self._end:
+            return None
+        span = int(stamps[i + 1]) - t_left
+        if span > max_gap_ns:
+            return None
+        frac = (t_ns - t_left) / span
+        mixed: FloatArray = values[i] * (1.0 - frac) + values[i + 1] * frac
+        return mixed
+
     def prune(self, horizon_ns: int) -> None:
         """Drop samples before the last one at or before ``horizon_ns`` (later instants never use them)."""
         idx = int(np.searchsorted(self.stamps(), horizon_ns, side="right")) - 1
@@ -626,6 +649,9 @@ class ImuStream:
         last = (horizon_ns // period) * period
         if first > last:
             return
+        if first == last:  # one instant (the live path: one sample in, one grid instant out)
+            self._decide_one(first, both_ns)
+            return
         instants = self._covered_instants(first, last)
         valid_g, gyro = _interpolate(self._gyro.stamps(), self._gyro.values(), instants, self._max_gap_ns)
         valid_a, acc = _interpolate(self._accel.stamps(), self._accel.values(), instants, self._max_gap_ns)
@@ -652,6 +678,52 @@ class ImuStream:
         if self._emit_samples:
             self._sample_chunks.append(ImuSamples(t_out, gyro, acc))
         self._windows_from(t_out, gyro, acc)
+
+    def _decide_one(self, t_ns: int, both_ns: int) -> None:
+        """:meth:`_decide` for the single grid instant ``t_ns`` in scalar arithmetic (the same rules and
+        floating-point operations as the vectorised path, so the output is bit-identical)."""
+        c = self._counters
+        if both_ns < t_ns:  # (the vectorised path's first_lag <= last, for one instant)
+            c["grid_lost_to_lag"] += 1
+        gyro = self._gyro.interpolate_one(t_ns, self._max_gap_ns)
+        acc = None if gyro is None else self._accel.interpolate_one(t_ns, self._max_gap_ns)
+        if gyro is None or acc is None:
+            c["grid_lost"] += 1
+            c["gaps"] += 0 if self._last_lost else 1
+            self._last_lost = True
+            return
+        self._last_lost = False
+        c["samples_out"] += 1
+        t_out = np.array([t_ns], dtype=np.int64)
+        gyro_rows, acc_rows = gyro.reshape(1, 3), acc.reshape(1, 3)
+        if self._emit_samples:
+            self._sample_chunks.append(ImuSamples(t_out, gyro_rows, acc_rows))
+        self._window_one(t_ns, gyro, acc)
+
+    def _window_one(self, t_ns: int, gyro: FloatArray, acc: FloatArray) -> None:
+        """:meth:`_windows_from` for one new sample."""
+        width = self._window_samples
+        contiguous = self._last_out_ns >= 0 and t_ns - self._last_out_ns == self._period_ns
+        run = self._run + 1 if contiguous else 1
+        is_end = t_ns % self._hop_ns == 0 and run >= width
+        self._last_out_ns = t_ns
+        self._run = min(run, width)
+        if is_end:
+            self._counters["windows_out"] += 1
+        if not self._emit_windows:
+            return
+        row = np.empty(6, dtype=np.float32)
+        row[:3] = gyro
+        row[3:] = acc
+        if is_end:
+            if width == 1:
+                data = row.reshape(1, 6).copy()
+            else:
+                from_ring = (self._ring_pos - (width - 1) + np.arange(width - 1)) % width
+                data = np.concatenate((self._ring[from_ring], row.reshape(1, 6)))
+            self._windows.append(ImuWindow(t_ns - self._window_ns, t_ns, data))
+        self._ring[self._ring_pos % width] = row
+        self._ring_pos = (self._ring_pos + 1) % width
 
     def _windows_from(self, t_out: IntArray, gyro: FloatArray, acc: FloatArray) -> None:
         """Track contiguous runs over the new samples ``(m,)``, emit windows, update the ring."""

@@ -198,10 +198,14 @@ def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) ->
     )
 
 
-def estimate_to_odometry(estimate: OdometryEstimate, frame_id: str, child_frame_id: str) -> Odometry:
+def estimate_to_odometry(
+    estimate: OdometryEstimate, frame_id: str, child_frame_id: str, out: Odometry | None = None
+) -> Odometry:
     """:class:`~deep_speed_ins.ekf.filter.OdometryEstimate` -> ``nav_msgs/Odometry`` (REP-103 covariances).
 
     Pose in ``frame_id`` (position, ``q_nb``), twist in ``child_frame_id`` (body velocity and rate).
+    ``out``: a message to fill (every field is written) instead of a new one; ``ekf_node`` reuses one,
+    as constructing an Odometry costs more than filling it and ``publish`` serialises at once.
     """
     e = estimate
     fields = odometry_fields(
@@ -214,7 +218,7 @@ def estimate_to_odometry(estimate: OdometryEstimate, frame_id: str, child_frame_
         pose_covariance=e.pose_covariance,
         twist_covariance=e.twist_covariance,
     )[0]
-    msg = Odometry()
+    msg = Odometry() if out is None else out
     msg.header.stamp = ns_to_stamp(e.t_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id

@@ -119,6 +119,7 @@ class EkfNode(Node):
 
         filter_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         self._odom_pub = self.create_publisher(Odometry, "odom", 50)
+        self._odom_msg = Odometry()  # filled and published for every row (publish serialises at once)
         self._input = ImuInput(
             self,
             params.inputs,
@@ -166,7 +167,7 @@ class EkfNode(Node):
         rows = self._pipeline.process()
         frame, child = self._params.node.odom_frame_id, self._params.node.base_frame_id
         for estimate in rows.rows():
-            self._send(self._odom_pub.publish, estimate_to_odometry(estimate, frame, child))
+            self._send(self._odom_pub.publish, estimate_to_odometry(estimate, frame, child, self._odom_msg))
             if self._tf is not None:
                 self._send(self._tf.sendTransform, estimate_to_transform(estimate, frame, child))
             self._odom_published += 1
