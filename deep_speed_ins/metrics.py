@@ -17,6 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "GAUSSIAN_COVERAGE_1SIGMA",
     "GAUSSIAN_COVERAGE_2SIGMA",
+    "PathLength",
     "absolute_trajectory_error_m",
     "bias",
     "coverage",
@@ -159,6 +160,42 @@ def path_length_m(position_m: ArrayLike) -> float:
     """Distance travelled along positions ``(n, 3)``: the sum of the step lengths (m)."""
     p = _positions("position_m", position_m)
     return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+class PathLength:
+    """The path length of positions that arrive in batches (a bag read a chunk at a time).
+
+    :func:`path_length_m` of each run of increasing stamps, summed: a step to a stamp that is not after
+    the one before (the clock reset of a looped bag, a duplicate) is not travel. Rows with a non-finite
+    position are left out of the path and counted in ``non_finite``. ``length_m`` is the total so far.
+    """
+
+    def __init__(self) -> None:
+        self.length_m = 0.0
+        self.non_finite = 0
+        self._last_t_ns = 0
+        self._last_p: NDArray[np.float64] | None = None
+
+    def add(self, t_ns: ArrayLike, position_m: ArrayLike) -> None:
+        """Append positions ``(n, 3)`` at stamps ``t_ns`` ``(n,)`` (integer nanoseconds)."""
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        p = np.asarray(position_m, dtype=np.float64)
+        if p.shape != (t.shape[0], 3):
+            raise ValueError(
+                f"position_m must have shape ({t.shape[0]}, 3) for {t.shape[0]} stamps, got {p.shape}"
+            )
+        finite = np.all(np.isfinite(p), axis=1)
+        self.non_finite += int(np.count_nonzero(~finite))
+        t, p = t[finite], p[finite]
+        if t.shape[0] == 0:
+            return
+        if self._last_p is not None:
+            t = np.concatenate(([self._last_t_ns], t))
+            p = np.vstack((self._last_p, p))
+        for run in np.split(p, np.flatnonzero(np.diff(t) <= 0) + 1):
+            self.length_m += path_length_m(run)
+        self._last_t_ns = int(t[-1])
+        self._last_p = p[-1].copy()
 
 
 def position_errors_m(estimated: ArrayLike, truth: ArrayLike) -> NDArray[np.float64]:

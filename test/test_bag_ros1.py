@@ -90,7 +90,11 @@ def _assert_same_summary(a: ReplaySummary, b: ReplaySummary) -> None:
     assert a.rejected == b.rejected
     assert a.final_position_m == b.final_position_m
     # A sum over the read batches: its rounding follows their boundaries (the rows summed are identical).
-    assert a.distance_m == pytest.approx(b.distance_m, rel=1e-12)
+    assert a.estimated_path_length_m == pytest.approx(b.estimated_path_length_m, rel=1e-12)
+    if b.ground_truth_path_length_m is None:
+        assert a.ground_truth_path_length_m is None
+    else:
+        assert a.ground_truth_path_length_m == pytest.approx(b.ground_truth_path_length_m, rel=1e-12)
     assert a.duration_s == b.duration_s
     assert a.damage is None
     assert b.damage is None
@@ -240,9 +244,11 @@ def test_split_topic_ros1_bags_replay_like_rosbag2(
         )
     split_topics = {"/gyro", "/accel"}
     assert _messages(ros1, split_topics) == _messages(ros2, split_topics)
-    s1 = _replay(ros1, tmp_path / "out1", chunk_messages=8)
-    s2 = _replay(ros2, tmp_path / "out2", chunk_messages=8)
+    # The ROS 2 twin holds only the split topics: the ROS 1 bag's ground truth is not looked for.
+    s1 = _replay(ros1, tmp_path / "out1", chunk_messages=8, ground_truth_topic=None)
+    s2 = _replay(ros2, tmp_path / "out2", chunk_messages=8, ground_truth_topic=None)
     assert s1.imu_topics == ("/accel", "/gyro")
+    assert s1.ground_truth_path_length_m is None
     _assert_same_summary(s1, s2)
     assert s1.messages_out[TOPIC_SPEED] >= 14
     _assert_same_outputs(tmp_path / "out1", tmp_path / "out2")

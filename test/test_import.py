@@ -115,7 +115,7 @@ def test_advio_grid_import(tmp_path: Path, synthetic: tuple[Path, SimRecording, 
     result = replay_bag(bag, tmp_path / "replayed", ReplayOptions(speed_mode="constant"))
     assert result.complete
     assert result.counters["ekf_initializations"] == 1
-    assert result.distance_m > 5.0
+    assert result.estimated_path_length_m > 5.0
 
 
 def test_advio_split_import_replays_as_split_input(

@@ -30,6 +30,7 @@ from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.geometry import quat_to_rotmat
+from deep_speed_ins.metrics import path_length_m
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions
@@ -106,10 +107,15 @@ def test_replay_writes_the_node_layout(tmp_path: Path, rec: SimRecording, bag: P
     np.testing.assert_allclose(np.linalg.norm(odo.orientation_wxyz, axis=1), 1.0, atol=1e-9)
     assert np.all(np.linalg.eigvalsh(odo.pose_covariance) > -1e-12)
     # The summary agrees with the bag.
-    assert summary.messages_in == {TOPIC_IMU: rec.imu_t_ns.shape[0]}
+    assert summary.messages_in == {
+        TOPIC_IMU: rec.imu_t_ns.shape[0],
+        TOPIC_GROUND_TRUTH: rec.truth_t_ns.shape[0],
+    }
+    assert summary.ground_truth_topic == TOPIC_GROUND_TRUTH
+    assert summary.ground_truth_path_length_m == pytest.approx(path_length_m(rec.position_m), rel=1e-9)
     assert summary.messages_out == {TOPIC_SPEED: speed.t_ns.shape[0], TOPIC_ODOM: odo.t_ns.shape[0]}
     path = float(np.sum(np.linalg.norm(np.diff(odo.position_m, axis=0), axis=1)))
-    assert summary.distance_m == pytest.approx(path, rel=1e-12)
+    assert summary.estimated_path_length_m == pytest.approx(path, rel=1e-12)
     assert summary.final_position_m == pytest.approx(tuple(odo.position_m[-1]), abs=1e-12)
     assert summary.duration_s == pytest.approx((rec.imu_t_ns[-1] - rec.imu_t_ns[0]) / 1e9, abs=1e-9)
     assert summary.counters["speed_applied"] > 25
@@ -233,9 +239,55 @@ def test_a_looped_bag_resets_and_repeats(tmp_path: Path, rec: SimRecording) -> N
     assert back.shape[0] == 1
     first, second = odo.position_m[: back[0] + 1], odo.position_m[back[0] + 1 :]
     np.testing.assert_array_equal(first, second)  # the second pass starts from scratch, identically
-    assert summary.distance_m == pytest.approx(
+    assert summary.estimated_path_length_m == pytest.approx(
         2 * float(np.sum(np.linalg.norm(np.diff(first, axis=0), axis=1)))
     )
+
+
+def test_the_summary_says_what_it_measures_beside_the_ground_truth(
+    tmp_path: Path, rec: SimRecording, bag: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The estimate's path length is named as such; the ground truth's (read a chunk at a time) beside
+    it: the simulated phone's path, a few % longer than the walker's (gait bob and hand sway)."""
+    out, js = tmp_path / "out", tmp_path / "summary.json"
+    argv = ["replay", str(bag), "--out", str(out), "--speed-mode", "constant", "--chunk-messages", "97"]
+    assert cli.main([*argv, "--summary-json", str(js), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    report = json.loads(js.read_text())
+    truth_m = path_length_m(rec.position_m)
+    assert report["ground_truth_topic"] == TOPIC_GROUND_TRUTH
+    assert report["ground_truth_path_length_m"] == pytest.approx(truth_m, abs=1e-6)  # JSON: 6 decimals
+    walked_m = rec.walked_distance_m()  # 14.0 m; the phone's path 14.3 m
+    assert walked_m < report["ground_truth_path_length_m"] < 1.05 * walked_m
+    odo = read_odometry(out)
+    estimated_m = path_length_m(odo.position_m)
+    assert report["estimated_path_length_m"] == pytest.approx(estimated_m, abs=1e-6)
+    assert "distance_m" not in report
+    line = (
+        f"estimated path length {report['estimated_path_length_m']:.2f} m "
+        f"(ground truth {report['ground_truth_path_length_m']:.2f} m)"
+    )
+    assert line in text
+    assert "distance" not in text
+    # Without a ground-truth topic: null, and the text says nothing about one.
+    bare = write_imu_bag(tmp_path / "bare", rec, ground_truth=False)
+    js2 = tmp_path / "bare.json"
+    argv = ["replay", str(bare), "--out", str(tmp_path / "out2"), "--speed-mode", "constant", "--quiet"]
+    assert cli.main([*argv, "--summary-json", str(js2)]) == 0
+    text = capsys.readouterr().out
+    report2 = json.loads(js2.read_text())
+    assert report2["ground_truth_topic"] is None
+    assert report2["ground_truth_path_length_m"] is None
+    # the estimate is the same, up to the rounding of its sum over other chunks
+    assert report2["estimated_path_length_m"] == pytest.approx(report["estimated_path_length_m"], abs=2e-6)
+    assert f"estimated path length {report2['estimated_path_length_m']:.2f} m, final position" in text
+    assert "ground truth" not in text
+    # A named topic of another type is not measured, with a warning.
+    other = replay_bag(
+        bag, tmp_path / "out3", ReplayOptions(speed_mode="constant", ground_truth_topic=TOPIC_IMU)
+    )
+    assert other.ground_truth_path_length_m is None
+    assert any(f"ground-truth topic {TOPIC_IMU} holds" in w for w in other.warnings)
 
 
 def test_params_file_summary_json_and_inputs(
@@ -254,7 +306,14 @@ def test_params_file_summary_json_and_inputs(
     report = json.loads(js.read_text())
     assert report["speed_mode"] == "constant"
     assert report["complete"] is True
-    assert set(report) >= {"duration_s", "distance_m", "messages_in", "messages_out", "rejected", "warnings"}
+    assert set(report) >= {
+        "duration_s",
+        "estimated_path_length_m",
+        "messages_in",
+        "messages_out",
+        "rejected",
+        "warnings",
+    }
     odo = read_odometry(out)
     assert odo.frame_id == "world"
     assert np.all(np.diff(odo.t_ns) == 100_000_000)  # 10 Hz on absolute-time buckets

@@ -55,6 +55,7 @@ from deep_speed_ins.errors import BagError, DeepSpeedInsError
 from deep_speed_ins.evaluation.config import ORACLE_SIGMA_MPS
 from deep_speed_ins.evaluation.experiments import oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
+from deep_speed_ins.metrics import path_length_m
 from deep_speed_ins.replay.bag_replay import replay_bag
 from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary
@@ -167,8 +168,7 @@ def track_errors(rec: SimRecording, odom: OdometryArrays, speed: SpeedArrays | N
     )
     aligned = (odom.position_m - odom.position_m[0]) @ rz.T + truth[0]
     err = np.linalg.norm(aligned - truth, axis=1)
-    walker = rec.walker_position_m[idx[0] : idx[-1] + 1]
-    walked = float(np.sum(np.linalg.norm(np.diff(walker, axis=0), axis=1)))
+    walked = path_length_m(rec.walker_position_m[idx[0] : idx[-1] + 1])
     rmse = None
     by_mode: dict[str, float] = {}
     if speed is not None and speed.t_ns.shape[0] > 0:

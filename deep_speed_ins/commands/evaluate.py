@@ -22,6 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH
 from deep_speed_ins.commands import positive_float
 
 if TYPE_CHECKING:
@@ -64,7 +65,7 @@ def register(subparsers: Subparsers) -> None:
         help="sigma (m/s) given to the filter with each ground-truth window speed (mode oracle)",
     )
     p.add_argument("--imu-topic", default=None, help="bags: sensor_msgs/Imu topic (default: the only one)")
-    p.add_argument("--pose-topic", default="/ground_truth/odom", help="bags: ground-truth Odometry topic")
+    p.add_argument("--pose-topic", default=TOPIC_GROUND_TRUTH, help="bags: ground-truth Odometry topic")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
 

@@ -3,9 +3,9 @@ offline.
 
 Writes ``/speed`` and ``/odom`` (and, with ``--include-inputs``, the input topics) to a new bag, as fast
 as the machine allows and deterministically, reading and writing a chunk at a time
-(:mod:`deep_speed_ins.replay.bag_replay`). Prints a summary (duration, distance, messages in and out,
-rejections
-by reason, warnings) and optionally writes it as JSON.
+(:mod:`deep_speed_ins.replay.bag_replay`). Prints a summary (duration, the estimated path length and,
+when the bag has a ground-truth topic, the ground truth's, messages in and out, rejections by reason,
+warnings) and optionally writes it as JSON.
 
 Exit status: 0 when the whole bag was replayed; 2 with one error line when the bag cannot be read
 (corrupt, truncated, unknown format, missing topic, wrong message type), also when it was damaged
@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.commands import positive_float
 from deep_speed_ins.ekf.config import SpeedMode
@@ -61,6 +61,15 @@ def register(subparsers: Subparsers) -> None:
     )
     parser.add_argument("--accel-topic", metavar="T", help="split input: accelerometer topic")
     parser.add_argument("--gyro-topic", metavar="T", help="split input: gyroscope topic")
+    parser.add_argument(
+        "--pose-topic",
+        default=TOPIC_GROUND_TRUTH,
+        metavar="T",
+        help=(
+            "ground-truth nav_msgs/Odometry topic whose path length the summary reports beside the "
+            f"estimate's, when the bag has it (default {TOPIC_GROUND_TRUTH})"
+        ),
+    )
     parser.add_argument(
         "--speed-mode",
         choices=[m.value for m in SpeedMode],
@@ -109,6 +118,7 @@ def _main(args: argparse.Namespace) -> int:
         "chunk_messages": int(args.chunk_messages),
         "speed_topic": TOPIC_SPEED,
         "odom_topic": TOPIC_ODOM,
+        "ground_truth_topic": str(args.pose_topic),
     }
     if args.speed_mode is not None:
         overrides["speed_mode"] = str(args.speed_mode)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, windows_from_arrays
 from deep_speed_ins.data.loaders import discover_sequences, read_raw_sequence
 from deep_speed_ins.errors import DataError
@@ -190,7 +191,7 @@ def load_recording(
     config: EvalConfig | None = None,
     *,
     imu_topic: str | None = None,
-    pose_topic: str = "/ground_truth/odom",
+    pose_topic: str = TOPIC_GROUND_TRUTH,
 ) -> Recording:
     """Load an ADVIO folder, an Aalto folder or a bag (``imu_topic``: default its only IMU topic;
     ``pose_topic``: a ``nav_msgs/Odometry`` ground truth in ENU z up) as a :class:`Recording`."""

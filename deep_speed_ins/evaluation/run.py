@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from deep_speed_ins import __version__
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH
 from deep_speed_ins.data.datasets import WindowingConfig, concat_window_sets
 from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EvalConfig
 from deep_speed_ins.evaluation.cross_validation import FoldModel, prepare_fold_models
@@ -45,7 +46,7 @@ def run_evaluation(
     plots_dir: Path | None = None,
     plot_sequences: Sequence[str] | None = None,
     imu_topic: str | None = None,
-    pose_topic: str = "/ground_truth/odom",
+    pose_topic: str = TOPIC_GROUND_TRUTH,
     log: Log | None = None,
 ) -> dict[str, Any]:
     """Evaluate every sequence/bag under ``inputs``; returns the report (module docstring).

@@ -25,7 +25,10 @@ module: zero inference latency, which a live run with latency reproduces exactly
 arrival).
 
 Options: :class:`~deep_speed_ins.replay.options.ReplayOptions`; what happened:
-:class:`~deep_speed_ins.replay.summary.ReplaySummary`.
+:class:`~deep_speed_ins.replay.summary.ReplaySummary`, with the path length of the estimate and, when the
+bag has a ground-truth topic (``ground_truth_topic``, ``/ground_truth/odom`` by default, as the simulator
+and the importers write it), the path length of the ground truth, read with the IMU a chunk at a time
+(:class:`~deep_speed_ins.metrics.PathLength`).
 
 Input topics: ``imu_topic`` (``sensor_msgs/Imu``) or split ``accel_topic`` and ``gyro_topic``, named or
 found automatically (:func:`~deep_speed_ins.replay.topics.find_imu_topics`). Split topics are pushed in
@@ -68,6 +71,7 @@ from deep_speed_ins.bags.codec import (
     decode_accel_batch,
     decode_gyro_batch,
     decode_imu_batch,
+    decode_odometry_batch,
     encode_odometry_batch,
     encode_speed_batch,
 )
@@ -78,6 +82,7 @@ from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
 from deep_speed_ins.imu.epochs import epoch_breaks
+from deep_speed_ins.metrics import PathLength
 from deep_speed_ins.pipeline.odometry import OdometryBatch, OdometryPipeline
 from deep_speed_ins.pipeline.speed import SpeedPipeline, SpeedPredictor
 from deep_speed_ins.replay.options import ReplayOptions
@@ -99,7 +104,7 @@ _KIND_IMU, _KIND_ACCEL, _KIND_GYRO = 0, 1, 2
 
 
 class _Collector:
-    """Outputs of one chunk: speeds and odometry rows (arrays), the distance travelled so far."""
+    """Outputs of one chunk: speeds and odometry rows (arrays); the estimate's path length so far."""
 
     def __init__(self) -> None:
         self.speeds: list[SpeedMeasurement] = []
@@ -107,8 +112,7 @@ class _Collector:
         self.odometry: list[OdometryBatch] = []
         self.odometry_log_offsets: list[int] = []
         self.log_offset_ns = 0  # added to data time to make output log times: see _Replayer.segments
-        self.distance_m = 0.0
-        self.last_t = -1
+        self.path = PathLength()
         self.last_p: FloatArray | None = None
 
     def add_odometry(self, batch: OdometryBatch) -> None:
@@ -116,15 +120,7 @@ class _Collector:
             return
         self.odometry.append(batch)
         self.odometry_log_offsets.append(self.log_offset_ns)
-        t = batch.t_ns
-        p = batch.position_m
-        if self.last_p is not None:
-            t = np.concatenate(([self.last_t], t))
-            p = np.vstack((self.last_p, p))
-        steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        same_epoch = np.diff(t) > 0  # a step across a clock reset is not travel
-        self.distance_m += float(np.sum(steps[same_epoch]))
-        self.last_t = int(batch.t_ns[-1])
+        self.path.add(batch.t_ns, batch.position_m)  # a step across a clock reset is not travel
         self.last_p = batch.position_m[-1].copy()
 
 
@@ -239,6 +235,18 @@ class _Replayer:
         position[order[:n]] = np.arange(n)
         log_order = position[position >= 0]
         return kinds[log_order], stamps[log_order], values[log_order]
+
+    def measure_truth(self, chunk: RawBatch, topic: str, truth: PathLength) -> None:
+        """Add the chunk's ground-truth positions (``nav_msgs/Odometry`` on ``topic``) to ``truth``;
+        undecodable messages are counted per topic, as the IMU's are."""
+        rows = chunk.rows_of(topic)
+        if rows.shape[0] == 0:
+            return
+        raws = chunk.raws(rows)
+        t_ns, position_m, _ = decode_odometry_batch(raws)
+        if t_ns.shape[0] < len(raws):
+            self.undecodable[topic] = self.undecodable.get(topic, 0) + len(raws) - int(t_ns.shape[0])
+        truth.add(t_ns, position_m)
 
     def segments(self, stamps: IntArray) -> list[tuple[int, int, int]]:
         """Index ranges ``(a, b, log_offset_ns)`` of the chunk's IMU messages without a backward clock
@@ -391,6 +399,7 @@ def replay_bag(
                 warnings.append(f"input topic {name} not copied: its ROS 1 messages do not convert")
             else:
                 copied.append(name)
+    truth_topic = _ground_truth_topic(opts.ground_truth_topic, types, unconverted, warnings)
     if cnn and predictor is None and speeds is None:
         from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
         from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
@@ -406,8 +415,9 @@ def replay_bag(
     messages_out: dict[str, int] = {}
     final_p: FloatArray | None = None
     out = _Collector()
+    truth = PathLength()
     interrupted = False
-    reading = set(topics.names) | set(copied)
+    reading = set(topics.names) | set(copied) | ({truth_topic} if truth_topic else set())
     with BagStream(inp, topics=reading) as bag, BagWriter(outp, opts.storage) as writer:
         bar = _progress_bar(bag.message_count, progress)
         # The loop makes short-lived objects per message (byte views, index entries) and no reference
@@ -422,6 +432,8 @@ def replay_bag(
                 for topic, count in chunk.counts().items():
                     messages_in[topic] = messages_in.get(topic, 0) + count
                 kinds, stamps, values = replayer.decode(chunk)
+                if truth_topic is not None:
+                    replayer.measure_truth(chunk, truth_topic, truth)
                 out.speeds, out.odometry = [], []
                 out.speed_log_offsets, out.odometry_log_offsets = [], []
                 for a, b, log_offset in replayer.segments(stamps):
@@ -464,7 +476,27 @@ def replay_bag(
         wall_s=wall_s,
         damage=damage,
         interrupted=interrupted,
+        truth_topic=truth_topic,
+        truth=truth,
     )
+
+
+def _ground_truth_topic(
+    name: str | None, types: dict[str, str], unconverted: dict[str, str], warnings: list[str]
+) -> str | None:
+    """``name`` when the bag has it as a ``nav_msgs/Odometry`` topic that converts; a warning when it
+    holds something else."""
+    if name is None or name not in types:
+        return None
+    if types[name] != MSGTYPE_ODOMETRY:
+        warnings.append(
+            f"ground-truth topic {name} holds {types[name]}, not {MSGTYPE_ODOMETRY}: not measured"
+        )
+        return None
+    if name in unconverted:
+        warnings.append(f"ground-truth topic {name}: its ROS 1 messages do not convert; not measured")
+        return None
+    return name
 
 
 def _output_batches(
@@ -539,6 +571,8 @@ def _summary(
     wall_s: float,
     damage: str | None,
     interrupted: bool,
+    truth_topic: str | None,
+    truth: PathLength,
 ) -> ReplaySummary:
     odo = replayer.odometry
     counters = odo.counters
@@ -590,6 +624,11 @@ def _summary(
         warnings.append(f"the filter state became non-finite {counters['non_finite_resets']} time(s): reset")
     if interrupted:
         warnings.append("interrupted: the output holds what was processed until then")
+    if truth.non_finite:
+        warnings.append(
+            f"{truth.non_finite} ground-truth message(s) on {truth_topic} with a non-finite position: "
+            "left out of its path length"
+        )
     events = tuple(f"{e.t_ns / NS_PER_S:.3f} s {e.kind}: {e.detail}" for e in odo.pop_events())
     return ReplaySummary(
         input_path=str(inp),
@@ -599,7 +638,9 @@ def _summary(
         imu_topics=topics.names,
         duration_s=replayer.finish_duration_s(),
         wall_s=wall_s,
-        distance_m=out.distance_m,
+        estimated_path_length_m=out.path.length_m,
+        ground_truth_topic=truth_topic,
+        ground_truth_path_length_m=truth.length_m if truth_topic is not None else None,
         final_position_m=None
         if final_p is None
         else (float(final_p[0]), float(final_p[1]), float(final_p[2])),

@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from deep_speed_ins.bags.messages import TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
@@ -31,7 +31,9 @@ class ReplayOptions:
     ``ekf`` None: :class:`~deep_speed_ins.ekf.filter.EkfConfig` defaults with ``speed_mode`` and the rate,
     window and clone interval of ``stream`` (as ``ekf_node`` derives them). ``model_path`` None: the
     shipped default model (``speed_mode`` cnn only). ``chunk_messages``: messages read and processed at
-    a time (memory is proportional to it, not to the bag).
+    a time (memory is proportional to it, not to the bag). ``ground_truth_topic``: the input's
+    ``nav_msgs/Odometry`` ground truth (the topic ``evaluate`` reads, ``--pose-topic``), whose path length
+    the summary reports when the bag has it; None: not looked for.
     """
 
     speed_mode: str = "cnn"
@@ -50,6 +52,7 @@ class ReplayOptions:
     device_to_body_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     speed_topic: str = TOPIC_SPEED
     odom_topic: str = TOPIC_ODOM
+    ground_truth_topic: str | None = TOPIC_GROUND_TRUTH
     chunk_messages: int = 4096
     num_threads: int = 1
 
@@ -75,8 +78,10 @@ class ReplayOptions:
             raise ConfigError("give either imu_topic or accel_topic and gyro_topic, not both")
         if (self.accel_topic is None) != (self.gyro_topic is None):
             raise ConfigError("split input needs both accel_topic and gyro_topic")
-        for name in ("odom_frame_id", "base_frame_id", "speed_topic", "odom_topic"):
+        for name in ("odom_frame_id", "base_frame_id", "speed_topic", "odom_topic", "ground_truth_topic"):
             value = getattr(self, name)
+            if name == "ground_truth_topic" and value is None:
+                continue
             if not isinstance(value, str) or not value or " " in value:
                 raise ConfigError(f"{name} must be a non-empty name without spaces, got {value!r}")
         if self.odom_frame_id == self.base_frame_id:

@@ -12,7 +12,12 @@ __all__ = ["ReplaySummary"]
 
 @dataclass(frozen=True)
 class ReplaySummary:
-    """What a replay did. Times are data time (IMU stamps) unless named ``wall``."""
+    """What a replay did. Times are data time (IMU stamps) unless named ``wall``.
+
+    ``estimated_path_length_m``: the length of the path the filter estimated (``/odom``), which a noisy
+    estimate makes longer than the walk. ``ground_truth_path_length_m``: the length of the path on the
+    input's ground-truth topic ``ground_truth_topic`` (``nav_msgs/Odometry``), None when it has none.
+    """
 
     input_path: str
     output_path: str
@@ -21,7 +26,9 @@ class ReplaySummary:
     imu_topics: tuple[str, ...]
     duration_s: float
     wall_s: float
-    distance_m: float
+    estimated_path_length_m: float
+    ground_truth_topic: str | None
+    ground_truth_path_length_m: float | None
     final_position_m: tuple[float, float, float] | None
     messages_in: dict[str, int]
     messages_out: dict[str, int]
@@ -55,7 +62,11 @@ class ReplaySummary:
             "realtime_factor": round(self.realtime_factor, 1)
             if math.isfinite(self.realtime_factor)
             else None,
-            "distance_m": round(self.distance_m, 6),
+            "estimated_path_length_m": round(self.estimated_path_length_m, 6),
+            "ground_truth_topic": self.ground_truth_topic,
+            "ground_truth_path_length_m": None
+            if self.ground_truth_path_length_m is None
+            else round(self.ground_truth_path_length_m, 6),
             "final_position_m": None
             if self.final_position_m is None
             else [round(v, 6) for v in self.final_position_m],
@@ -84,6 +95,9 @@ class ReplaySummary:
             if self.final_position_m is None
             else "[" + ", ".join(f"{v:.2f}" for v in self.final_position_m) + "] m"
         )
+        path = f"estimated path length {self.estimated_path_length_m:.2f} m"
+        if self.ground_truth_path_length_m is not None:
+            path += f" (ground truth {self.ground_truth_path_length_m:.2f} m)"
         status = (
             "complete"
             if self.complete
@@ -96,8 +110,7 @@ class ReplaySummary:
             ),
             (
                 f"Data {self.duration_s:.2f} s in {self.wall_s:.2f} s wall "
-                f"({self.realtime_factor:.0f}x real time); distance travelled {self.distance_m:.2f} m, "
-                f"final position {final}."
+                f"({self.realtime_factor:.0f}x real time); {path}, final position {final}."
             ),
             f"Messages in: {ins}. Out: {outs}.",
             f"Rejected: {rejected}.",
