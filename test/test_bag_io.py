@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 from rosbags.rosbag2 import Reader
 
 from deep_speed_ins.bags.messages import (
@@ -19,8 +20,9 @@ from deep_speed_ins.bags.messages import (
     typestore,
 )
 from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
-from deep_speed_ins.bags.storage import STORAGES
-from deep_speed_ins.bags.writer import BagWriter
+from deep_speed_ins.bags.storage import STORAGE_SUFFIXES, STORAGES, is_rosbag2
+from deep_speed_ins.bags.stream import BagStream
+from deep_speed_ins.bags.writer import BagFiles, BagWriter, bag_files
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.geometry import quat_conj, quat_rotate
 from deep_speed_ins.sim.recording_bag import write_recording
@@ -266,3 +268,79 @@ def test_writer_validates_and_cleans_up(tmp_path: Path) -> None:
     assert not bag.exists()
     with pytest.raises(BagError, match="not open"):
         BagWriter(bag).write_speed(TOPIC_SPEED, np.array([1]), np.zeros(1), np.zeros(1))
+
+
+def _write_tiny(path: Path, storage: str) -> None:
+    with BagWriter(path, storage) as writer:
+        # While it is written the data file already has its name (a killed write leaves it there).
+        assert writer.files.data_file.is_file()
+        writer.write_imu(TOPIC_IMU, np.array([1, 2, 3]), np.zeros((3, 3)), np.ones((3, 3)))
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+def test_a_bag_folder_is_named_as_ros2_bag_record_names_it(tmp_path: Path, storage: str) -> None:
+    """``NAME`` -> ``NAME/NAME_0.mcap`` (``.db3``) and a metadata.yaml that lists it, nothing else."""
+    suffix = STORAGE_SUFFIXES[storage]
+    bag = tmp_path / "walk"
+    assert bag_files(bag, storage) == BagFiles(bag / f"walk_0{suffix}", bag / "metadata.yaml")
+    _write_tiny(bag, storage)
+    assert sorted(p.name for p in bag.iterdir()) == sorted([f"walk_0{suffix}", "metadata.yaml"])
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["storage_identifier"] == storage
+    assert info["relative_file_paths"] == [f"walk_0{suffix}"]
+    assert [f["path"] for f in info["files"]] == [f"walk_0{suffix}"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["walk"]  # no staging folder left
+    assert read_imu(bag).t_ns.tolist() == [1, 2, 3]
+    assert summarize_bag(bag).storage == storage
+    with BagStream(bag) as stream:
+        assert not stream.salvaged  # read through its metadata, not salvaged
+        assert sum(len(c) for c in stream.batches()) == 3
+    # A folder name with a dot that is no storage suffix is still a folder name.
+    dotted = tmp_path / "walk.v2"
+    _write_tiny(dotted, storage)
+    assert (dotted / f"walk.v2_0{suffix}").is_file()
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+def test_a_name_with_the_storage_suffix_is_a_single_file(tmp_path: Path, storage: str) -> None:
+    suffix = STORAGE_SUFFIXES[storage]
+    bag = tmp_path / f"walk{suffix}"
+    assert bag_files(bag, storage) == BagFiles(bag, None)
+    _write_tiny(bag, storage)
+    assert bag.is_file()
+    assert is_rosbag2(bag)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [bag.name]  # the staging folder is gone
+    assert read_imu(bag).t_ns.tolist() == [1, 2, 3]
+    assert summarize_bag(bag).storage == storage
+    with BagStream(bag) as stream:
+        assert not stream.salvaged
+        assert sum(len(c) for c in stream.batches()) == 3
+    with Reader(bag) as reader:  # rosbags opens it as a bag by itself
+        assert reader.message_count == 3
+    # An aborted single-file bag leaves nothing behind.
+    failed = tmp_path / f"failed{suffix}"
+    with pytest.raises(BagError, match="shape"), BagWriter(failed, storage) as writer:
+        writer.write_imu(TOPIC_IMU, np.array([1, 2]), np.zeros((3, 3)), np.zeros((2, 3)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [bag.name]
+
+
+def test_the_other_storages_suffix_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match=r"walk\.db3 names a sqlite3 file but the storage is mcap"):
+        BagWriter(tmp_path / "walk.db3", "mcap")
+    with pytest.raises(BagError, match=r"names a mcap file but the storage is sqlite3"):
+        bag_files(tmp_path / "walk.mcap", "sqlite3")
+    with pytest.raises(BagError, match="unknown bag storage"):
+        bag_files(tmp_path / "walk", "rosbag1")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_is_rosbag2_needs_the_format_not_the_name(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.mcap"
+    notes.write_text("my notes")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    assert not is_rosbag2(notes)
+    assert not is_rosbag2(folder)
+    assert not is_rosbag2(tmp_path / "missing.mcap")
+    _write_tiny(tmp_path / "bag", "mcap")
+    assert is_rosbag2(tmp_path / "bag")

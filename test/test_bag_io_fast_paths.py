@@ -86,8 +86,8 @@ def test_batch_mcap_writer_is_byte_identical_to_rosbags(
         m.setattr(bag_writer, "McapWriter", type("NotMcap", (), {}))  # forces rosbags' per-message write
         _write(tmp_path / "slow" / "bag", batches, pieces)
     fast, slow = _files(tmp_path / "fast" / "bag"), _files(tmp_path / "slow" / "bag")
-    assert fast.keys() == slow.keys() == {"bag.mcap", "metadata.yaml"}
-    assert len(fast["bag.mcap"]) > 2 * 2**20  # several chunks
+    assert fast.keys() == slow.keys() == {"bag_0.mcap", "metadata.yaml"}
+    assert len(fast["bag_0.mcap"]) > 2 * 2**20  # several chunks
     assert fast == slow
 
 
@@ -192,7 +192,7 @@ def test_a_damaged_mcap_chunk_reads_as_rosbags_reads_it(
     stops at the damaged chunk, with what came before it."""
     path = tmp_path / "bag"
     _write(path, _batches(6), 2)
-    mcap = path / "bag.mcap"
+    mcap = path / "bag_0.mcap"
     data = bytearray(mcap.read_bytes())
     at = int(where * len(data))
     data[at : at + 3000] = bytes(range(256)) * 11 + bytes(184)  # payloads and record headers

@@ -14,6 +14,7 @@ import pytest
 from deep_speed_ins import cli
 from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_IMU
 from deep_speed_ins.bags.reader import read_imu, read_odometry, read_speed, summarize_bag
+from deep_speed_ins.metrics import path_length_m
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -145,9 +146,17 @@ def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.Capture
     # the oracle replay got the exact speed of every window the CNN run got a speed for
     oracle_speed = read_speed(out_dir / "baseline_oracle.mcap")
     np.testing.assert_array_equal(oracle_speed.t_ns, read_speed(out_dir / "odometry.mcap").t_ns)
+    assert bag.is_file()  # a single-file MCAP bag
+    # An older release's demo bag (a rosbag2 folder of the same name) is replaced too.
+    bag.unlink()
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
     (bag / "stale.txt").write_text("from an old run")
     assert cli.main(["demo", "--out", str(out_dir), "--offline"]) == 0
-    assert not (bag / "stale.txt").exists()
+    assert bag.is_file()
+    assert sorted(p.name for p in out_dir.iterdir() if p.suffix == ".mcap") == sorted(
+        ["walk.mcap", "odometry.mcap", "baseline_constant.mcap", "baseline_oracle.mcap"]
+    )  # single files, nothing else
     assert capsys.readouterr().out == first  # deterministic
     # Something at OUT/walk.mcap that is not a bag is never removed.
     other = tmp_path / "other"
@@ -170,3 +179,50 @@ def test_runs_as_a_module() -> None:
     assert proc.returncode == 2
     assert "--duration-s" in _one_error_line(proc.stderr)
     assert not (REPO_ROOT / "unused").exists()
+
+
+@pytest.mark.parametrize(("storage", "suffix"), [("mcap", ".mcap"), ("sqlite3", ".db3")])
+def test_simulate_out_follows_rosbag2_naming(
+    tmp_path: Path, storage: str, suffix: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--out NAME``: the folder NAME/ with NAME_0.mcap (.db3) and metadata.yaml, as ``ros2 bag record
+    -o NAME``; ``--out NAME.mcap`` (.db3): that single file. Both read back and replay."""
+    expected = simulate("walk", 5.0, seed=1)
+    base = ["simulate", "--duration-s", "5", "--scenario", "walk", "--seed", "1", "--storage", storage]
+    folder = tmp_path / "walk"
+    assert cli.main([*base, "--out", str(folder)]) == 0
+    assert sorted(p.name for p in folder.iterdir()) == sorted([f"walk_0{suffix}", "metadata.yaml"])
+    single = tmp_path / f"single{suffix}"
+    assert cli.main([*base, "--out", str(single)]) == 0
+    assert f"Wrote {single} ({storage}," in capsys.readouterr().out
+    assert single.is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["walk", single.name])
+    for bag in (folder, single):
+        assert summarize_bag(bag).storage == storage
+        np.testing.assert_array_equal(read_imu(bag).t_ns, expected.imu_t_ns)
+        np.testing.assert_array_equal(read_odometry(bag, TOPIC_GROUND_TRUTH).position_m, expected.position_m)
+    # replay reads both and writes the same naming; its summary measures the simulator's ground truth.
+    for bag, out in ((folder, tmp_path / "replayed"), (single, tmp_path / f"replayed{suffix}")):
+        js = tmp_path / f"{out.name}.json"
+        argv = ["replay", str(bag), "--out", str(out), "--storage", storage, "--speed-mode", "constant"]
+        assert cli.main([*argv, "--quiet", "--summary-json", str(js)]) == 0
+        capsys.readouterr()
+        assert out.is_file() == (out.suffix == suffix)
+        assert read_odometry(out).t_ns.shape[0] > 300
+        report = json.loads(js.read_text())
+        assert report["ground_truth_path_length_m"] == pytest.approx(
+            path_length_m(expected.position_m), abs=1e-6
+        )
+        walked_m = expected.walked_distance_m()  # the walker's 5.3 m; the phone's path a few % longer
+        assert walked_m < report["ground_truth_path_length_m"] < 1.05 * walked_m
+
+
+def test_simulate_out_with_the_other_storages_suffix_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["simulate", "--out", str(tmp_path / "walk.db3"), "--duration-s", "2"]) == 2
+    assert "names a sqlite3 file but the storage is mcap" in _one_error_line(capsys.readouterr().err)
+    argv = ["simulate", "--out", str(tmp_path / "walk.mcap"), "--duration-s", "2", "--storage", "sqlite3"]
+    assert cli.main(argv) == 2
+    _one_error_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []

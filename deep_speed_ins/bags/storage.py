@@ -22,7 +22,9 @@ __all__ = [
     "STORAGES",
     "STORAGE_PLUGINS",
     "STORAGE_ROS1",
+    "STORAGE_SUFFIXES",
     "is_ros1_bag",
+    "is_rosbag2",
     "one_line",
     "storage_of",
     "stream_errors",
@@ -31,10 +33,13 @@ __all__ = [
 STORAGES: tuple[str, ...] = ("mcap", "sqlite3")
 """The rosbag2 storages, read and written."""
 STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+STORAGE_SUFFIXES = {"mcap": ".mcap", "sqlite3": ".db3"}
+"""The data file suffix of each rosbag2 storage."""
 STORAGE_ROS1 = "rosbag1"
 """The storage name of a ROS 1 bag (read only; never an output storage)."""
-_STORAGE_OF_SUFFIX = {".mcap": "mcap", ".db3": "sqlite3"}
+_STORAGE_OF_SUFFIX = {suffix: storage for storage, suffix in STORAGE_SUFFIXES.items()}
 _ROS1_MAGIC = b"#ROSBAG V2.0\n"
+_DATA_FILE_MAGIC = {".mcap": b"\x89MCAP0\r\n", ".db3": b"SQLite format 3\x00"}
 
 READ_ERRORS: tuple[type[BaseException], ...] = (
     ReaderError,
@@ -81,6 +86,23 @@ def is_ros1_bag(path: Path) -> bool:
     try:
         with path.open("rb") as f:
             return f.read(len(_ROS1_MAGIC)) == _ROS1_MAGIC
+    except OSError:
+        return False
+
+
+def is_rosbag2(path: Path) -> bool:
+    """Whether ``path`` is a rosbag2 bag: a folder with a ``metadata.yaml``, or a single ``.mcap`` /
+    ``.db3`` file that starts with its format's magic bytes (not followed through symlinks)."""
+    if path.is_symlink():
+        return False
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    magic = _DATA_FILE_MAGIC.get(path.suffix)
+    if magic is None or not path.is_file():
+        return False
+    try:
+        with path.open("rb") as f:
+            return f.read(len(magic)) == magic
     except OSError:
         return False
 

@@ -1,5 +1,12 @@
 """Writing rosbag2 bags (mcap or sqlite3) with rosbags, and the batch mcap writer behind it.
 
+Naming (:func:`bag_files`), the one rule for every bag the package writes (``simulate``, ``replay``,
+``import``, the demo): a path ``NAME`` becomes the folder ``NAME/`` holding ``NAME_0.mcap`` (sqlite3:
+``NAME_0.db3``) and a ``metadata.yaml`` that lists it, as ``ros2 bag record -o NAME`` names them. A path
+that ends in the storage's suffix (``walk.mcap``, sqlite3 ``walk.db3``) becomes that single file, its
+metadata inside it (rosbags and rosbag2 open it as a bag; Foxglove opens the ``.mcap``); the other
+storage's suffix is refused.
+
 One message per row, log time = header stamp (integer nanoseconds). Messages are serialised by the
 batch codec (:mod:`deep_speed_ins.bags.codec`) in the layouts of :mod:`deep_speed_ins.bags.messages`.
 An uncompressed mcap bag is written by :func:`_mcap_write_sorted`: byte for byte what rosbags writes
@@ -12,11 +19,12 @@ from __future__ import annotations
 import collections
 import io
 import shutil
+import sqlite3
 import struct
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -26,6 +34,7 @@ from rosbags.rosbag2.enums import CompressionMode
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.rosbag2.storage_mcap import write_record as mcap_write_record
 from rosbags.rosbag2.storage_mcap import write_string as mcap_write_string
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 
 from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_speed_batch
 from deep_speed_ins.bags.messages import (
@@ -36,34 +45,67 @@ from deep_speed_ins.bags.messages import (
     stamps_ns,
     typestore,
 )
-from deep_speed_ins.bags.storage import STORAGE_PLUGINS, STORAGES
+from deep_speed_ins.bags.storage import STORAGE_PLUGINS, STORAGE_SUFFIXES, STORAGES
 from deep_speed_ins.errors import BagError
 
-__all__ = ["BagWriter"]
+__all__ = ["BagFiles", "BagWriter", "bag_files"]
 
 IntArray = NDArray[np.int64]
+
+
+class BagFiles(NamedTuple):
+    """Where :class:`BagWriter` puts a bag: ``data_file`` (the ``.mcap`` / ``.db3``) and ``metadata``
+    (``metadata.yaml``; None for a single-file bag, whose metadata is inside the data file)."""
+
+    data_file: Path
+    metadata: Path | None
+
+
+def bag_files(path: str | Path, storage: str) -> BagFiles:
+    """The files of the bag written at ``path`` with ``storage`` (the naming rule in the module docstring);
+    BagError for an unknown storage or the other storage's suffix."""
+    p = Path(path)
+    if storage not in STORAGE_SUFFIXES:
+        raise BagError(f"unknown bag storage {storage!r}; expected one of {', '.join(STORAGES)}")
+    suffix = STORAGE_SUFFIXES[storage]
+    if p.suffix == suffix:
+        return BagFiles(p, None)
+    other = [s for s, ext in STORAGE_SUFFIXES.items() if ext == p.suffix]
+    if other:
+        raise BagError(
+            f"{p} names a {other[0]} file but the storage is {storage}; name it NAME{suffix} or NAME"
+        )
+    return BagFiles(p / f"{p.name}_0{suffix}", p / "metadata.yaml")
 
 
 class BagWriter:
     """Writes a new rosbag2 bag; a context manager.
 
-    ``path`` is the bag directory (it must not exist); ``storage`` is ``"mcap"`` (default) or
-    ``"sqlite3"``. Connections are added on the first message of each topic. Leaving the ``with``
-    block closes the bag (index and metadata written); leaving it through an exception removes the
-    unfinished bag, so no half-written bag is left behind. Each ``write_*`` writes a batch: one
-    message per row, log time = header stamp.
+    ``path`` is the bag folder, or a single ``.mcap`` / ``.db3`` file (:func:`bag_files`); it must not
+    exist. ``storage`` is ``"mcap"`` (default) or ``"sqlite3"``. Connections are added on the first
+    message of each topic. Leaving the ``with`` block closes the bag (index and metadata written);
+    leaving it through an exception removes the unfinished bag, so no half-written bag is left behind.
+    Each ``write_*`` writes a batch: one message per row, log time = header stamp.
+
+    rosbags names its data file after the folder it writes (``F/F.mcap``); the file is moved to its
+    name as soon as it is created, before any message, so a bag being written already holds its data
+    file under its final name (a single file's ``metadata.yaml``, which it does not keep, goes to a
+    staging folder ``.NAME.mcap.partial`` beside it, removed on closing).
     """
 
     def __init__(self, path: str | Path, storage: str = "mcap") -> None:
         self.path = Path(path)
-        if storage not in STORAGE_PLUGINS:
-            raise BagError(f"unknown bag storage {storage!r}; expected one of {', '.join(STORAGES)}")
+        self.files = bag_files(self.path, storage)
         if self.path.exists():
             raise BagError(f"{self.path} already exists; not overwriting")
         self.storage = storage
+        single = self.files.metadata is None
+        self._folder = self.path.with_name(f".{self.path.name}.partial") if single else self.path
+        if single and self._folder.exists():
+            raise BagError(f"{self._folder} already exists (left by an interrupted write?); not overwriting")
         try:
             self._writer = Writer(
-                self.path, version=Writer.VERSION_LATEST, storage_plugin=STORAGE_PLUGINS[storage]
+                self._folder, version=Writer.VERSION_LATEST, storage_plugin=STORAGE_PLUGINS[storage]
             )
         except (WriterError, OSError) as err:
             raise BagError(f"cannot create bag {self.path}: {err}") from err
@@ -75,8 +117,29 @@ class BagWriter:
             self._writer.open()
         except (WriterError, OSError) as err:
             raise BagError(f"cannot create bag {self.path}: {err}") from err
+        try:
+            self._name_data_file()
+        except (sqlite3.Error, OSError) as err:
+            self._discard()
+            raise BagError(f"cannot create bag {self.path}: {err}") from err
         self._open = True
         return self
+
+    def _name_data_file(self) -> None:
+        """Move the data file rosbags just created (``F/F.mcap``) to :attr:`files` and point its storage
+        there; rosbags takes the name in ``metadata.yaml`` (and inside the file) from ``storage.path``."""
+        storage = self._writer.storage
+        assert storage is not None
+        created, target = Path(storage.path), self.files.data_file
+        if isinstance(storage, Sqlite3Writer):
+            # Its schema is committed; reopened under the new name so that its journal follows it.
+            storage.conn.close()
+            created.replace(target)
+            storage.conn = sqlite3.connect(f"file:{target}", uri=True)
+            storage.cursor = storage.conn.cursor()
+        else:
+            created.replace(target)  # the open mcap file is written on under its new name
+        storage.path = target
 
     def __exit__(
         self,
@@ -88,6 +151,8 @@ class BagWriter:
         if exc_type is None:
             try:
                 self._writer.close()
+                if self.files.metadata is None:
+                    shutil.rmtree(self._folder)  # the staging folder: only a metadata.yaml
             except (WriterError, OSError) as err:
                 self._discard()
                 raise BagError(f"cannot finish bag {self.path}: {err}") from err
@@ -98,7 +163,9 @@ class BagWriter:
         try:
             self._writer.abort()
         finally:
-            shutil.rmtree(self.path, ignore_errors=True)
+            shutil.rmtree(self._folder, ignore_errors=True)
+            if self.files.metadata is None:
+                self.files.data_file.unlink(missing_ok=True)
 
     def _connection(self, topic: str, msgtype: str) -> Connection:
         if not self._open:

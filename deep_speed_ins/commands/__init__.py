@@ -3,7 +3,8 @@
 Each module here exposes ``register(subparsers) -> None``: it adds its parser to ``subparsers`` and sets
 ``func`` (``Callable[[argparse.Namespace], int]``, the exit status) with ``set_defaults``. ``func`` turns
 the parsed arguments into typed values at once and calls the core; the ``Namespace`` goes no further.
-:mod:`deep_speed_ins.cli` lists the modules. The helpers below are argparse ``type=`` converters.
+:mod:`deep_speed_ins.cli` lists the modules. The helpers below are argparse ``type=`` converters, and
+:data:`OUT_BAG_HELP` the help of every ``--out`` that writes a bag.
 """
 
 from __future__ import annotations
@@ -12,7 +13,14 @@ import argparse
 import math
 from typing import TYPE_CHECKING
 
-__all__ = ["non_negative_int", "positive_float"]
+__all__ = ["OUT_BAG_HELP", "non_negative_int", "positive_float"]
+
+OUT_BAG_HELP = (
+    "bag to create (it must not exist): NAME gives the folder NAME/ holding NAME_0.mcap (sqlite3: "
+    "NAME_0.db3) and metadata.yaml, as 'ros2 bag record -o NAME' does; NAME.mcap (sqlite3: NAME.db3) "
+    "gives that single file, which rosbag2, rosbags and Foxglove open as a bag"
+)
+"""What an output bag path means (the naming rule of :func:`deep_speed_ins.bags.writer.bag_files`)."""
 
 if TYPE_CHECKING:
     Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]

@@ -1,7 +1,8 @@
 """``deep-speed-ins demo``: the built-in demonstration (``make demo``), with nothing but the repository.
 
 1. Simulates a 60 s "mixed" walk (standing, walking, turns, stairs, standing) into ``OUT/walk.mcap``
-   (``/imu`` and the exact ``/ground_truth/odom``).
+   (``/imu`` and the exact ``/ground_truth/odom``). Every bag here is a single MCAP file (named
+   ``.mcap``: :func:`~deep_speed_ins.bags.writer.bag_files`).
 2. Runs the package on it. Inside the loopback-only network namespace (``DEEP_SPEED_INS_NETNS=1``,
    which ``make demo`` arranges) ``speed_node`` and ``ekf_node`` run live as processes (shared
    parameter files, ``use_sim_time``), ``deep-speed-ins play`` publishes the bag with ``/clock`` in real
@@ -48,6 +49,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, TOPIC_ODOM, TOPIC_SPEED, stamp_to_ns
 from deep_speed_ins.bags.reader import OdometryArrays, SpeedArrays, read_odometry, read_speed
+from deep_speed_ins.bags.storage import is_rosbag2
 from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
@@ -125,13 +127,16 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def _remove_old_bag(bag: Path) -> None:
-    """Remove a previous demo bag; refuse to remove anything that is not a rosbag2 directory."""
+    """Remove a previous demo bag (a single ``.mcap`` file, or the folder of an older release); refuse
+    to remove anything that is not a rosbag2 bag."""
     if not bag.exists() and not bag.is_symlink():
         return
-    if bag.is_dir() and not bag.is_symlink() and (bag / "metadata.yaml").is_file():
+    if not is_rosbag2(bag):
+        raise BagError(f"{bag} exists and is not a rosbag2 bag; not removing it")
+    if bag.is_dir():
         shutil.rmtree(bag)
-        return
-    raise BagError(f"{bag} exists and is not a rosbag2 bag directory; not removing it")
+    else:
+        bag.unlink()
 
 
 # ------------------------------------------------------------------------------------------ scoring
@@ -482,8 +487,10 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
             bags[DEMO_BAG_NAME], bags[BASELINE_BAG_NAME], recording, ReplayOptions(speed_mode="constant")
         )
     finally:
-        if reference.exists():
+        if reference.is_dir():
             shutil.rmtree(reference)
+        else:
+            reference.unlink(missing_ok=True)
     odom, speed = read_odometry(bags[ODOMETRY_BAG_NAME]), read_speed(bags[ODOMETRY_BAG_NAME])
     cnn_options = ReplayOptions(speed_mode="cnn")
     oracle, oracle_errors, oracle_odom = _offline_run(

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from deep_speed_ins.bags.storage import STORAGES
+from deep_speed_ins.commands import OUT_BAG_HELP
 from deep_speed_ins.data.importers import SOURCES, import_recording
 
 if TYPE_CHECKING:
@@ -32,7 +33,7 @@ def register(subparsers: Subparsers) -> None:
     )
     parser.add_argument("source", choices=SOURCES, help="dataset the folder comes from")
     parser.add_argument("folder", type=Path, metavar="DIR", help="sequence folder (e.g. advio/advio-15)")
-    parser.add_argument("--out", required=True, type=Path, metavar="BAG", help="bag directory to create")
+    parser.add_argument("--out", required=True, type=Path, metavar="BAG", help=OUT_BAG_HELP)
     parser.add_argument("--storage", choices=STORAGES, default="mcap", help="bag storage (default mcap)")
     parser.add_argument(
         "--split",

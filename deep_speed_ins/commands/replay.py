@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_ODOM, TOPIC_SPEED
 from deep_speed_ins.bags.storage import STORAGES
-from deep_speed_ins.commands import positive_float
+from deep_speed_ins.commands import OUT_BAG_HELP, positive_float
 from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.replay.bag_replay import replay_bag
@@ -52,9 +52,7 @@ def register(subparsers: Subparsers) -> None:
     parser.add_argument(
         "input", type=Path, metavar="IN", help="input bag (rosbag2 directory, .mcap or .db3, or ROS 1 .bag)"
     )
-    parser.add_argument(
-        "--out", required=True, type=Path, metavar="OUT", help="output bag directory to create"
-    )
+    parser.add_argument("--out", required=True, type=Path, metavar="OUT", help=OUT_BAG_HELP)
     parser.add_argument("--storage", choices=STORAGES, default="mcap", help="output storage (default mcap)")
     parser.add_argument(
         "--imu-topic", metavar="T", help="sensor_msgs/Imu topic (default: the only Imu topic)"

@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING
 from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_IMU
 from deep_speed_ins.bags.reader import BagSummary
 from deep_speed_ins.bags.storage import STORAGES
-from deep_speed_ins.commands import non_negative_int, positive_float
+from deep_speed_ins.bags.writer import bag_files
+from deep_speed_ins.commands import OUT_BAG_HELP, non_negative_int, positive_float
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.schedule import SCENARIOS
@@ -31,7 +32,7 @@ def register(subparsers: Subparsers) -> None:
             f"{TOPIC_GROUND_TRUTH} (nav_msgs/Odometry) to a new rosbag2 bag."
         ),
     )
-    parser.add_argument("--out", required=True, type=Path, metavar="BAG", help="bag directory to create")
+    parser.add_argument("--out", required=True, type=Path, metavar="BAG", help=OUT_BAG_HELP)
     parser.add_argument("--duration-s", type=positive_float, default=60.0, help="length (default 60)")
     parser.add_argument("--scenario", choices=SCENARIOS, default="walk", help="what happens (default walk)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
@@ -71,9 +72,11 @@ def run(
     holding: str = "auto",
     speed_mps: float = SimConfig.walking_speed_mps,
 ) -> int:
-    """Simulate, write the bag to ``out`` (which must not exist), print a summary; returns 0."""
+    """Simulate, write the bag to ``out`` (which must not exist; named as
+    :func:`~deep_speed_ins.bags.writer.bag_files` says), print a summary; returns 0."""
     if out.exists():
         raise BagError(f"{out} already exists; not overwriting")
+    bag_files(out, storage)  # a name that does not fit the storage fails before the simulation
     config = SimConfig(
         imu_rate_hz=rate_hz,
         noise=ImuNoiseConfig.noiseless() if noiseless else ImuNoiseConfig(),

@@ -77,7 +77,7 @@ from deep_speed_ins.bags.codec import (
 )
 from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, typestore
 from deep_speed_ins.bags.stream import BagStream, RawBatch
-from deep_speed_ins.bags.writer import BagWriter
+from deep_speed_ins.bags.writer import BagWriter, bag_files
 from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import BagError, ConfigError
@@ -378,6 +378,7 @@ def replay_bag(
                 f"the bag's metadata or index is unreadable: read its {probe.storage} data file directly"
             )
         unconverted = dict(probe.unconverted)
+    bag_files(outp, opts.storage)  # an output name that does not fit the storage fails before the replay
     topics = find_imu_topics(
         types, imu_topic=opts.imu_topic, accel_topic=opts.accel_topic, gyro_topic=opts.gyro_topic
     )
