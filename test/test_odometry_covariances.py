@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from support.odometry_reference import odometry_covariances_reference
 
-from deep_speed_ins.ekf.records import odometry_covariances
+from deep_speed_ins.ekf.odometry_covariance import odometry_covariances
 
 
 def _states(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

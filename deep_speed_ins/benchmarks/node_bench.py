@@ -15,7 +15,9 @@ the loopback-only network namespace (``make bench`` arranges it; refused elsewhe
 2. **Intake limit**: the same walk resampled to each rate of ``RATES_HZ`` for ``RATE_S`` each, in real
    time; a rate passes when both nodes' diagnostics count every message sent. The highest passing
    rate is ``max_imu_rate_hz_no_drop`` (0 if none).
-3. **Memory**: resident set size of each node process at the end (``/proc/<pid>/status``).
+3. **Memory**: resident set size of each node process (``/proc/<pid>/status``) after the latency run
+   at 100 Hz (``*_rss_mb_after_100hz``) and at the end, after the highest intake step
+   (``*_rss_mb``: DDS history and buffers grow with the rate).
 
 Uses the shipped model when present, else a freshly initialised default network of the same
 architecture (timing depends on the architecture, not on the weight values).
@@ -52,7 +54,7 @@ _STAGES = {  # benchmark key prefix: (status name, diagnostics key prefix)
 
 WARMUP_S = 1.0
 LATENCY_S = 60.0
-RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 4000.0)
+RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0, 2000.0, 2400.0, 2800.0, 3200.0, 4000.0)
 RATE_S = 30.0
 _DIAG_PERIOD_S = 0.25
 
@@ -236,6 +238,7 @@ def run() -> dict[str, float]:
                 odom = odom_all[odom_all[:, 0] >= measured_from_ns, 1]
             if speed_all.size:
                 speed_lat = speed_all[speed_all[:, 0] >= measured_from_ns, 1]
+            rss_100hz = {"speed": _rss_mb(speed.pid), "ekf": _rss_mb(ekf.pid)}
             best_rate = 0.0
             for rate in RATES_HZ:
                 time.sleep(3 * _DIAG_PERIOD_S)
@@ -266,6 +269,8 @@ def run() -> dict[str, float]:
         "intake_step_s": RATE_S,
         "ekf_node_rss_mb": rss["ekf"],
         "speed_node_rss_mb": rss["speed"],
+        "ekf_node_rss_mb_after_100hz": rss_100hz["ekf"],
+        "speed_node_rss_mb_after_100hz": rss_100hz["speed"],
     }
     for key, (status, prefix) in _STAGES.items():
         rows = reports.get(status, [])

@@ -47,6 +47,7 @@ from deep_speed_ins.ekf import layout
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.kernels import add_clone, imu_one, imu_run
 from deep_speed_ins.ekf.layout import Nominal
+from deep_speed_ins.ekf.odometry_covariance import estimate_from_state
 from deep_speed_ins.ekf.records import ForwardRecord, MeasurementResult, OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.ekf.rollback import FixEvent, HeldMeasurement, Measurement, RollbackLog, Snapshot
 from deep_speed_ins.ekf.still_init import StillInitializer
@@ -778,7 +779,7 @@ class InsEkf:
         off_prev = int(self._iparams[layout.IPARAM_OFF_PREV])
         have_prev = self._istate[layout.ISTATE_HAVE_PREV]
         w_b = x[off_prev : off_prev + 3] - x[Nominal.GYRO_BIAS] if have_prev else np.zeros(3)
-        return OdometryEstimate.from_state(
+        return estimate_from_state(
             int(self._istate[layout.ISTATE_TIME_NS]),
             x[: layout.NOMINAL_DIM],
             self._core_cov(),

@@ -50,7 +50,7 @@ Odometry
     bucket of absolute time. Rows are computed from the filter's state and covariance by
     :func:`odometry_from_states`, which gives what :meth:`~deep_speed_ins.ekf.filter.InsEkf.estimate` gives at
     that sample for a whole batch at once (both through
-    :func:`~deep_speed_ins.ekf.records.odometry_covariances`).
+    :func:`~deep_speed_ins.ekf.odometry_covariance.odometry_covariances`).
 
 Not thread-safe; call it from one thread (or one single-threaded executor).
 """
@@ -70,12 +70,8 @@ from numpy.typing import ArrayLike, NDArray
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.layout import ErrorState, Nominal
-from deep_speed_ins.ekf.records import (
-    MeasurementResult,
-    OdometryEstimate,
-    SpeedMeasurement,
-    odometry_covariances,
-)
+from deep_speed_ins.ekf.odometry_covariance import odometry_covariances
+from deep_speed_ins.ekf.records import MeasurementResult, OdometryEstimate, SpeedMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.epochs import epoch_breaks

@@ -1,5 +1,6 @@
-"""Readable numpy reference of :func:`deep_speed_ins.ekf.records.odometry_covariances` (the package's
-numba kernel): the twist covariance ``J P J^T`` written as matrix products, for the tests only."""
+"""Readable numpy reference of
+:func:`deep_speed_ins.ekf.odometry_covariance.odometry_covariances` (the package's numba kernel): the
+twist covariance ``J P J^T`` written as matrix products, for the tests only."""
 
 from __future__ import annotations
 
@@ -19,8 +20,8 @@ def odometry_covariances_reference(
     states (n, 16) with core covariances (n, 15, 15): what :class:`OdometryEstimate` carries beside the
     state. The pose covariance is the position and attitude block, the twist's ``J P J^T`` with ``J``
     the Jacobian of ``(R^T v, w_meas - bg)`` plus the gyro's per-sample white-noise variance on the
-    rate. The one implementation: :meth:`OdometryEstimate.from_state` (n = 1, the filter's
-    ``estimate``) and the odometry pipeline's rows (a batch at once)."""
+    rate (the reference of the package's kernel, which the filter's ``estimate`` and the odometry
+    pipeline's rows use)."""
     n = nominal.shape[0]
     v = nominal[:, Nominal.VELOCITY]
     rot = quat_to_rotmat(nominal[:, Nominal.ORIENTATION])
