@@ -123,6 +123,11 @@ _OK: Final = 0
 _NON_FINITE: Final = 1
 _MALFORMED: Final = 2
 _SATURATED: Final = 3
+_REJECTION_COUNTER: Final = {
+    _NON_FINITE: "rejected_non_finite",
+    _MALFORMED: "rejected_malformed",
+    _SATURATED: "rejected_saturated",
+}
 
 COUNTER_NAMES: Final[tuple[str, ...]] = (
     "gyro_in",
@@ -494,14 +499,29 @@ class ImuStream:
         stamp = _scalar_stamp(t_ns)
         gyro_rows = None if gyro is None else gyro.reshape(1, 3)
         acc_rows = None if acc is None else acc.reshape(1, 3)
-        ok = np.array([stamp is not None])
         self._ingest(
             kind,
             np.array([stamp if stamp is not None else 0], dtype=np.int64),
             gyro_rows,
             acc_rows,
-            self._codes(ok, gyro_rows, acc_rows),
+            np.array([self._code_one(stamp is not None, gyro, acc)], dtype=np.int8),
         )
+
+    def _code_one(self, stamp_ok: bool, gyro: FloatArray | None, acc: FloatArray | None) -> int:
+        """:meth:`_codes` of one offer, in scalar arithmetic."""
+        finite = stamp_ok
+        saturated = False
+        for vec, limit in ((gyro, self._gyro_sat), (acc, self._accel_sat)):
+            if vec is None:
+                continue
+            for value in vec.tolist():
+                if not math.isfinite(value):
+                    finite = False
+                elif abs(value) >= limit:
+                    saturated = True
+        if not finite:
+            return _NON_FINITE
+        return _SATURATED if saturated else _OK
 
     def _codes(
         self, stamp_ok: NDArray[np.bool_], gyro: FloatArray | None, acc: FloatArray | None
@@ -539,9 +559,14 @@ class ImuStream:
             c["gyro_in"] += n
         if kind != "gyro":
             c["accel_in"] += n
-        c["rejected_non_finite"] += int(np.count_nonzero(code == _NON_FINITE))
-        c["rejected_saturated"] += int(np.count_nonzero(code == _SATURATED))
-        c["rejected_malformed"] += int(np.count_nonzero(code == _MALFORMED))
+        if n == 1:
+            first = int(code[0])
+            if first != _OK:
+                c[_REJECTION_COUNTER[first]] += 1
+        else:
+            c["rejected_non_finite"] += int(np.count_nonzero(code == _NON_FINITE))
+            c["rejected_saturated"] += int(np.count_nonzero(code == _SATURATED))
+            c["rejected_malformed"] += int(np.count_nonzero(code == _MALFORMED))
         if not self._units.done:
             self._units.offer(gyro, acc)
         if n == 1:  # the live path: the same rules as below, without the array machinery
