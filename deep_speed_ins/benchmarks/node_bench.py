@@ -14,7 +14,8 @@ the loopback-only network namespace (``make bench`` arranges it; refused elsewhe
    arrival -> published), ``speed_input_age_*``, ``speed_publish_*`` (window end -> speed published).
 2. **Intake limit**: the same walk resampled to each rate of ``RATES_HZ`` for ``RATE_S`` each, in real
    time; a rate passes when both nodes' diagnostics count every message sent. The highest passing
-   rate is ``max_imu_rate_hz_no_drop`` (0 if none).
+   rate is ``max_imu_rate_hz_no_drop`` (0 if none); at the first failing rate
+   (``intake_failing_rate_hz``) the fraction of the messages each node took in is reported.
 3. **Memory**: resident set size of each node process (``/proc/<pid>/status``) after the latency run
    at 100 Hz (``*_rss_mb_after_100hz``) and at the end, after the highest intake step
    (``*_rss_mb``: DDS history and buffers grow with the rate).
@@ -240,6 +241,7 @@ def run() -> dict[str, float]:
                 speed_lat = speed_all[speed_all[:, 0] >= measured_from_ns, 1]
             rss_100hz = {"speed": _rss_mb(speed.pid), "ekf": _rss_mb(ekf.pid)}
             best_rate = 0.0
+            failed: dict[str, float] = {"intake_failing_rate_hz": math.nan}
             for rate in RATES_HZ:
                 time.sleep(3 * _DIAG_PERIOD_S)
                 before = probe.counts()
@@ -249,6 +251,11 @@ def run() -> dict[str, float]:
                 if all(after.get(n, 0) - before.get(n, 0) == sent for n in names):
                     best_rate = rate
                 else:
+                    failed = {"intake_failing_rate_hz": rate}
+                    for n, key in zip(names, ("speed", "ekf"), strict=True):
+                        failed[f"intake_failing_{key}_node_received_fraction"] = (
+                            after.get(n, 0) - before.get(n, 0)
+                        ) / sent
                     break
             rss = {"speed": _rss_mb(speed.pid), "ekf": _rss_mb(ekf.pid)}
         finally:
@@ -266,6 +273,7 @@ def run() -> dict[str, float]:
         **_percentiles("speed_latency", speed_lat),
         "latency_measured_s": LATENCY_S,
         "max_imu_rate_hz_no_drop": best_rate,
+        **failed,
         "intake_step_s": RATE_S,
         "ekf_node_rss_mb": rss["ekf"],
         "speed_node_rss_mb": rss["speed"],
