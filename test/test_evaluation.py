@@ -15,7 +15,12 @@ from deep_speed_ins.data.loaders import mode_intervals
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EXTRA_PATH_MODES, PATH_MODES, EvalConfig
-from deep_speed_ins.evaluation.experiments import dead_reckoning, oracle_speeds, path_experiment
+from deep_speed_ins.evaluation.experiments import (
+    dead_reckoning,
+    evaluate_recording,
+    oracle_speeds,
+    path_experiment,
+)
 from deep_speed_ins.evaluation.recordings import Recording, initial_state, recording_from_arrays
 from deep_speed_ins.evaluation.run import run_evaluation
 from deep_speed_ins.geometry import quat_to_euler_rpy
@@ -418,3 +423,46 @@ def test_a_diverging_smoother_is_reported_not_fatal(
     # a configuration mistake is still raised, not reported as a divergence
     with pytest.raises(ConfigError, match="mode must be one of"):
         path_experiment(rec, init, "fast", speeds, config=cfg, window_s=2.0)
+
+
+def test_evaluation_takes_its_cnn_speeds_from_the_speed_chain() -> None:
+    """The CNN speeds of evaluate come from SpeedPipeline.predict, as speed_node's and replay's do: a
+    window whose gravity is far off gets no speed there, so none here either (left out of the metrics
+    and counted), and the other windows keep exactly the model's output."""
+    from deep_speed_ins.pipeline.speed import WINDOW_GRAVITY_FRACTION
+    from deep_speed_ins.speed.inference import SpeedEstimator
+
+    sim = _sim("walk_turns", 40.0, seed=8)
+    cfg = EvalConfig()
+    model = SpeedEstimator.load(default_model_path())
+    clean = _recording(sim, cfg)
+    scaled_from = int(sim.imu_t_ns[0]) + 25 * _NS
+    accel = sim.accel_mps2.copy()
+    accel[sim.imu_t_ns >= scaled_from] *= 1.0 + 1.5 * WINDOW_GRAVITY_FRACTION
+    bad = recording_from_arrays(
+        "sim",
+        sim.imu_t_ns,
+        sim.gyro_rad_s,
+        sim.imu_t_ns,
+        accel,
+        truth_t_ns=sim.truth_t_ns,
+        truth_position_m=sim.position_m,
+        config=cfg,
+        labels=mode_intervals(sim.truth_t_ns, sim.mode, MODE_NAMES),
+        merged=True,
+        source="simulator",
+        ground_truth="simulator",
+    )
+    entry_clean, arrays_clean = evaluate_recording(clean, model, cfg, mean_baseline_mps=1.0)
+    entry_bad, arrays_bad = evaluate_recording(bad, model, cfg, mean_baseline_mps=1.0)
+    assert entry_clean["speed"]["windows_without_speed"] == 0
+    labelled = clean.labelled.t_end_ns
+    inside = int(np.count_nonzero(labelled - 2 * _NS >= scaled_from))  # windows wholly in the scaled part
+    touched = int(np.count_nonzero(labelled > scaled_from))
+    assert inside > 10
+    assert inside <= entry_bad["speed"]["windows_without_speed"] <= touched
+    kept = entry_bad["speed"]["n_windows"]
+    assert kept + entry_bad["speed"]["windows_without_speed"] == entry_clean["speed"]["n_windows"]
+    # windows before the scaled part: the same speeds, bit for bit
+    n_before = int(np.count_nonzero(labelled < scaled_from))
+    np.testing.assert_array_equal(arrays_bad["speed_pred"][:n_before], arrays_clean["speed_pred"][:n_before])

@@ -81,7 +81,7 @@ from deep_speed_ins.evaluation.recordings import (
     truth_valid_mask,
 )
 from deep_speed_ins.imu.config import ImuStreamConfig
-from deep_speed_ins.imu.stream import ImuSamples
+from deep_speed_ins.imu.stream import ImuSamples, ImuWindow
 from deep_speed_ins.metrics import (
     absolute_trajectory_error_m,
     coverage,
@@ -91,7 +91,7 @@ from deep_speed_ins.metrics import (
 )
 from deep_speed_ins.pipeline.config import ekf_config_for_stream
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
-from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction
+from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
@@ -161,12 +161,22 @@ def speed_metrics(
     return out
 
 
-def _cnn_measurements(rec: Recording, model: Any, window_ns: int) -> tuple[list[SpeedMeasurement], Any]:
-    """Speed measurements of every window (the node's), and the raw prediction (for the metrics)."""
-    if rec.window_data.shape[0] == 0:
-        return [], None
-    pred = model.predict(rec.window_data)
-    return speed_measurements_from_prediction(rec.window_end_ns.tolist(), window_ns, pred), pred
+def _cnn_measurements(rec: Recording, model: Any, config: EvalConfig) -> list[SpeedMeasurement]:
+    """Speed measurements of every window the stream emitted, from the speed chain ``speed_node`` and
+    ``replay`` run (:meth:`~deep_speed_ins.pipeline.speed.SpeedPipeline.predict`: the same model call,
+    the same refusal of windows whose gravity is far off, the same drop of non-finite outputs), all
+    windows in one batch."""
+    n = rec.window_data.shape[0]
+    if n == 0:
+        return []
+    stream = ImuStreamConfig(rate_hz=float(model.rate_hz), window_s=float(model.window_s), hop_s=config.hop_s)
+    pipeline = SpeedPipeline(stream, model, max_batch=n)
+    window_ns = stream.window_ns
+    windows = [
+        ImuWindow(int(t) - window_ns, int(t), rec.window_data[i])
+        for i, t in enumerate(rec.window_end_ns.tolist())
+    ]
+    return pipeline.predict(windows)
 
 
 def oracle_measurements(
@@ -449,23 +459,23 @@ def evaluate_recording(
     arrays before they are dropped.
     """
     window_s = float(model.window_s)
-    window_ns = round(window_s * NS_PER_S)
     t_start = time.perf_counter()
-    speeds, pred = _cnn_measurements(rec, model, window_ns)
+    speeds = _cnn_measurements(rec, model, config)
     ws = rec.labelled
-    if len(ws) and pred is not None:
-        k = np.searchsorted(rec.window_end_ns, ws.t_end_ns)
-        if np.any(k >= rec.window_end_ns.size) or np.any(
-            rec.window_end_ns[np.minimum(k, rec.window_end_ns.size - 1)] != ws.t_end_ns
-        ):
-            raise DataError(f"{rec.name}: labelled windows do not match the stream's windows")
-        p_lab = pred.speed_mps[k].astype(np.float64)
-        v_lab = pred.variance_mps2[k].astype(np.float64)
-    else:
-        p_lab = np.zeros(0)
-        v_lab = np.zeros(0)
-    y_lab = ws.speed_mps.astype(np.float64)
-    speed = speed_metrics(p_lab, v_lab, y_lab, ws.mode, mean_baseline_mps)
+    k = np.searchsorted(rec.window_end_ns, ws.t_end_ns)
+    if np.any(k >= rec.window_end_ns.size) or np.any(
+        rec.window_end_ns[np.minimum(k, rec.window_end_ns.size - 1)] != ws.t_end_ns
+    ):
+        raise DataError(f"{rec.name}: labelled windows do not match the stream's windows")
+    # Labelled windows the speed chain gave no speed (refused or non-finite) are left out of the metrics.
+    by_end = {m.t_end_ns: m for m in speeds}
+    have = np.array([t in by_end for t in ws.t_end_ns.tolist()], dtype=bool)
+    p_lab = np.array([by_end[t].speed_mps for t in ws.t_end_ns[have].tolist()], dtype=np.float64)
+    v_lab = np.array([by_end[t].variance_mps2 for t in ws.t_end_ns[have].tolist()], dtype=np.float64)
+    y_lab = ws.speed_mps[have].astype(np.float64)
+    modes_lab = ws.mode[have]
+    speed = speed_metrics(p_lab, v_lab, y_lab, modes_lab, mean_baseline_mps)
+    speed["windows_without_speed"] = int(np.count_nonzero(~have))
     init0 = initial_state(rec, config)
     given = {"oracle": oracle_speeds(rec, config, window_s), **(path_speeds or {})}
     if log and not given["oracle"]:
@@ -539,7 +549,7 @@ def evaluate_recording(
         "speed_pred": p_lab,
         "speed_true": y_lab,
         "speed_var": v_lab,
-        "modes": np.asarray(ws.mode),
+        "modes": np.asarray(modes_lab),
         "path_sq_err": {},
         "path_err": {},
     }
@@ -558,7 +568,7 @@ def evaluate_recording(
                 "speed_pred": p_lab,
                 "speed_true": y_lab,
                 "speed_var": v_lab,
-                "modes": ws.mode,
+                "modes": modes_lab,
                 "entry": entry,
             },
         )

@@ -11,6 +11,7 @@ removed or renamed), the stable keys::
                     "model_training_sequences",
                     "speed": {"rmse_mps", "rmse_const_mps", "rmse_mean_mps", "mean_baseline_mps",
                               "coverage_1sigma", "coverage_2sigma", "n_windows",
+                              "windows_without_speed" (labelled windows the speed chain refused),
                               "by_mode": {mode: rmse_mps}, "by_mode_n_windows": {mode: n},
                               "by_mode_const_mps": {mode: rmse_mps}},
                     "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
