@@ -110,7 +110,7 @@ def test_ctrl_c_exits_130(
 
 
 def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The offline demo (the live one over DDS is exercised by test_bag_replay_nodes)."""
+    """The offline demo (the live one over DDS is exercised by test_nodes_bag_replay)."""
     out_dir = tmp_path / "demo-out"
     assert cli.main(["demo", "--out", str(out_dir), "--offline"]) == 0
     first = capsys.readouterr().out

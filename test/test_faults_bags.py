@@ -17,7 +17,7 @@ Exit codes of ``replay`` (``deep_speed_ins/commands/replay.py``): 0 the whole ba
 one-line error (unreadable bag or argument, or damage part-way, in which case the output holds what
 could be read); 130 Ctrl-C, output closed properly.
 
-The existing corrupt-bag tests in ``test_replay.py`` / ``test_bag_io.py`` cover argument errors, a
+The existing corrupt-bag tests in ``test_replay.py`` / ``test_bags_reader_writer.py`` cover argument errors, a
 garbage file and one overwritten sqlite3 region; this corpus adds the classes they lack.
 """
 

@@ -31,7 +31,7 @@ JUMP_S = 5.0
 
 
 def odometry_arrays(msgs: list[Any]) -> OdometryArrays:
-    """Received ``nav_msgs/Odometry`` messages as arrays (copied from test_bag_replay_nodes)."""
+    """Received ``nav_msgs/Odometry`` messages as arrays (copied from test_nodes_bag_replay)."""
     from deep_speed_ins.bags.messages import stamp_to_ns
 
     n = len(msgs)
@@ -50,7 +50,7 @@ def odometry_arrays(msgs: list[Any]) -> OdometryArrays:
 
 
 def speed_arrays(msgs: list[Any]) -> SpeedArrays:
-    """Received speed messages as arrays (copied from test_bag_replay_nodes)."""
+    """Received speed messages as arrays (copied from test_nodes_bag_replay)."""
     from deep_speed_ins.bags.messages import stamp_to_ns
 
     n = len(msgs)

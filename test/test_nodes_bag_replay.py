@@ -8,7 +8,7 @@ in. Speeds agree to float32 rounding (torch's results depend on the batch: the n
 it finds queued, the replay a chunk's worth), which the filter can amplify to centimetres.
 
 Run inside the loopback-only namespace: ``scripts/loopback_ns.sh .venv/bin/python -m pytest -q
-test/test_bag_replay_nodes.py``.
+test/test_nodes_bag_replay.py``.
 """
 
 from __future__ import annotations
