@@ -73,13 +73,14 @@ def write_advio_fixture(folder: Path, rec: SimRecording) -> Path:
     return folder
 
 
-def _recording(rec: SimRecording, config: EvalConfig) -> Recording:
+def _recording(rec: SimRecording, config: EvalConfig, accel_mps2: np.ndarray | None = None) -> Recording:
+    """``rec`` as an evaluation recording (``accel_mps2``: another accelerometer signal, same stamps)."""
     return recording_from_arrays(
         "sim",
         rec.imu_t_ns,
         rec.gyro_rad_s,
         rec.imu_t_ns,
-        rec.accel_mps2,
+        rec.accel_mps2 if accel_mps2 is None else accel_mps2,
         truth_t_ns=rec.truth_t_ns,
         truth_position_m=rec.position_m,
         config=config,
@@ -439,20 +440,7 @@ def test_evaluation_takes_its_cnn_speeds_from_the_speed_chain() -> None:
     scaled_from = int(sim.imu_t_ns[0]) + 25 * _NS
     accel = sim.accel_mps2.copy()
     accel[sim.imu_t_ns >= scaled_from] *= 1.0 + 1.5 * WINDOW_GRAVITY_FRACTION
-    bad = recording_from_arrays(
-        "sim",
-        sim.imu_t_ns,
-        sim.gyro_rad_s,
-        sim.imu_t_ns,
-        accel,
-        truth_t_ns=sim.truth_t_ns,
-        truth_position_m=sim.position_m,
-        config=cfg,
-        labels=mode_intervals(sim.truth_t_ns, sim.mode, MODE_NAMES),
-        merged=True,
-        source="simulator",
-        ground_truth="simulator",
-    )
+    bad = _recording(sim, cfg, accel)
     entry_clean, arrays_clean = evaluate_recording(clean, model, cfg, mean_baseline_mps=1.0)
     entry_bad, arrays_bad = evaluate_recording(bad, model, cfg, mean_baseline_mps=1.0)
     assert entry_clean["speed"]["windows_without_speed"] == 0

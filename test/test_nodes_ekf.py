@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import math
 import signal
-import subprocess
-import sys
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -28,16 +26,15 @@ from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 from test_nodes_harness import (
-    REPO_ROOT,
     NodeProcess,
     RosTester,
     Status,
     accel_msg,
-    child_env,
     chunks,
     flow,
     gyro_msg,
     imu_msg,
+    modules_imported_by,
     node_command,
     prime,
     require_dds,
@@ -592,19 +589,7 @@ def test_ekf_node_does_not_import_torch() -> None:
         "deep_speed_ins.sim",
         "deep_speed_ins.speed",
     )
-    code = (
-        "import sys, deep_speed_ins.nodes.ekf_node; "
-        f"print([m for m in sys.modules if m.split('.')[0] in {unused!r} or m.startswith({unused!r})])"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        cwd=REPO_ROOT,
-        env=child_env(),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert out.stdout.strip() == "[]"
+    assert modules_imported_by("deep_speed_ins.nodes.ekf_node", unused) == []
 
 
 BAD_EKF_PARAMS: list[tuple[dict[str, object], str]] = [

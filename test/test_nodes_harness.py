@@ -11,6 +11,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import itertools
+import json
 import os
 import signal
 import subprocess
@@ -98,6 +99,27 @@ def child_env() -> dict[str, str]:
     env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
+
+
+def modules_imported_by(module: str, unwanted: Sequence[str]) -> list[str]:
+    """The modules named in ``unwanted`` (top-level names or dotted prefixes) that importing ``module``
+    loads, in a fresh interpreter with the source checkout importable."""
+    names = tuple(unwanted)
+    code = (
+        f"import json, sys, {module}; "
+        f"names = {names!r}; "
+        "print(json.dumps([m for m in sys.modules if m.split('.')[0] in names or m.startswith(names)]))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=REPO_ROOT,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    found: list[str] = json.loads(out.stdout)
+    return found
 
 
 _STARTED: list[subprocess.Popen[bytes]] = []

@@ -430,22 +430,7 @@ def test_refuses_a_mismatching_model_and_bad_parameters_with_one_line(tmp_path: 
 def test_speed_node_does_not_import_the_filter_kernels() -> None:
     """The speed node needs the speed record, not the filter: numba, the filter and the simulator stay
     out (measured: importing numba costs the node about 64 MB resident, issue #14)."""
-    import subprocess
-    import sys
-
-    from test_nodes_harness import REPO_ROOT, child_env
+    from test_nodes_harness import modules_imported_by
 
     unused = ("numba", "llvmlite", "gtsam", "matplotlib", "deep_speed_ins.ekf.filter", "deep_speed_ins.sim")
-    code = (
-        "import sys, deep_speed_ins.nodes.speed_node; "
-        f"print([m for m in sys.modules if m.split('.')[0] in {unused!r} or m.startswith({unused!r})])"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        cwd=REPO_ROOT,
-        env=child_env(),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert out.stdout.strip() == "[]"
+    assert modules_imported_by("deep_speed_ins.nodes.speed_node", unused) == []

@@ -81,11 +81,14 @@ def is_ros1_bag(path: Path) -> bool:
     """Whether ``path`` is a ROS 1 bag file: named ``.bag``, or starting with the ROS 1 magic."""
     if not path.is_file():
         return False
-    if path.suffix == ".bag":
-        return True
+    return path.suffix == ".bag" or _starts_with(path, _ROS1_MAGIC)
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    """Whether the file ``path`` starts with ``magic`` (False when it cannot be read)."""
     try:
         with path.open("rb") as f:
-            return f.read(len(_ROS1_MAGIC)) == _ROS1_MAGIC
+            return f.read(len(magic)) == magic
     except OSError:
         return False
 
@@ -98,13 +101,7 @@ def is_rosbag2(path: Path) -> bool:
     if path.is_dir():
         return (path / "metadata.yaml").is_file()
     magic = _DATA_FILE_MAGIC.get(path.suffix)
-    if magic is None or not path.is_file():
-        return False
-    try:
-        with path.open("rb") as f:
-            return f.read(len(magic)) == magic
-    except OSError:
-        return False
+    return magic is not None and path.is_file() and _starts_with(path, magic)
 
 
 def storage_of(path: Path) -> str:
