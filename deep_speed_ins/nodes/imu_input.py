@@ -242,7 +242,9 @@ def topic_type_hints(expected: list[TopicExpectation], graph: list[tuple[str, li
     hints: list[str] = []
     for e in expected:
         types = types_of.get(e.topic)
-        if not types or e.type_name in types:
+        if not types:
+            continue
+        if e.type_name in types:
             continue
         fix = next(
             (f"set {e.parameter}:={e.accepted[t]}" for t in types if t in e.accepted and e.parameter), None
@@ -276,20 +278,6 @@ class ImuSink(Protocol):
     def push_imu(self, t_ns: int, gyro_rad_s: FloatArray, accel: FloatArray) -> None: ...
     def push_gyro(self, t_ns: int, gyro_rad_s: FloatArray) -> None: ...
     def push_accel(self, t_ns: int, accel: FloatArray) -> None: ...
-
-
-_ACCEL_TYPES: dict[str, Any] = {"accel_stamped": AccelStamped, "vector3_stamped": Vector3Stamped}
-"""``accel_msg_type`` -> the message type of the split ``accel`` topic."""
-_GYRO_TYPES: dict[str, Any] = {"twist_stamped": TwistStamped, "vector3_stamped": Vector3Stamped}
-"""``gyro_msg_type`` -> the message type of the split ``gyro`` topic."""
-
-
-def _split_expectation(
-    node: Node, local: str, parameter: str, msg_type: Any, choices: dict[str, Any]
-) -> TopicExpectation:
-    """The :class:`TopicExpectation` of one split topic read as ``msg_type``, chosen by ``parameter``."""
-    accepted = {_type_name(t): value for value, t in choices.items()}
-    return TopicExpectation(local, node.resolve_topic_name(local), _type_name(msg_type), parameter, accepted)
 
 
 def _type_name(msg_type: Any) -> str:
@@ -360,12 +348,30 @@ class ImuInput:
             ]
         else:
             self.topics = ("accel", "gyro")
-            accel_type = _ACCEL_TYPES[inputs.accel_msg_type]
-            gyro_type = _GYRO_TYPES[inputs.gyro_msg_type]
+            accel_type = AccelStamped if inputs.accel_msg_type == "accel_stamped" else Vector3Stamped
+            gyro_type = TwistStamped if inputs.gyro_msg_type == "twist_stamped" else Vector3Stamped
             subscriptions = [("accel", accel_type, self._on_accel), ("gyro", gyro_type, self._on_gyro)]
             self._expected = [
-                _split_expectation(node, "accel", "accel_msg_type", accel_type, _ACCEL_TYPES),
-                _split_expectation(node, "gyro", "gyro_msg_type", gyro_type, _GYRO_TYPES),
+                TopicExpectation(
+                    "accel",
+                    node.resolve_topic_name("accel"),
+                    _type_name(accel_type),
+                    "accel_msg_type",
+                    {
+                        _type_name(AccelStamped): "accel_stamped",
+                        _type_name(Vector3Stamped): "vector3_stamped",
+                    },
+                ),
+                TopicExpectation(
+                    "gyro",
+                    node.resolve_topic_name("gyro"),
+                    _type_name(gyro_type),
+                    "gyro_msg_type",
+                    {
+                        _type_name(TwistStamped): "twist_stamped",
+                        _type_name(Vector3Stamped): "vector3_stamped",
+                    },
+                ),
             ]
         self._logged: set[str] = set()
         self.messages_by_topic = dict.fromkeys(self.topics, 0)
