@@ -130,3 +130,31 @@ def test_exact_speeds_are_the_labels() -> None:
 def test_study_config_is_validated(changes: dict[str, object]) -> None:
     with pytest.raises(ConfigError):
         StudyConfig(**changes)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def velocity_study() -> list[RunResult]:
+    return run_study(
+        StudyConfig(
+            scenarios=("walk", "walk_turns"), seeds=(0, 1, 2), speeds=("exact", "exact_velocity"), workers=2
+        )
+    )
+
+
+def test_exact_velocities_hold_the_direction_that_speeds_cannot(velocity_study: list[RunResult]) -> None:
+    """The window velocity in the body frame (speed mode ``velocity``, the oracle of a learned direction
+    of motion) ties the direction of travel to the body's heading. Measured on these six runs: no run
+    diverges (exact scalar speeds: five of six), walk_turns 3.6-5.2 % final error (speeds 16-21 %),
+    the straight walk 25-30 % (speeds 130-150 %: what remains is the heading drift of the gyro bias about
+    the vertical, which nothing here observes), attitude NEES 1.7-8.4, yaw NEES 0.5-2.5."""
+    for scenario, bound_pct in (("walk_turns", 8.0), ("walk", 40.0)):
+        vel = _rows(velocity_study, "exact_velocity", scenario)
+        spd = _rows(velocity_study, "exact", scenario)
+        assert not any(r.diverged for r in vel), scenario
+        assert max(r.final_error_pct for r in vel) < bound_pct, scenario
+        assert float(np.median([r.rms_error_m for r in vel])) < 0.5 * float(
+            np.median([r.rms_error_m for r in spd])
+        ), scenario
+        assert max(r.nees_attitude for r in vel) < 12.0, scenario
+        assert float(np.mean([r.nees_yaw for r in vel])) < 4.0, scenario
+        assert sum(r.speeds_rejected_gate for r in vel) <= 5, scenario

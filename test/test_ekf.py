@@ -18,6 +18,7 @@ from support.ekf_reference import (
     propagation_jacobian,
     right_jacobian,
     speed_measurement,
+    velocity_measurement,
     zupt_measurement,
 )
 
@@ -26,7 +27,7 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.gating import chi2_quantile
 from deep_speed_ins.ekf.layout import COUNTER_NAMES, boxminus, boxplus
-from deep_speed_ins.ekf.records import MeasurementResult, SpeedMeasurement
+from deep_speed_ins.ekf.records import MeasurementResult, SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
     quat_exp,
@@ -131,6 +132,27 @@ def test_speed_jacobian_through_clones(component: str) -> None:
     assert _rel_err(H, Hn) <= 1e-6
     assert np.all(H[:15] == 0.0)
     assert np.all(H[18:21] == 0.0)
+
+
+def test_velocity_jacobian_through_attitude_and_clones() -> None:
+    rng = np.random.default_rng(5)
+    x = np.concatenate([_random_core(rng), rng.normal(size=9)])  # three clones
+    h, H = velocity_measurement(x, 0, 2, 2.0)
+    R_nb = quat_to_rotmat(x[6:10])
+    assert np.allclose(R_nb @ h * 2.0, x[22:25] - x[16:19], atol=1e-14)
+    Hn = _numeric_jacobian(lambda xp: velocity_measurement(xp, 0, 2, 2.0)[0], x, 24, 1e-6)
+    assert _rel_err(H, Hn) <= 1e-6
+    assert np.all(H[:, 0:6] == 0.0)
+    assert np.all(H[:, 9:15] == 0.0)
+    assert np.all(H[:, 18:21] == 0.0)
+    # a rotation of the whole solution about the vertical leaves h unchanged: H N = 0 (yaw unobservable)
+    N = np.zeros(24)
+    N[0:3] = np.cross([0.0, 0.0, 1.0], x[0:3])
+    N[3:6] = np.cross([0.0, 0.0, 1.0], x[3:6])
+    N[8] = 1.0
+    for j in range(3):
+        N[15 + 3 * j : 18 + 3 * j] = np.cross([0.0, 0.0, 1.0], x[16 + 3 * j : 19 + 3 * j])
+    assert np.max(np.abs(H @ N)) <= 1e-12
 
 
 def test_zupt_and_position_jacobians() -> None:
@@ -281,6 +303,25 @@ def test_kernel_updates_match_dense_joseph() -> None:
         assert res.nis == pytest.approx(nis, rel=1e-10)
         assert np.max(np.abs(f.augmented_state() - x_ref)) < 1e-12
         assert np.max(np.abs(f.covariance(full=True) - P_ref)) < 1e-12
+    # window velocity (speed mode velocity: a filter in that mode from the same state)
+    fv = InsEkf(dataclasses.replace(cfg, speed_mode=SpeedMode.VELOCITY))
+    xf = f.nominal_state()
+    fv.initialize(f.t_ns, xf[0:3], xf[3:6], xf[6:10], xf[10:13], xf[13:16], f.covariance())
+    fv._fstate[:] = f._fstate
+    fv._istate[:] = f._istate
+    x, P = fv.augmented_state(), fv.covariance(full=True)
+    js, je = times.index(times[-5]), times.index(times[-1])
+    z = velocity_measurement(x, js, je, cfg.window_s)[0] + np.array([0.2, -0.1, 0.05])
+    Rv = np.array([[0.02, 0.004, 0.0], [0.004, 0.03, -0.002], [0.0, -0.002, 0.01]])
+    h, H = velocity_measurement(x, js, je, cfg.window_s)
+    x_ref, P_ref, nis = _dense_update(x, P, H, z - h, Rv)
+    res = fv.on_velocity(VelocityMeasurement(times[-5], times[-1], z, Rv))
+    assert res.accepted
+    assert res.dof == 3
+    assert res.nis == pytest.approx(nis, rel=1e-10)
+    assert np.max(np.abs(fv.augmented_state() - x_ref)) < 1e-12
+    assert np.max(np.abs(fv.covariance(full=True) - P_ref)) < 1e-12
+    assert fv.counters["velocity_applied"] == 1
     # position fix
     x, P = f.augmented_state(), f.covariance(full=True)
     z = x[0:3] + np.array([0.3, -0.2, 0.1])
@@ -443,6 +484,57 @@ def test_late_speed_gives_the_on_time_state(batch: bool) -> None:
     assert np.max(np.abs(f_late.covariance(full=True) - f_on.covariance(full=True))) <= 1e-6
     timeline = list(COUNTER_NAMES)
     assert {k: f_on.counters[k] for k in timeline} == {k: f_late.counters[k] for k in timeline}
+
+
+def test_late_velocity_gives_the_on_time_state_and_bad_ones_are_counted() -> None:
+    """Window velocities delivered 1.6 s late == delivered on time; invalid ones rejected and counted."""
+    cfg = EkfConfig(speed_mode=SpeedMode.VELOCITY)
+    t, g, a = _walk_inputs(1200, 13)
+    delay_ns = 1_600_000_000
+    cov = np.diag([0.02, 0.03, 0.01])
+    vels = [
+        VelocityMeasurement(m.t_start_ns, m.t_end_ns, np.array([m.speed_mps, 0.05, 0.0]), cov)
+        for m in _speeds_for(t, cfg)
+        if m.t_end_ns + delay_ns <= t[-1]
+    ]
+
+    def run(delay_ns: int) -> tuple[InsEkf, list[MeasurementResult]]:
+        f = InsEkf(cfg)
+        f.initialize(T0_NS, np.zeros(3), [0.5, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+        queue = sorted((m.t_end_ns + delay_ns, m.t_end_ns, m) for m in vels)
+        results, q = [], 0
+        for i in range(t.shape[0]):
+            f.on_imu(int(t[i]), g[i], a[i])
+            while q < len(queue) and queue[q][0] <= t[i]:
+                results.append(f.on_velocity(queue[q][2]))
+                q += 1
+        return f, results
+
+    f_on, r_on = run(0)
+    f_late, r_late = run(delay_ns)
+    assert sum(r.accepted for r in r_on) == sum(r.accepted for r in r_late) > 10
+    assert f_late.counters["rollbacks"] > 10
+    assert np.max(np.abs(f_late.augmented_state() - f_on.augmented_state())) <= 1e-6
+    assert np.max(np.abs(f_late.covariance(full=True) - f_on.covariance(full=True))) <= 1e-6
+    assert f_on.counters["velocity_applied"] == sum(r.accepted for r in r_on)
+    te = vels[-1].t_end_ns
+    bad = [
+        (VelocityMeasurement(te - cfg.window_ns, te, np.array([math.nan, 0.0, 0.0]), cov), "non_finite"),
+        (VelocityMeasurement(te - cfg.window_ns, te, np.array([1.0, 0.0, 0.0]), -cov), "invalid"),
+        (VelocityMeasurement(te - cfg.window_ns, te, np.array([1.0, 0.0]), cov), "invalid"),
+        (VelocityMeasurement(te - cfg.window_ns + 1, te, np.array([1.0, 0.0, 0.0]), cov), "misaligned"),
+    ]
+    for m, reason in bad:
+        assert f_on.on_velocity(m).reason == reason
+    c = f_on.counters
+    counts = (c["velocity_rejected_non_finite"], c["velocity_rejected_invalid"], c["velocity_misaligned"])
+    assert counts == (1, 2, 1)
+    f_cnn = InsEkf(EkfConfig())
+    f_cnn.initialize(T0_NS, np.zeros(3), np.zeros(3), [1.0, 0.0, 0.0, 0.0])
+    assert f_cnn.on_velocity(vels[0]).reason == "speed_mode_cnn"
+    assert f_cnn.counters["velocity_ignored_mode"] == 1
+    with pytest.raises(ConfigError, match="needs a VelocityMeasurement"):
+        f_cnn.on_velocity(SpeedMeasurement(0, 1, 1.0, 1.0))  # type: ignore[arg-type]
 
 
 def test_speed_timing_rules() -> None:

@@ -25,14 +25,27 @@ from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.speed.model_file import default_model_path
 
+# One digest per CPU the pins were taken on: numpy's SIMD transcendental functions (the simulator) and
+# torch's CPU kernels (the model) round differently on AVX-512 and AVX2 machines, so the same code writes
+# different bytes there. First: the CI machine of the earlier releases; second: an AMD EPYC (AVX2),
+# 2026-12-22, where the code before the velocity update wrote exactly the same bytes as the code after.
 DEMO_PINS = {
-    "cnn": "a8f63a45f78a84a7148c83c8cd8b89efef890742b81b02a2434f423f40fb5063",
-    "constant": "57301229fe065070d5f53853d61358a5a9338ffb63b24e6243b4bc4e26d299f9",
+    "cnn": (
+        "a8f63a45f78a84a7148c83c8cd8b89efef890742b81b02a2434f423f40fb5063",
+        "9fec2dfbff70c103399779540919a3e99375cc848ae71c7467aa103cb91eec79",
+    ),
+    "constant": (
+        "57301229fe065070d5f53853d61358a5a9338ffb63b24e6243b4bc4e26d299f9",
+        "e7f78affbe11cacc774b2c8426161c669a13a14cf18130ac2c1364aae7dbdeff",
+    ),
 }
 ADVIO_SEQUENCE = "advio-05"
 ADVIO_PINS = {
-    "cnn": "9335bdb76d7bd9c7bb5342fb137a59f74d12805930dbce2e3b670cc716522f3f",
-    "constant": "7a3f39455ccf8c3cf799896088595283a18421c2c2f38c260099a8730b6c2256",
+    "cnn": (
+        "9335bdb76d7bd9c7bb5342fb137a59f74d12805930dbce2e3b670cc716522f3f",
+        "e64bddb162f6154d3996c628d792a8566b2bc9d7bb404fb21bf985fd53193832",
+    ),
+    "constant": ("7a3f39455ccf8c3cf799896088595283a18421c2c2f38c260099a8730b6c2256",),
 }
 
 
@@ -66,7 +79,7 @@ def demo_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_demo_replay_is_byte_identical_to_its_pin(demo_bag: Path, tmp_path: Path, mode: str) -> None:
     _require_model()
     replay_bag(demo_bag, tmp_path / "out", ReplayOptions(speed_mode=mode))
-    assert bag_digest(tmp_path / "out") == DEMO_PINS[mode]
+    assert bag_digest(tmp_path / "out") in DEMO_PINS[mode]
 
 
 @pytest.fixture(scope="module")
@@ -81,4 +94,4 @@ def advio_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_advio_replay_is_byte_identical_to_its_pin(advio_bag: Path, tmp_path: Path, mode: str) -> None:
     _require_model()
     replay_bag(advio_bag, tmp_path / "out", ReplayOptions(speed_mode=mode))
-    assert bag_digest(tmp_path / "out") == ADVIO_PINS[mode]
+    assert bag_digest(tmp_path / "out") in ADVIO_PINS[mode]

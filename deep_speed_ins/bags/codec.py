@@ -44,6 +44,7 @@ from deep_speed_ins.bags.messages import (
     stamps_ns,
     typestore,
     vector_fields,
+    velocity_fields,
 )
 from deep_speed_ins.errors import BagError
 from deep_speed_ins.units import NS_PER_S
@@ -61,6 +62,7 @@ __all__ = [
     "encode_odometry_batch",
     "encode_speed_batch",
     "encode_vector_batch",
+    "encode_velocity_batch",
     "fields_of_message",
 ]
 
@@ -214,6 +216,18 @@ def encode_speed_batch(
         where, speed_mps, variance_mps2, t.shape[0], horizontal=horizontal, vertical=vertical
     )
     return _encode_uniform_rows(t, [frame_id], fields)
+
+
+def encode_velocity_batch(
+    t_ns: ArrayLike, velocity_mps: ArrayLike, covariance_mps2: ArrayLike, *, frame_id: str = "imu_link"
+) -> list[memoryview]:
+    """Velocity CDR messages, the layout of ``speed_node``'s ``/velocity``
+    (:mod:`deep_speed_ins.bags.messages`): velocities (n, 3), covariances (n, 3, 3)."""
+    where = "encode_velocity_batch"
+    t = stamps_ns(where, t_ns)
+    return _encode_uniform_rows(
+        t, [frame_id], velocity_fields(where, velocity_mps, covariance_mps2, t.shape[0])
+    )
 
 
 def encode_vector_batch(

@@ -31,6 +31,11 @@ Topics and types (ROS 2 Jazzy):
   The window start is not in the message: both nodes read ``window_s`` from the same shared parameter
   file, so ``t_start_ns = t_end_ns - window_ns``. A component is "not provided" only with the exact
   marker (value NaN, variance negative); anything else is a measurement (:func:`component_provided`).
+* ``geometry_msgs/msg/TwistWithCovarianceStamped`` on ``/velocity``, the window's mean velocity
+  ``speed_node`` publishes when its model has the velocity head (a learned direction of motion):
+  ``header`` as the speed message's; ``twist.linear`` the mean velocity ``R_nb(t_end)^T (p(t_end) -
+  p(t_start)) / window_s`` in the IMU frame at the window end (m/s); ``twist.covariance`` its 3 x 3
+  covariance in the linear block (rows and columns 0-2, m^2/s^2); the angular part and the rest 0.
 * Split IMU streams: ``geometry_msgs/msg/AccelStamped`` (``accel.linear``), ``TwistStamped``
   (``twist.angular``) or ``Vector3Stamped`` (``vector``).
 
@@ -87,8 +92,10 @@ __all__ = [
     "TOPIC_IMU",
     "TOPIC_ODOM",
     "TOPIC_SPEED",
+    "TOPIC_VELOCITY",
     "UNKNOWN_VARIANCE",
     "VECTOR_DOUBLES",
+    "VELOCITY_COVARIANCE_ENTRIES",
     "Message",
     "OdometryParts",
     "SpeedParts",
@@ -107,11 +114,14 @@ __all__ = [
     "stamps_ns",
     "typestore",
     "vector_fields",
+    "velocity_covariances",
+    "velocity_fields",
 ]
 
 TOPIC_IMU = "/imu"
 TOPIC_GROUND_TRUTH = "/ground_truth/odom"
 TOPIC_SPEED = "/speed"
+TOPIC_VELOCITY = "/velocity"
 TOPIC_ODOM = "/odom"
 
 MSGTYPE_IMU = "sensor_msgs/msg/Imu"
@@ -150,6 +160,9 @@ SPEED_COVARIANCE = slice(6, 42)
 SPEED_COVARIANCE_ENTRIES = (0, 7, 14)
 """The ``twist.covariance`` entries holding the variances of ``linear.x`` (speed), ``.y``, ``.z``."""
 SPEED_DOUBLES = 42
+VELOCITY_COVARIANCE_ENTRIES = np.array([6 * r + c for r in range(3) for c in range(3)], dtype=np.int64)
+"""The ``twist.covariance`` entries of the velocity message's 3 x 3 linear block, row-major (same
+message type and fields as the speed message: ``SPEED_LINEAR``, ``SPEED_COVARIANCE``)."""
 
 VECTOR_DOUBLES = {MSGTYPE_ACCEL_STAMPED: 6, MSGTYPE_VECTOR3_STAMPED: 3, MSGTYPE_TWIST_STAMPED: 6}
 """The float64 fields of the split-IMU types after header.frame_id."""
@@ -355,6 +368,24 @@ def speed_fields(
         fields[:, linear + k] = value
         fields[:, cov + SPEED_COVARIANCE_ENTRIES[k]] = variance
     return fields
+
+
+def velocity_fields(where: str, velocity_mps: ArrayLike, covariance_mps2: ArrayLike, n: int) -> FloatArray:
+    """(n, 42) velocity-message fields (module docstring): velocities (n, 3), covariances (n, 3, 3)."""
+    v = _checked_rows(where, "velocity_mps", velocity_mps, n, 3)
+    c = np.asarray(covariance_mps2, dtype=np.float64)
+    if c.shape != (n, 3, 3):
+        raise BagError(f"{where}: covariance_mps2 must have shape ({n}, 3, 3), got {c.shape}")
+    fields = np.zeros((n, SPEED_DOUBLES))
+    fields[:, SPEED_LINEAR] = v
+    fields[:, SPEED_COVARIANCE.start + VELOCITY_COVARIANCE_ENTRIES] = c.reshape(n, 9)
+    return fields
+
+
+def velocity_covariances(fields: FloatArray) -> FloatArray:
+    """(n, 42) velocity-message fields -> covariances (n, 3, 3); (42,) -> (3, 3)."""
+    c = fields[..., SPEED_COVARIANCE.start + VELOCITY_COVARIANCE_ENTRIES]
+    return np.asarray(c.reshape((*fields.shape[:-1], 3, 3)), dtype=np.float64)
 
 
 def vector_fields(where: str, msgtype: str, vectors: ArrayLike, n: int) -> FloatArray:

@@ -26,12 +26,16 @@ class SpeedMode(str, enum.Enum):
       fire, the **window speed** ``|c(t) - c(t - window_s)| / window_s = constant_speed_mps`` with
       standard deviation ``constant_speed_sigma_mps`` (the pedestrian prior of Solin et al. 2018,
       modelled as a window speed so it is the same measurement as ``cnn``); ``on_speed`` is ignored.
+    * ``velocity``: the :class:`VelocityMeasurement` values given to :meth:`InsEkf.on_velocity` (the
+      window's mean velocity in the body frame at its end: a learned direction of motion);
+      ``on_speed`` is ignored.
     * ``none``: no speed constraint (pure INS); ZUPTs stay unless ``zupt_enabled`` is False.
     """
 
     CNN = "cnn"
     CONSTANT = "constant"
     NONE = "none"
+    VELOCITY = "velocity"
 
 
 def _finite_positive(name: str, value: float, allow_zero: bool = False) -> None:

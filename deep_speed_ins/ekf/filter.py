@@ -48,10 +48,22 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.kernels import add_clone, imu_one, imu_run
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.odometry_covariance import estimate_from_state
-from deep_speed_ins.ekf.records import ForwardRecord, MeasurementResult, OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.records import (
+    ForwardRecord,
+    MeasurementResult,
+    OdometryEstimate,
+    SpeedMeasurement,
+    VelocityMeasurement,
+)
 from deep_speed_ins.ekf.rollback import FixEvent, HeldMeasurement, Measurement, RollbackLog, Snapshot
 from deep_speed_ins.ekf.still_init import StillInitializer
-from deep_speed_ins.ekf.update_kernels import fix_update, nullspace_init, speed_update, zupt_update
+from deep_speed_ins.ekf.update_kernels import (
+    fix_update,
+    nullspace_init,
+    speed_update,
+    velocity_update,
+    zupt_update,
+)
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_normalize
 
@@ -59,6 +71,14 @@ __all__ = ["InsEkf"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+_SPEED_REASONS = {
+    layout.SPEED_APPLIED: "applied",
+    layout.SPEED_GATED: "rejected_gate",
+    layout.SPEED_NO_CLONE: "no_clone",
+    layout.SPEED_NEAR_ZERO: "near_zero_displacement",
+    layout.SPEED_ILL: "ill_conditioned",
+}
 
 _INT64_MIN = int(np.iinfo(np.int64).min)
 _INT64_MAX = int(np.iinfo(np.int64).max)
@@ -552,6 +572,8 @@ class InsEkf:
     def _apply_event(self, event: Measurement) -> MeasurementResult:
         if isinstance(event, SpeedMeasurement):
             return self._speed_now(event)
+        if isinstance(event, VelocityMeasurement):
+            return self._velocity_now(event)
         return self._fix_now(event)
 
     def _insert_late(self, target_seq: int, event: Measurement) -> MeasurementResult:
@@ -647,31 +669,9 @@ class InsEkf:
         )
         dof = int(out[1])
         innovation = tuple(float(v) for v in out[2 : 2 + dof])
-        reason = {
-            layout.SPEED_APPLIED: "applied",
-            layout.SPEED_GATED: "rejected_gate",
-            layout.SPEED_NO_CLONE: "no_clone",
-            layout.SPEED_NEAR_ZERO: "near_zero_displacement",
-            layout.SPEED_ILL: "ill_conditioned",
-        }[res]
+        reason = _SPEED_REASONS[res]
         nis = float(out[0])
-        if cfg.zupt_enabled and m.speed_mps < cfg.zupt_speed_threshold_mps:
-            zres = int(
-                zupt_update(
-                    self._fstate,
-                    self._istate,
-                    self._fparams,
-                    self._iparams,
-                    cfg.speed_zupt_sigma_mps**2,
-                    layout.KIND_SPEED_ZUPT,
-                    True,
-                )
-            )
-            tc = int(self._iparams[layout.IPARAM_OFF_COUNTERS])
-            if zres == 1:
-                self._istate[tc + layout.COUNTER_SPEED_ZUPTS] += 1
-            elif zres == 0:
-                self._istate[tc + layout.COUNTER_SPEED_ZUPT_GATED] += 1
+        self._speed_zupt(m.speed_mps)
         return MeasurementResult(
             accepted=res == layout.SPEED_APPLIED,
             reason=reason,
@@ -681,34 +681,96 @@ class InsEkf:
             t_applied_ns=int(self._istate[layout.ISTATE_TIME_NS]),
         )
 
+    def _speed_zupt(self, speed_mps: float) -> None:
+        """A window speed below ``zupt_speed_threshold_mps`` also applies a ZUPT at ``t_end``."""
+        cfg = self._cfg
+        if not (cfg.zupt_enabled and speed_mps < cfg.zupt_speed_threshold_mps):
+            return
+        zres = int(
+            zupt_update(
+                self._fstate,
+                self._istate,
+                self._fparams,
+                self._iparams,
+                cfg.speed_zupt_sigma_mps**2,
+                layout.KIND_SPEED_ZUPT,
+                True,
+            )
+        )
+        tc = int(self._iparams[layout.IPARAM_OFF_COUNTERS])
+        if zres == 1:
+            self._istate[tc + layout.COUNTER_SPEED_ZUPTS] += 1
+        elif zres == 0:
+            self._istate[tc + layout.COUNTER_SPEED_ZUPT_GATED] += 1
+
+    def _velocity_now(self, m: VelocityMeasurement) -> MeasurementResult:
+        out = self._out
+        res = int(
+            velocity_update(
+                self._fstate,
+                self._istate,
+                self._fparams,
+                self._iparams,
+                m.t_start_ns,
+                m.t_end_ns,
+                m.velocity_body_mps,
+                m.covariance_mps2,
+                out,
+            )
+        )
+        dof = int(out[1])
+        innovation = tuple(float(v) for v in out[2 : 2 + dof])
+        self._speed_zupt(m.speed_mps)
+        return MeasurementResult(
+            accepted=res == layout.SPEED_APPLIED,
+            reason=_SPEED_REASONS[res],
+            nis=float(out[0]),
+            innovation=innovation,
+            dof=dof,
+            t_applied_ns=int(self._istate[layout.ISTATE_TIME_NS]),
+        )
+
     def on_speed(self, m: SpeedMeasurement) -> MeasurementResult:
         """A window speed (see the class docstring for timing, alignment and rejection rules)."""
         if not isinstance(m, SpeedMeasurement):
             raise ConfigError(f"on_speed needs a SpeedMeasurement, got {type(m).__name__}")
+        return self._window_measurement(m, "speed", SpeedMode.CNN)
+
+    def on_velocity(self, m: VelocityMeasurement) -> MeasurementResult:
+        """A window's mean velocity in the body frame at its end (speed mode ``velocity``); timing,
+        alignment and rejection rules are those of :meth:`on_speed`."""
+        if not isinstance(m, VelocityMeasurement):
+            raise ConfigError(f"on_velocity needs a VelocityMeasurement, got {type(m).__name__}")
+        return self._window_measurement(m, "velocity", SpeedMode.VELOCITY)
+
+    def _window_measurement(
+        self, m: SpeedMeasurement | VelocityMeasurement, kind: str, mode: SpeedMode
+    ) -> MeasurementResult:
+        """Validate, then apply now, hold, or roll back for, a window measurement ending at ``t_end``."""
         cfg = self._cfg
-        self._host_counts["speed_in"] += 1
+        self._host_counts[f"{kind}_in"] += 1
         invalid = m.invalid_reason()
         if invalid is not None:
-            self._host_counts[f"speed_rejected_{invalid}"] += 1
+            self._host_counts[f"{kind}_rejected_{invalid}"] += 1
             return MeasurementResult(False, invalid)
-        if cfg.speed_mode != SpeedMode.CNN:
-            self._host_counts["speed_ignored_mode"] += 1
+        if cfg.speed_mode != mode:
+            self._host_counts[f"{kind}_ignored_mode"] += 1
             return MeasurementResult(False, f"speed_mode_{cfg.speed_mode.value}")
         if not self._initialized:
-            self._host_counts["speed_not_initialized"] += 1
+            self._host_counts[f"{kind}_not_initialized"] += 1
             return MeasurementResult(False, "not_initialized")
         hop = cfg.clone_interval_ns
         if m.t_end_ns - m.t_start_ns != cfg.window_ns or m.t_end_ns % hop != 0 or m.t_start_ns % hop != 0:
-            self._host_counts["speed_misaligned"] += 1
+            self._host_counts[f"{kind}_misaligned"] += 1
             return MeasurementResult(False, "misaligned")
         t_now = int(self._istate[layout.ISTATE_TIME_NS])
         if m.t_end_ns > t_now:
-            return self._hold_until_due(m.t_end_ns, m, "speed")
+            return self._hold_until_due(m.t_end_ns, m, kind)
         if m.t_end_ns == t_now:
             return self._apply_and_log(m)
         snapshot = self._history.at_time(m.t_end_ns)
         if t_now - m.t_end_ns > cfg.max_speed_delay_ns or snapshot is None:
-            self._host_counts["speed_too_late"] += 1
+            self._host_counts[f"{kind}_too_late"] += 1
             return MeasurementResult(False, "too_late")
         return self._insert_late(snapshot.seq, m)
 

@@ -154,6 +154,7 @@ IPARAM_SIZE = 25
 MODE_CNN = 0
 MODE_CONSTANT = 1
 MODE_NONE = 2
+MODE_VELOCITY = 3  # like MODE_CNN in the kernels: measurements come from outside
 
 # ---- float parameters (fparams) ----
 FPARAM_GRAVITY = 0
@@ -222,6 +223,9 @@ COUNTER_NAMES: tuple[str, ...] = (
     "speed_gate_recoveries",
     "divergence_resets",
     "zupt_vetoed_by_speed",
+    "velocity_applied",
+    "velocity_rejected_gate",
+    "velocity_no_clone",
 )
 COUNTER_STEPS = 0
 COUNTER_GAPS = 1
@@ -247,7 +251,10 @@ COUNTER_UPDATE_ILL = 20
 COUNTER_SPEED_RECOVERIES = 21
 COUNTER_DIVERGENCE_RESETS = 22
 COUNTER_ZUPT_VETOED = 23
-COUNTER_COUNT = 24
+COUNTER_VELOCITY_APPLIED = 24
+COUNTER_VELOCITY_GATED = 25
+COUNTER_VELOCITY_NO_CLONE = 26
+COUNTER_COUNT = 27
 
 # ---- arrival counters (arrivals; never rolled back) ----
 ARRIVAL_IMU_IN = 0
@@ -258,12 +265,13 @@ ARRIVAL_COUNT = 4
 
 # ---- NIS statistics (fstate at iparams[IPARAM_OFF_STATS]) ----
 # per kind [last, sum, count]; then the last of any kind
-KIND_NAMES: tuple[str, ...] = ("zupt", "speed", "fix", "constant_speed", "speed_zupt")
+KIND_NAMES: tuple[str, ...] = ("zupt", "speed", "fix", "constant_speed", "speed_zupt", "velocity")
 KIND_ZUPT = 0
 KIND_SPEED = 1
 KIND_FIX = 2
 KIND_CONSTANT = 3
 KIND_SPEED_ZUPT = 4
+KIND_VELOCITY = 5
 STATS_SIZE = 3 * len(KIND_NAMES) + 1
 
 # ---- recorder scratch (fstate at iparams[IPARAM_OFF_SCRATCH]) ----
@@ -329,9 +337,12 @@ def build_buffers(cfg: EkfConfig, record: bool) -> Buffers:
     iparams[IPARAM_KEEP_NS] = cfg.window_ns + cfg.max_speed_delay_ns
     iparams[IPARAM_WINDOW_NS] = cfg.window_ns
     iparams[IPARAM_MAX_DT_NS] = round(cfg.max_dt_s * NS_PER_S)
-    iparams[IPARAM_MODE] = {"cnn": MODE_CNN, "constant": MODE_CONSTANT, "none": MODE_NONE}[
-        cfg.speed_mode.value
-    ]
+    iparams[IPARAM_MODE] = {
+        "cnn": MODE_CNN,
+        "constant": MODE_CONSTANT,
+        "none": MODE_NONE,
+        "velocity": MODE_VELOCITY,
+    }[cfg.speed_mode.value]
     iparams[IPARAM_ZUPT_ENABLED] = int(cfg.zupt_enabled)
     iparams[IPARAM_PERIOD_NS] = cfg.period_ns
     iparams[IPARAM_RECORD] = int(record)
@@ -400,6 +411,15 @@ HOST_COUNTER_NAMES: Final[tuple[str, ...]] = (
     "speed_held",
     "speed_pending_overflow",
     "speed_too_late",
+    "velocity_in",
+    "velocity_rejected_non_finite",
+    "velocity_rejected_invalid",
+    "velocity_ignored_mode",
+    "velocity_not_initialized",
+    "velocity_misaligned",
+    "velocity_held",
+    "velocity_pending_overflow",
+    "velocity_too_late",
     "fix_in",
     "fix_rejected_non_finite",
     "fix_rejected_invalid",

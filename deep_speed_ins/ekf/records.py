@@ -4,7 +4,7 @@ smoothers take (:class:`ForwardPass`)."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,10 +17,56 @@ __all__ = [
     "MeasurementResult",
     "OdometryEstimate",
     "SpeedMeasurement",
+    "VelocityMeasurement",
 ]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True, eq=False)
+class VelocityMeasurement:
+    """A window's mean velocity in the body (IMU) frame at the window end, with its covariance.
+
+    ``velocity_body_mps`` (3,) is ``R_nb(t_end)^T (p(t_end) - p(t_start)) / (t_end - t_start)``, the
+    learned direction of motion (issue "Beyond the paper"); ``covariance_mps2`` (3, 3) is symmetric
+    positive definite, in the same frame. Timing and alignment rules are those of
+    :class:`SpeedMeasurement`.
+    """
+
+    t_start_ns: int
+    t_end_ns: int
+    velocity_body_mps: FloatArray
+    covariance_mps2: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "t_start_ns", int(self.t_start_ns))
+        object.__setattr__(self, "t_end_ns", int(self.t_end_ns))
+        v = np.array(self.velocity_body_mps, dtype=np.float64).reshape(-1)
+        c = np.array(self.covariance_mps2, dtype=np.float64)
+        object.__setattr__(self, "velocity_body_mps", v)
+        object.__setattr__(self, "covariance_mps2", c)
+
+    @property
+    def speed_mps(self) -> float:
+        """``|velocity_body_mps|``: the window speed this velocity implies."""
+        return float(np.linalg.norm(self.velocity_body_mps))
+
+    def invalid_reason(self) -> str | None:
+        """``non_finite``, ``invalid`` (wrong shapes, an asymmetric or not positive-definite covariance),
+        or None if valid."""
+        v, c = self.velocity_body_mps, self.covariance_mps2
+        if v.shape != (3,) or c.shape != (3, 3):
+            return "invalid"
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(c))):
+            return "non_finite"
+        if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12):
+            return "invalid"
+        try:
+            np.linalg.cholesky(c)
+        except np.linalg.LinAlgError:
+            return "invalid"
+        return None
 
 
 @dataclass(frozen=True)
@@ -29,7 +75,9 @@ class SpeedMeasurement:
 
     ``t_end_ns - t_start_ns`` must equal the filter's window and both ends must be clone instants
     (multiples of the hop); the filter rejects and counts anything else rather than raising here.
-    Horizontal is ``|dp_xy| / W``, vertical ``|dp_z| / W``.
+    Horizontal is ``|dp_xy| / W``, vertical ``|dp_z| / W``. ``velocity``: the same window's mean
+    velocity when the model also predicts it (speed mode ``velocity`` applies that instead of the speed;
+    not compared by ``==``).
     """
 
     t_start_ns: int
@@ -40,6 +88,7 @@ class SpeedMeasurement:
     horizontal_variance_mps2: float | None = None
     vertical_mps: float | None = None
     vertical_variance_mps2: float | None = None
+    velocity: VelocityMeasurement | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_start_ns", int(self.t_start_ns))

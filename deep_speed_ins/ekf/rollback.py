@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 
 __all__ = ["FixEvent", "HeldMeasurement", "Measurement", "RollbackLog", "Snapshot"]
 
@@ -28,7 +28,7 @@ class FixEvent:
     covariance_m2: FloatArray
 
 
-Measurement = SpeedMeasurement | FixEvent
+Measurement = SpeedMeasurement | VelocityMeasurement | FixEvent
 
 
 @dataclass

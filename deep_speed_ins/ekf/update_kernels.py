@@ -23,6 +23,7 @@ from deep_speed_ins.ekf.kernel_math import (
     qexp,
     qmul,
     qnormalize,
+    rotmat,
 )
 from deep_speed_ins.ekf.layout import (
     CORE_DIM,
@@ -39,6 +40,10 @@ from deep_speed_ins.ekf.layout import (
     COUNTER_SPEED_NO_CLONE,
     COUNTER_SPEED_RECOVERIES,
     COUNTER_UPDATE_ILL,
+    COUNTER_VELOCITY_APPLIED,
+    COUNTER_VELOCITY_GATED,
+    COUNTER_VELOCITY_NO_CLONE,
+    E_ATT,
     E_POS,
     E_VEL,
     FPARAM_CEIL,
@@ -63,6 +68,7 @@ from deep_speed_ins.ekf.layout import (
     KIND_CONSTANT,
     KIND_FIX,
     KIND_SPEED,
+    KIND_VELOCITY,
     SPEED_APPLIED,
     SPEED_GATED,
     SPEED_ILL,
@@ -81,6 +87,7 @@ __all__ = [
     "nullspace_init",
     "speed_update",
     "update_sparse",
+    "velocity_update",
     "zupt_update",
 ]
 
@@ -694,5 +701,101 @@ def _speed_result(
         istate[tc + (COUNTER_CONST_GATED if const else COUNTER_SPEED_GATED)] += 1
         if kind == KIND_SPEED:
             istate[ISTATE_SPEED_GATE_RUN] += 1
+        return SPEED_GATED
+    return SPEED_ILL
+
+
+@jit
+def velocity_update(
+    fstate: FloatArray,
+    istate: IntArray,
+    fparams: FloatArray,
+    iparams: IntArray,
+    t_start_ns: int,
+    t_end_ns: int,
+    z: FloatArray,
+    Rm: FloatArray,
+    out: FloatArray,
+) -> int:
+    """Window-velocity update: ``z`` (3,) the window's mean velocity in the body frame at ``t_end_ns``,
+    covariance ``Rm`` (3, 3), against ``h(x) = R_nb^T (c_e - c_s) / W`` with ``c_s``, ``c_e`` the clones
+    at the window's ends and ``R_nb`` the attitude now (the filter is at ``t_end_ns`` when it applies it).
+
+    With the attitude error ``q_true = exp(dtheta) ⊗ q``, ``h`` changes by ``R^T [d]x dtheta / W``
+    (``d = c_e - c_s``): the Jacobian is ``[R^T [d]x / W, -R^T / W, R^T / W]`` on
+    ``[dtheta, dc_s, dc_e]``. A rotation of the whole solution about the vertical leaves ``h`` unchanged
+    (``H N = 0`` at the estimate), so yaw stays unobservable; the velocity ties the direction of travel to
+    the body's heading, which a scalar speed cannot. Gated on 3 dof like the speeds and with their gate
+    recovery; the vertical part of ``R_nb z`` vetoes the still ZUPTs as a vertical speed does.
+    ``out`` (>= 5,) gets the NIS, the dimension and the innovation. Returns one of the ``SPEED_*`` codes.
+    """
+    tc = iparams[IPARAM_OFF_COUNTERS]
+    C = np.empty((3, 3))
+    rotmat(fstate[X_QUAT], fstate[X_QUAT + 1], fstate[X_QUAT + 2], fstate[X_QUAT + 3], C)
+    vz = C[2, 0] * z[0] + C[2, 1] * z[1] + C[2, 2] * z[2]
+    var_vz = 0.0
+    for a in range(3):
+        for b in range(3):
+            var_vz += C[2, a] * Rm[a, b] * C[2, b]
+    if abs(vz) - 2.0 * math.sqrt(max(var_vz, 0.0)) > fparams[FPARAM_ZUPT_VETO]:
+        istate[ISTATE_ZUPT_VETO_UNTIL] = t_end_ns + iparams[IPARAM_CLONE_NS]
+    else:
+        istate[ISTATE_ZUPT_VETO_UNTIL] = 0
+    out[0] = math.nan
+    out[1] = 0.0
+    js = _find_clone(istate, iparams, t_start_ns)
+    je = _find_clone(istate, iparams, t_end_ns)
+    if js < 0 or je < 0:
+        istate[tc + COUNTER_VELOCITY_NO_CLONE] += 1
+        return SPEED_NO_CLONE
+    off_c = iparams[IPARAM_OFF_CLONES]
+    win = fparams[FPARAM_WINDOW_S]
+    d = np.empty(3)
+    for i in range(3):
+        d[i] = fstate[off_c + 3 * je + i] - fstate[off_c + 3 * js + i]
+    # rows: R^T = C^T; [d]x dtheta = d x dtheta
+    sk = np.zeros((3, 3))
+    sk[0, 1], sk[0, 2] = -d[2], d[1]
+    sk[1, 0], sk[1, 2] = d[2], -d[0]
+    sk[2, 0], sk[2, 1] = -d[1], d[0]
+    Hs = np.zeros((3, 9))
+    r = np.empty(3)
+    for a in range(3):
+        h = 0.0
+        for i in range(3):
+            h += C[i, a] * d[i]
+            s = 0.0
+            for k in range(3):
+                s += C[k, a] * sk[k, i]
+            Hs[a, i] = s / win
+            Hs[a, 3 + i] = -C[i, a] / win
+            Hs[a, 6 + i] = C[i, a] / win
+        r[a] = z[a] - h / win
+    cols = np.empty(9, dtype=np.int64)
+    for i in range(3):
+        cols[i] = E_ATT + i
+        cols[3 + i] = CORE_DIM + 3 * js + i
+        cols[6 + i] = CORE_DIM + 3 * je + i
+    R = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            R[a, b] = 0.5 * (Rm[a, b] + Rm[b, a])
+    gate = fparams[FPARAM_GATE + 3]
+    recover = 0 < iparams[IPARAM_GATE_RECOVERY] <= istate[ISTATE_SPEED_GATE_RUN]
+    if recover:
+        gate = math.inf
+    res = _update_oc(fstate, istate, fparams, iparams, cols, Hs, r, R, 3, gate, KIND_VELOCITY, out)
+    out[1] = 3
+    for a in range(3):
+        out[2 + a] = r[a]
+    if res == 1:
+        istate[tc + COUNTER_VELOCITY_APPLIED] += 1
+        istate[ISTATE_SPEED_GATE_RUN] = 0
+        if recover and not out[0] <= fparams[FPARAM_GATE + 3]:
+            istate[tc + COUNTER_SPEED_RECOVERIES] += 1
+        return SPEED_APPLIED
+    if res == 0:
+        istate[tc + COUNTER_VELOCITY_GATED] += 1
+        istate[ISTATE_SPEED_GATE_RUN] += 1
         return SPEED_GATED
     return SPEED_ILL

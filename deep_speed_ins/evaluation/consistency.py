@@ -48,7 +48,7 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.gating import chi2_quantile
 from deep_speed_ins.ekf.layout import ErrorState, Nominal
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_conj, quat_mul, quat_to_euler_rpy
 from deep_speed_ins.sim.schedule import SCENARIOS
@@ -61,13 +61,14 @@ __all__ = [
     "RunResult",
     "StudyConfig",
     "exact_speeds",
+    "exact_velocities",
     "render_markdown",
     "run_one",
     "run_study",
     "summarize",
 ]
 
-SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant", "none")
+SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant", "none", "exact_velocity")
 DEFAULT_SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant")
 _NEES_EVERY = 10
 
@@ -160,6 +161,21 @@ def exact_speeds(
     ]
 
 
+def exact_velocities(
+    rec: SimRecording, t_end_ns: Sequence[int] | I64, window_s: float, sigma_mps: float
+) -> list[VelocityMeasurement]:
+    """The simulator's window velocities in the body frame at ``t_end_ns`` (k,),
+    ``R_nb(t_end)^T (p(t_end) - p(t_start)) / W``, each with covariance ``sigma_mps^2 I``: what a perfect
+    direction-of-motion model would publish."""
+    ends = np.asarray(t_end_ns, dtype=np.int64)
+    window_ns = round(window_s * NS_PER_S)
+    v = rec.window_velocity_body_mps(ends, window_s)
+    cov = np.eye(3) * sigma_mps * sigma_mps
+    return [
+        VelocityMeasurement(int(te) - window_ns, int(te), v[i], cov) for i, te in enumerate(ends.tolist())
+    ]
+
+
 _MODEL: Any = None
 
 
@@ -191,6 +207,8 @@ def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunRe
     cfg = config.ekf
     if speeds in ("constant", "none"):
         cfg = dataclasses.replace(cfg, speed_mode=SpeedMode(speeds))
+    elif speeds == "exact_velocity":
+        cfg = dataclasses.replace(cfg, speed_mode=SpeedMode.VELOCITY)
     rec = simulate(scenario, config.duration_s, seed=seed, config=SimConfig(imu_rate_hz=cfg.rate_hz))
     grid = recording_from_arrays(
         f"{scenario}-{seed}",
@@ -220,8 +238,11 @@ def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunRe
         raise ConfigError(f"{scenario} seed {seed}: the filter never initialised (no still start)")
     t_init = int(f.t_ns)
     ends = grid.window_end_ns[grid.window_end_ns > t_init]
+    meas: Sequence[SpeedMeasurement | VelocityMeasurement]
     if speeds == "exact":
         meas = exact_speeds(rec, ends, cfg.window_s, config.exact_sigma_mps)
+    elif speeds == "exact_velocity":
+        meas = exact_velocities(rec, ends, cfg.window_s, config.exact_sigma_mps)
     elif speeds in ("constant", "none"):
         meas = []
     else:
@@ -233,7 +254,10 @@ def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunRe
             _, xs, ps = f.on_imu_batch_states(t[i:j], g[i:j], a[i:j])
             X[i:j], P[i:j] = xs, ps
             i = j
-        f.on_speed(m)
+        if isinstance(m, VelocityMeasurement):
+            f.on_velocity(m)
+        else:
+            f.on_speed(m)
         X[i - 1], P[i - 1] = f.nominal_state(), f.covariance()
     if i < n:
         _, xs, ps = f.on_imu_batch_states(t[i:], g[i:], a[i:])
@@ -295,8 +319,9 @@ def _score(  # noqa: PLR0917 - the run's arrays, then what it was
         final_yaw_error_deg=math.degrees(float(eth[-1, 2])),
         final_yaw_sigma_deg=math.degrees(math.sqrt(float(P[-1, 8, 8]))),
         diverged=(not finite) or max_ev > config.diverged_velocity_error_mps,
-        speeds_applied=int(counters.get("speed_applied", 0)),
-        speeds_rejected_gate=int(counters.get("speed_rejected_gate", 0)),
+        speeds_applied=int(counters.get("speed_applied", 0)) + int(counters.get("velocity_applied", 0)),
+        speeds_rejected_gate=int(counters.get("speed_rejected_gate", 0))
+        + int(counters.get("velocity_rejected_gate", 0)),
     )
 
 

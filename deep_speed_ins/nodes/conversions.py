@@ -39,8 +39,10 @@ from deep_speed_ins.bags.messages import (
     speed_fields,
     speed_parts,
     stamp_to_ns,
+    velocity_covariances,
+    velocity_fields,
 )
-from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.imu.stream import ImuWindow
 from deep_speed_ins.units import NS_PER_S
 
@@ -55,6 +57,8 @@ __all__ = [
     "speed_msg_to_measurement",
     "speed_to_msg",
     "vector3_to_array",
+    "velocity_measurement_to_msg",
+    "velocity_msg_to_measurement",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -195,6 +199,36 @@ def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) ->
         horizontal_variance_mps2=parts.horizontal_variance_mps2 if h_known else None,
         vertical_mps=parts.vertical_mps if v_known else None,
         vertical_variance_mps2=parts.vertical_variance_mps2 if v_known else None,
+    )
+
+
+def velocity_measurement_to_msg(
+    measurement: VelocityMeasurement, frame_id: str
+) -> TwistWithCovarianceStamped:
+    """The velocity message of a :class:`~deep_speed_ins.ekf.records.VelocityMeasurement`
+    (:mod:`deep_speed_ins.bags.messages` layout; ``header.stamp`` = its ``t_end_ns``)."""
+    m = measurement
+    fields = velocity_fields("velocity message", m.velocity_body_mps[None], m.covariance_mps2[None], 1)[0]
+    msg = TwistWithCovarianceStamped()
+    msg.header.stamp = ns_to_stamp(m.t_end_ns)
+    msg.header.frame_id = frame_id
+    twist = msg.twist.twist
+    twist.linear.x, twist.linear.y, twist.linear.z = fields[SPEED_LINEAR].tolist()
+    msg.twist.covariance = np.ascontiguousarray(fields[SPEED_COVARIANCE])
+    return msg
+
+
+def velocity_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) -> VelocityMeasurement:
+    """A velocity message -> :class:`~deep_speed_ins.ekf.records.VelocityMeasurement` for
+    ``(t_end - window_ns, t_end]``; validated by the filter (a corrupted value or covariance rejects it
+    and is counted)."""
+    t_end_ns = stamp_to_ns(msg.header.stamp)
+    fields = np.zeros(SPEED_DOUBLES)
+    lin = msg.twist.twist.linear
+    fields[SPEED_LINEAR] = (lin.x, lin.y, lin.z)
+    fields[SPEED_COVARIANCE] = msg.twist.covariance
+    return VelocityMeasurement(
+        t_end_ns - int(window_ns), t_end_ns, fields[SPEED_LINEAR].copy(), velocity_covariances(fields)
     )
 
 

@@ -5,12 +5,16 @@ Topics (all remappable):
 * in ``imu`` (``sensor_msgs/Imu``, SensorDataQoS), or with ``input_mode:=split`` ``accel`` and ``gyro``;
 * in ``speed`` (``geometry_msgs/TwistWithCovarianceStamped`` from ``speed_node``; only with
   ``speed_mode:=cnn``);
+* in ``velocity`` (``geometry_msgs/TwistWithCovarianceStamped`` from ``speed_node`` with a model that has
+  the velocity head: the window's mean velocity in the IMU frame at its end, 3 x 3 covariance; only with
+  ``speed_mode:=velocity``);
 * out ``odom`` (``nav_msgs/Odometry``, depth 50): one message per IMU grid sample (or the grid decimated
   to ``publish_rate_hz``), ``frame_id`` ``odom_frame_id``, ``child_frame_id`` ``base_frame_id``, REP-103
   covariances; optionally ``/tf`` ``odom -> base_link`` (``publish_tf``, needs ``tf2_ros``);
 * out ``/diagnostics`` about once a second.
 
 ``speed_mode``: ``cnn`` applies the received window speeds (late ones by rollback inside the filter);
+``velocity`` the received window velocities (a learned direction of motion; same timing rules);
 ``constant`` applies the pedestrian pseudo-speed ``constant_speed_mps`` inside the filter; ``none`` is
 pure INS with ZUPTs. In ``cnn`` mode, when no speed arrives for ``speed_timeout_s`` of IMU time, the node
 falls back to the constant pseudo-speed (the same window-speed measurement, at every hop while not
@@ -44,6 +48,7 @@ from deep_speed_ins.nodes.conversions import (
     estimate_to_odometry,
     estimate_to_transform,
     speed_msg_to_measurement,
+    velocity_msg_to_measurement,
 )
 from deep_speed_ins.nodes.diagnostics import (
     LEVEL_ERROR,
@@ -70,6 +75,12 @@ _REPORTED_FILTER_COUNTERS = (
     "speed_held",
     "speed_not_initialized",
     "speed_near_zero",
+    "velocity_in",
+    "velocity_applied",
+    "velocity_rejected_gate",
+    "velocity_rejected_non_finite",
+    "velocity_rejected_invalid",
+    "velocity_too_late",
     "constant_speed_applied",
     "rejected_non_finite",
     "rejected_dt_nonpositive",
@@ -128,13 +139,14 @@ class EkfNode(Node):
             on_output=self._on_stream_output,
             on_time_reset=self._on_time_reset,
         )
-        if self._mode is SpeedMode.CNN:
+        topic = {SpeedMode.CNN: "speed", SpeedMode.VELOCITY: "velocity"}.get(self._mode)
+        if topic is not None:
             self.create_subscription(
-                TwistWithCovarianceStamped, "speed", self._on_speed, 50, callback_group=filter_group
+                TwistWithCovarianceStamped, topic, self._on_speed, 50, callback_group=filter_group
             )
         period_s = params.inputs.diagnostics_period_s
         start_diagnostics(self, self._input, "filter", self._filter_status, period_s)
-        speeds = f" from {self.resolve_topic_name('speed')}" if self._mode is SpeedMode.CNN else ""
+        speeds = f" from {self.resolve_topic_name(topic)}" if topic is not None else ""
         rate = (
             f"{params.node.publish_rate_hz:g} Hz" if params.node.publish_rate_hz > 0 else "every grid sample"
         )
@@ -181,8 +193,10 @@ class EkfNode(Node):
         with self._input.lock:
             self._speed_msgs_in += 1
             try:
-                measurement = speed_msg_to_measurement(msg, self._window_ns)
-                self._pipeline.push_speed(measurement)
+                if self._mode is SpeedMode.VELOCITY:
+                    self._pipeline.push_speed(velocity_msg_to_measurement(msg, self._window_ns))
+                else:
+                    self._pipeline.push_speed(speed_msg_to_measurement(msg, self._window_ns))
             except Exception as err:  # never die on data: count, log, go on
                 self._speed_errors += 1
                 self._log.error(f"speed message could not be used: {err}")

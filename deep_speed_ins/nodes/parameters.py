@@ -302,7 +302,10 @@ CORE_FIELD_DOCS: Mapping[str, FieldDoc] = {
     ),
     # EkfConfig
     "gravity_mps2": FieldDoc("gravity magnitude of the navigation model", 9.0, 10.5),
-    "speed_mode": FieldDoc("speed constraint: cnn (speed topic), constant (pseudo-speed) or none (pure INS)"),
+    "speed_mode": FieldDoc(
+        "speed constraint: cnn (speed topic), velocity (velocity topic), constant (pseudo-speed) "
+        "or none (pure INS)"
+    ),
     "constant_speed_mps": FieldDoc("pseudo-speed of speed_mode constant and of the cnn fallback", 0.0, 10.0),
     "constant_speed_sigma_mps": FieldDoc("standard deviation of the pseudo-speed", 1e-4, 10.0),
     "max_speed_delay_s": FieldDoc("oldest speed (after its window end) still applied by rollback", 0.0, 60.0),

@@ -38,7 +38,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
 from deep_speed_ins.imu.stream import ImuWindow
-from deep_speed_ins.nodes.conversions import speed_measurement_to_msg
+from deep_speed_ins.nodes.conversions import speed_measurement_to_msg, velocity_measurement_to_msg
 from deep_speed_ins.nodes.diagnostics import (
     LEVEL_ERROR,
     LEVEL_OK,
@@ -105,6 +105,13 @@ class SpeedNode(Node):
 
         intake_group = MutuallyExclusiveCallbackGroup()  # type: ignore[no-untyped-call]
         self._speed_pub = self.create_publisher(TwistWithCovarianceStamped, "speed", 10)
+        self._provides_velocity = bool(getattr(self._estimator, "provides_velocity", False))
+        self._velocity_pub = (
+            self.create_publisher(TwistWithCovarianceStamped, "velocity", 10)
+            if self._provides_velocity
+            else None
+        )
+        self._velocities_published = 0
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._inference_thread = threading.Thread(
@@ -125,6 +132,7 @@ class SpeedNode(Node):
         self._log.info(
             f"{self._input.describe()}; model {model_path} ({self._estimator.architecture}, components "
             f"{components}); speed every {stream_cfg.hop_s:g} s on {self.resolve_topic_name('speed')}"
+            + (f", velocity on {self.resolve_topic_name('velocity')}" if self._provides_velocity else "")
         )
         self._refused_reported = 0
 
@@ -191,6 +199,10 @@ class SpeedNode(Node):
                 queued = queued_by_end[measurement.t_end_ns]
                 self._send(self._speed_pub.publish, speed_measurement_to_msg(measurement, queued.frame_id))
                 self._speeds_published += 1
+                if self._velocity_pub is not None and measurement.velocity is not None:
+                    msg = velocity_measurement_to_msg(measurement.velocity, queued.frame_id)
+                    self._send(self._velocity_pub.publish, msg)
+                    self._velocities_published += 1
                 self._last_window_end_ns = measurement.t_end_ns
                 self._latency.add((time.monotonic_ns() - queued.arrival_ns) / 1e6)
                 clock_ns = int(self.get_clock().now().nanoseconds)
@@ -209,6 +221,9 @@ class SpeedNode(Node):
             "architecture": self._estimator.architecture,
             "provides_components": self._estimator.provides_components,
             "speeds_published": self._speeds_published,
+            "provides_velocity": self._provides_velocity,
+            "velocities_published": self._velocities_published,
+            "velocities_invalid": counters["velocities_invalid"],
             "speed_subscribers": self._speed_pub.get_subscription_count(),
             "windows_pending": pending,
             "windows_dropped_backlog": self._windows_dropped,

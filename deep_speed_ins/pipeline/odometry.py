@@ -71,7 +71,12 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.layout import ErrorState, Nominal
 from deep_speed_ins.ekf.odometry_covariance import odometry_covariances
-from deep_speed_ins.ekf.records import MeasurementResult, OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.records import (
+    MeasurementResult,
+    OdometryEstimate,
+    SpeedMeasurement,
+    VelocityMeasurement,
+)
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.epochs import epoch_breaks
@@ -221,7 +226,7 @@ class _HeldSpeed:
     """
 
     t_end_ns: int
-    measurement: SpeedMeasurement
+    measurement: SpeedMeasurement | VelocityMeasurement
 
 
 class OdometryPipeline(BodyFrameInput):
@@ -306,6 +311,7 @@ class OdometryPipeline(BodyFrameInput):
         self._ekf_config = ekf_config
         self._ekf = InsEkf(ekf_config, record=record)
         self._cnn = ekf_config.speed_mode == SpeedMode.CNN
+        self._velocity_mode = ekf_config.speed_mode == SpeedMode.VELOCITY
         self._watchdog_on = self._cnn and speed_timeout_s is not None  # the fallback may start
         self._timeout_ns = 0 if speed_timeout_s is None else round(float(speed_timeout_s) * NS_PER_S)
         self._publish_period_ns = round(NS_PER_S / publish_rate_hz) if publish_rate_hz > 0 else 0
@@ -442,8 +448,12 @@ class OdometryPipeline(BodyFrameInput):
             self._jump_from_ns = self._t_last
         self._t_last = -1
 
-    def push_speed(self, measurement: SpeedMeasurement) -> MeasurementResult:
+    def push_speed(self, measurement: SpeedMeasurement | VelocityMeasurement) -> MeasurementResult:
         """A speed for ``(t_start, t_end]``: applied now (late: by rollback) or held until ``t_end``.
+
+        Speed mode ``velocity`` takes window velocities: a :class:`VelocityMeasurement`, or the
+        ``velocity`` a speed carries (a speed without one is given to the filter, which ignores it and
+        counts it as ``speed_ignored_mode``).
 
         Judged in this order, each offer counted once: a non-finite or negative value or variance is
         given to the filter at once, which rejects and counts it (``speed_non_finite``,
@@ -452,8 +462,17 @@ class OdometryPipeline(BodyFrameInput):
         (remembered while it could still be applied, ``max_speed_delay_s`` behind the newest sample);
         the rest is held or applied.
         """
-        if not isinstance(measurement, SpeedMeasurement):
-            raise ConfigError(f"push_speed needs a SpeedMeasurement, got {type(measurement).__name__}")
+        if not isinstance(measurement, (SpeedMeasurement, VelocityMeasurement)):
+            raise ConfigError(
+                "push_speed needs a SpeedMeasurement or VelocityMeasurement, "
+                f"got {type(measurement).__name__}"
+            )
+        if (
+            self._velocity_mode
+            and isinstance(measurement, SpeedMeasurement)
+            and measurement.velocity is not None
+        ):
+            measurement = measurement.velocity
         self._counts["speeds_in"] += 1
         if measurement.invalid_reason() is not None:
             return self._apply_speed(measurement, self._t_last)
@@ -483,8 +502,8 @@ class OdometryPipeline(BodyFrameInput):
         at once (module docstring; counted by the filter: ``ekf_fix_in``, ``ekf_fix_rejected_*``, ...)."""
         return self._ekf.on_position_fix(t_ns, position_m, covariance_m2)
 
-    def _apply_speed(self, m: SpeedMeasurement, now_ns: int) -> MeasurementResult:
-        result = self._ekf.on_speed(m)
+    def _apply_speed(self, m: SpeedMeasurement | VelocityMeasurement, now_ns: int) -> MeasurementResult:
+        result = self._ekf.on_velocity(m) if isinstance(m, VelocityMeasurement) else self._ekf.on_speed(m)
         self._speed_reasons[result.reason] = self._speed_reasons.get(result.reason, 0) + 1
         if self._cnn and m.invalid_reason() != "non_finite" and self._ekf.initialized:
             if self._speed_ref_ns is None or m.t_end_ns > self._speed_ref_ns:

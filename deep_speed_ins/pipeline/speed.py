@@ -11,13 +11,14 @@ Not thread-safe; call it from one thread (or one single-threaded executor).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Final, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream, ImuWindow
@@ -77,10 +78,21 @@ def speed_measurements_from_prediction(
     """One :class:`SpeedMeasurement` per window end ``(B,)`` from a ``(B,)`` prediction.
 
     Values are the model's float32 numbers as Python floats (what the speed message carries); a
-    component is included only when both its value and its variance are given.
+    component is included only when both its value and its variance are given. A prediction with
+    ``velocity_mps`` (B, 3) and ``velocity_covariance_mps2`` (B, 3, 3) (a model with the velocity head)
+    attaches a :class:`VelocityMeasurement` to each speed.
     """
     speed = prediction.speed_mps.astype(np.float64).tolist()
     var = prediction.variance_mps2.astype(np.float64).tolist()
+
+    vel = getattr(prediction, "velocity_mps", None)
+    vel_cov = getattr(prediction, "velocity_covariance_mps2", None)
+    velocities: list[VelocityMeasurement | None] = [None] * len(speed)
+    if vel is not None and vel_cov is not None:
+        v64, c64 = vel.astype(np.float64), vel_cov.astype(np.float64)
+        velocities = [
+            VelocityMeasurement(int(t) - window_ns, int(t), v64[i], c64[i]) for i, t in enumerate(t_end_ns)
+        ]
 
     def part(values: F32 | None, variances: F32 | None) -> tuple[list[float | None], list[float | None]]:
         if values is None or variances is None:
@@ -99,6 +111,7 @@ def speed_measurements_from_prediction(
             horizontal_variance_mps2=hv[i],
             vertical_mps=v[i],
             vertical_variance_mps2=vv[i],
+            velocity=velocities[i],
         )
         for i, t in enumerate(t_end_ns)
     ]
@@ -117,7 +130,9 @@ class SpeedPipeline(BodyFrameInput):
 
     Counters (:attr:`counters`): ``windows`` (complete windows taken from the stream), ``windows_dropped``
     (backlog), ``predict_calls``, ``speeds_out``, ``speeds_non_finite`` (model outputs that were not
-    finite: dropped), and the stream's counters prefixed ``stream_``.
+    finite: dropped), ``velocities_out`` (speeds carrying a velocity), ``velocities_invalid`` (a
+    velocity not finite or its covariance not positive definite: dropped, its speed kept), and the
+    stream's counters prefixed ``stream_``.
     """
 
     def __init__(
@@ -162,6 +177,8 @@ class SpeedPipeline(BodyFrameInput):
                 "predict_calls",
                 "speeds_out",
                 "speeds_non_finite",
+                "velocities_out",
+                "velocities_invalid",
             ),
             0,
         )
@@ -217,13 +234,20 @@ class SpeedPipeline(BodyFrameInput):
                 batch = batch[sane]
             prediction = self._predictor.predict(batch)
             self._counts["predict_calls"] += 1
-            for m in speed_measurements_from_prediction(
+            for made in speed_measurements_from_prediction(
                 [w.t_end_ns for w in part], self._window_ns, prediction
             ):
-                if m.invalid_reason() != "non_finite":
-                    out.append(m)
-                else:
+                m = made
+                if m.invalid_reason() == "non_finite":
                     self._counts["speeds_non_finite"] += 1
+                    continue
+                if m.velocity is not None:
+                    if m.velocity.invalid_reason() is None:
+                        self._counts["velocities_out"] += 1
+                    else:  # the speed stays usable; a velocity that is not finite or not PD does not
+                        self._counts["velocities_invalid"] += 1
+                        m = dataclasses.replace(m, velocity=None)
+                out.append(m)
         self._counts["speeds_out"] += len(out)
         return out
 

@@ -74,6 +74,7 @@ from deep_speed_ins.bags.codec import (
     decode_odometry_batch,
     encode_odometry_batch,
     encode_speed_batch,
+    encode_velocity_batch,
 )
 from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, typestore
 from deep_speed_ins.bags.stream import BagStream, RawBatch
@@ -367,9 +368,10 @@ def replay_bag(
     early with a complete, closed output bag (see :class:`ReplaySummary`).
     """
     opts = options if options is not None else ReplayOptions()
-    cnn = opts.speed_mode == SpeedMode.CNN.value
+    velocity = opts.speed_mode == SpeedMode.VELOCITY.value
+    cnn = opts.speed_mode == SpeedMode.CNN.value or velocity  # the speed chain runs
     if speeds is not None and (not cnn or predictor is not None):
-        raise ConfigError("given speeds need speed_mode cnn and no predictor")
+        raise ConfigError("given speeds need speed_mode cnn or velocity and no predictor")
     inp, outp = Path(input_path), Path(output_path)
     if outp.exists():
         raise BagError(f"{outp} already exists; not overwriting")
@@ -396,7 +398,7 @@ def replay_bag(
     if opts.include_inputs:
         known = typestore().types
         for name, kind in sorted(types.items()):
-            if name in (opts.speed_topic, opts.odom_topic):
+            if name in (opts.speed_topic, opts.velocity_topic, opts.odom_topic):
                 warnings.append(f"input topic {name} not copied: the replay writes its own {name}")
             elif kind not in known:
                 warnings.append(f"input topic {name} not copied: type {kind} is not a ROS 2 Jazzy type")
@@ -407,13 +409,22 @@ def replay_bag(
     truth_topic = _ground_truth_topic(opts.ground_truth_topic, types, unconverted, warnings)
     if cnn and predictor is None and speeds is None:
         from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
-        from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
+        from deep_speed_ins.speed.model_file import (  # noqa: PLC0415
+            default_model_path,
+            default_velocity_model_path,
+        )
 
+        default = default_velocity_model_path if velocity else default_model_path
         predictor = SpeedEstimator.load(
-            opts.model_path if opts.model_path is not None else default_model_path(),
+            opts.model_path if opts.model_path is not None else default(),
             num_threads=opts.num_threads,
             expected_window_s=opts.stream.window_s,
             expected_rate_hz=opts.stream.rate_hz,
+        )
+    if velocity and predictor is not None and not bool(getattr(predictor, "provides_velocity", False)):
+        raise ConfigError(
+            "speed_mode velocity needs a model with the velocity head "
+            "(models/velocity_cnn_default.safetensors); this one predicts speeds only"
         )
     replayer = _Replayer(opts, topics, predictor if cnn else None, speeds)
     messages_in: dict[str, int] = {}
@@ -520,6 +531,16 @@ def _output_batches(
         )
         log_ns = arr["t_ns"] + np.asarray(out.speed_log_offsets, dtype=np.int64)
         batches.append((opts.speed_topic, MSGTYPE_SPEED, log_ns, raws))
+        carried = [i for i, m in enumerate(out.speeds) if m.velocity is not None]
+        if carried:
+            vels = [out.speeds[i].velocity for i in carried]
+            raws = encode_velocity_batch(
+                arr["t_ns"][carried],
+                np.stack([v.velocity_body_mps for v in vels if v is not None]),
+                np.stack([v.covariance_mps2 for v in vels if v is not None]),
+                frame_id=frame_id,
+            )
+            batches.append((opts.velocity_topic, MSGTYPE_SPEED, log_ns[carried], raws))
     if out.odometry:
         odo = _concat_odometry(out.odometry)
         raws = encode_odometry_batch(

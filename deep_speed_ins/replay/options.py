@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_ODOM, TOPIC_SPEED
+from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH, TOPIC_ODOM, TOPIC_SPEED, TOPIC_VELOCITY
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.errors import ConfigError
@@ -51,6 +51,7 @@ class ReplayOptions:
     base_frame_id: str = "base_link"
     device_to_body_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     speed_topic: str = TOPIC_SPEED
+    velocity_topic: str = TOPIC_VELOCITY
     odom_topic: str = TOPIC_ODOM
     ground_truth_topic: str | None = TOPIC_GROUND_TRUTH
     chunk_messages: int = 4096

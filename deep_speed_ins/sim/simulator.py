@@ -415,6 +415,17 @@ class SimRecording:
             np.asarray(vertical, dtype=np.float64),
         )
 
+    def window_velocity_body_mps(self, t_end_ns: NDArray[np.int64] | int, window_s: float) -> FloatArray:
+        """The window's mean velocity in the body frame at its end, ``R_nb(t_end)^T (p(t_end) -
+        p(t_end - window)) / window`` for window ends ``(k,)`` on truth instants -> ``(k, 3)``: the label of
+        a direction-of-motion model."""
+        t_end = np.atleast_1d(np.asarray(t_end_ns, dtype=np.int64))
+        d = self.window_displacement_m(t_end, window_s) / window_s
+        idx = np.searchsorted(self.truth_t_ns, t_end)
+        if np.any(idx >= self.truth_t_ns.shape[0]) or np.any(self.truth_t_ns[idx] != t_end):
+            raise ConfigError("window_velocity_body_mps: window ends must be truth instants")
+        return quat_rotate(quat_conj(self.orientation_wxyz[idx]), d)
+
     def walked_distance_m(self) -> float:
         """Horizontal path length of the walker (without gait and hand oscillation)."""
         steps = np.diff(self.walker_position_m[:, :2], axis=0)

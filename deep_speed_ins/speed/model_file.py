@@ -41,8 +41,10 @@ __all__ = [
     "DEFAULT_MODEL_FILENAME",
     "FORMAT_VERSION",
     "METADATA_KEY",
+    "VELOCITY_MODEL_FILENAME",
     "LoadedModel",
     "default_model_path",
+    "default_velocity_model_path",
     "load_model",
     "read_metadata",
     "save_model",
@@ -52,6 +54,7 @@ __all__ = [
 METADATA_KEY = "deep_speed_ins"
 FORMAT_VERSION = 1
 DEFAULT_MODEL_FILENAME = "speed_cnn_default.safetensors"
+VELOCITY_MODEL_FILENAME = "velocity_cnn_default.safetensors"
 CHANNELS = [
     {"name": "gx", "unit": "rad/s"},
     {"name": "gy", "unit": "rad/s"},
@@ -271,14 +274,20 @@ def _source_checkout_models() -> Path:
     return Path(__file__).resolve().parents[2] / "models"
 
 
-def default_model_path() -> Path:
-    """Path of the shipped default model file.
+def default_velocity_model_path() -> Path:
+    """Path of the shipped model with the velocity head (speed mode ``velocity``), found as
+    :func:`default_model_path` finds the default."""
+    return default_model_path(VELOCITY_MODEL_FILENAME)
+
+
+def default_model_path(filename: str = DEFAULT_MODEL_FILENAME) -> Path:
+    """Path of the shipped default model file (or of the shipped ``filename``).
 
     Looks in, in order: ``models/`` of a source checkout (next to the package folder), the package's
     ament share directory (``ament_index_python``, when importable), ``<sys.prefix>/share/
     deep_speed_ins/models``. Raises ``ModelFileError`` when none holds the file.
     """
-    candidates = [_source_checkout_models() / DEFAULT_MODEL_FILENAME]
+    candidates = [_source_checkout_models() / filename]
     try:
         from ament_index_python.packages import (  # noqa: PLC0415  (optional dependency)
             PackageNotFoundError,
@@ -287,14 +296,14 @@ def default_model_path() -> Path:
 
         try:
             share = Path(get_package_share_directory("deep_speed_ins"))
-            candidates.append(share / "models" / DEFAULT_MODEL_FILENAME)
+            candidates.append(share / "models" / filename)
         except (PackageNotFoundError, ValueError, KeyError, OSError):  # OSError: no AMENT_PREFIX_PATH
             pass
     except ImportError:
         pass
-    candidates.append(Path(sys.prefix) / "share" / "deep_speed_ins" / "models" / DEFAULT_MODEL_FILENAME)
+    candidates.append(Path(sys.prefix) / "share" / "deep_speed_ins" / "models" / filename)
     for candidate in candidates:
         if candidate.is_file():
             return candidate
     searched = ", ".join(str(c) for c in candidates)
-    raise ModelFileError(f"default model {DEFAULT_MODEL_FILENAME} not found (searched {searched})")
+    raise ModelFileError(f"shipped model {filename} not found (searched {searched})")

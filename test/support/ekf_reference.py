@@ -182,6 +182,26 @@ def speed_measurement(
     return rho / window_s, H
 
 
+def velocity_measurement(
+    x: ArrayLike, start_clone: int, end_clone: int, window_s: float
+) -> tuple[FloatArray, FloatArray]:
+    """Window mean velocity in the body frame, ``R_nb^T (c[end] - c[start]) / W`` (3,), and its
+    Jacobian ``(3, 15 + 3k)``: ``R^T [d]x / W`` on the attitude error (``q_true = exp(dtheta) ⊗ q``),
+    ``-R^T / W`` and ``R^T / W`` on the two clones."""
+    xa = np.asarray(x, dtype=np.float64)
+    k = (xa.shape[0] - NOMINAL_DIM) // 3
+    d = (
+        xa[NOMINAL_DIM + 3 * end_clone : NOMINAL_DIM + 3 * end_clone + 3]
+        - xa[NOMINAL_DIM + 3 * start_clone : NOMINAL_DIM + 3 * start_clone + 3]
+    )
+    rt = quat_to_rotmat(xa[6:10]).T
+    H = np.zeros((3, CORE_DIM + 3 * k))
+    H[:, 6:9] = rt @ skew(d) / window_s
+    H[:, CORE_DIM + 3 * start_clone : CORE_DIM + 3 * start_clone + 3] = -rt / window_s
+    H[:, CORE_DIM + 3 * end_clone : CORE_DIM + 3 * end_clone + 3] = rt / window_s
+    return rt @ d / window_s, H
+
+
 def zupt_measurement(x: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """``h(x) = v`` (3,) and its Jacobian (3, 15 + 3k)."""
     xa = np.asarray(x, dtype=np.float64)
