@@ -140,6 +140,32 @@ def test_true_speeds_bound_the_trajectory(tmp_path: Path, rec: SimRecording, bag
     assert not (const / "metadata.yaml").read_text().count(TOPIC_SPEED)
 
 
+def test_velocity_mode_applies_the_window_velocities_and_writes_them(
+    tmp_path: Path, rec: SimRecording, bag: Path
+) -> None:
+    """Speed mode velocity: a model with the velocity head (here the exact window velocities, sigma 0.1
+    m/s per axis) drives the filter through the velocity update and its messages go to /velocity; a
+    speed-only model is refused with one line."""
+    out = tmp_path / "vel"
+    summary = replay_bag(
+        bag, out, ReplayOptions(speed_mode="velocity"), predictor=OraclePredictor(rec, velocity=True)
+    )
+    assert summary.complete
+    assert summary.counters["ekf_velocity_applied"] > 25
+    assert summary.counters["ekf_speed_applied"] == 0
+    err, walked = _aligned_errors_m(rec, out)
+    assert err[-1] < 0.04 * walked  # measured 0.29 m of 14.0 m (exact speeds: 0.34 m)
+    assert float(err.max()) < 0.8  # measured 0.30 m (exact speeds: 2.0 m)
+    vel = read_speed(out, "/velocity")
+    spd = read_speed(out)
+    assert np.array_equal(vel.t_ns, spd.t_ns)
+    truth = rec.window_velocity_body_mps(vel.t_ns, 2.0)
+    got = np.stack([vel.speed_mps, vel.horizontal_mps, vel.vertical_mps], axis=1)  # linear x, y, z
+    assert np.max(np.abs(got - truth)) < 1e-6  # float32 of the exact velocity
+    with pytest.raises(ConfigError, match="velocity head"):
+        replay_bag(bag, tmp_path / "x", ReplayOptions(speed_mode="velocity"), predictor=OraclePredictor(rec))
+
+
 def test_given_speeds_replay_like_a_model_that_predicts_them(
     tmp_path: Path, rec: SimRecording, bag: Path
 ) -> None:

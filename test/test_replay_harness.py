@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import struct
 from dataclasses import dataclass
@@ -46,6 +47,8 @@ class Prediction:
     horizontal_variance_mps2: F32 | None = None
     vertical_mps: F32 | None = None
     vertical_variance_mps2: F32 | None = None
+    velocity_mps: F32 | None = None
+    velocity_covariance_mps2: F32 | None = None
 
 
 def _key(window: F32) -> bytes:
@@ -56,7 +59,8 @@ class OraclePredictor:
     """True window speeds of ``recording`` (found by window content), variance ``sigma_mps**2``.
 
     ``nan_after_ns``: windows ending after this get NaN (a speed node that breaks), to test the
-    fallback. Windows it has never seen (another stream configuration) get NaN too.
+    fallback. Windows it has never seen (another stream configuration) get NaN too. ``velocity``: also
+    the true window velocity in the body frame (covariance ``sigma_mps**2 I``), a model with the head.
     """
 
     window_s = 2.0
@@ -69,16 +73,19 @@ class OraclePredictor:
         sigma_mps: float = 0.1,
         nan_after_ns: int | None = None,
         components: bool = True,
+        velocity: bool = False,
     ) -> None:
         stream = ImuStream(ImuStreamConfig(), emit_samples=False, emit_windows=True)
         stream.push_imu_batch(recording.imu_t_ns, recording.gyro_rad_s, recording.accel_mps2)
         windows = stream.pop_windows()
         t_end = np.array([w.t_end_ns for w in windows], dtype=np.int64)
         total, horizontal, vertical = recording.window_speed_parts_mps(t_end, self.window_s)
+        vel = recording.window_velocity_body_mps(t_end, self.window_s)
         self._table = {
-            _key(w.data): (int(t), float(s), float(h), float(v))
-            for w, t, s, h, v in zip(windows, t_end, total, horizontal, vertical, strict=True)
+            _key(w.data): (int(t), float(s), float(h), float(v), *vel[i].tolist())
+            for i, (w, t, s, h, v) in enumerate(zip(windows, t_end, total, horizontal, vertical, strict=True))
         }
+        self.provides_velocity = velocity
         self._var = np.float32(sigma_mps**2)
         self._nan_after = nan_after_ns
         self._components = components
@@ -86,7 +93,7 @@ class OraclePredictor:
 
     def predict(self, windows: F32) -> Prediction:
         self.calls += 1
-        rows = [self._table.get(_key(w), (0, np.nan, np.nan, np.nan)) for w in windows]
+        rows = [self._table.get(_key(w), (0, *[np.nan] * 6)) for w in windows]
         arr = np.array([r[1:] for r in rows], dtype=np.float32)
         if self._nan_after is not None:
             late = np.array([r[0] > self._nan_after for r in rows])
@@ -94,7 +101,11 @@ class OraclePredictor:
         var = np.full(len(rows), self._var, dtype=np.float32)
         if not self._components:
             return Prediction(arr[:, 0].copy(), var)
-        return Prediction(arr[:, 0].copy(), var, arr[:, 1].copy(), var.copy(), arr[:, 2].copy(), var.copy())
+        out = Prediction(arr[:, 0].copy(), var, arr[:, 1].copy(), var.copy(), arr[:, 2].copy(), var.copy())
+        if not self.provides_velocity:
+            return out
+        cov = np.repeat((np.eye(3, dtype=np.float32) * self._var)[None], len(rows), axis=0)
+        return dataclasses.replace(out, velocity_mps=arr[:, 3:6].copy(), velocity_covariance_mps2=cov)
 
 
 def tiny_model(path: Path, seed: int = 0) -> Path:

@@ -31,6 +31,7 @@ offline demo prints the same text on every run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -53,6 +54,7 @@ from deep_speed_ins.bags.storage import is_rosbag2
 from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import BagError, DeepSpeedInsError
 from deep_speed_ins.evaluation.config import ORACLE_SIGMA_MPS
 from deep_speed_ins.evaluation.experiments import oracle_measurements
@@ -67,7 +69,6 @@ from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
     from deep_speed_ins.commands import Subparsers
-    from deep_speed_ins.ekf.records import SpeedMeasurement
 
 __all__ = [
     "BASELINE_BAG_NAME",
@@ -77,9 +78,11 @@ __all__ = [
     "LIVE_RATE",
     "ODOMETRY_BAG_NAME",
     "ORACLE_BAG_NAME",
+    "ORACLE_VELOCITY_BAG_NAME",
     "PLOT_NAME",
     "TrackErrors",
     "oracle_speeds",
+    "oracle_velocities",
     "register",
     "run",
     "track_errors",
@@ -89,6 +92,7 @@ DEMO_BAG_NAME = "walk.mcap"
 ODOMETRY_BAG_NAME = "odometry.mcap"
 BASELINE_BAG_NAME = "baseline_constant.mcap"
 ORACLE_BAG_NAME = "baseline_oracle.mcap"
+ORACLE_VELOCITY_BAG_NAME = "baseline_oracle_velocity.mcap"
 PLOT_NAME = "demo.png"
 SUMMARY_NAME = "summary.json"
 DEMO_DURATION_S = 60.0
@@ -199,6 +203,21 @@ def oracle_speeds(
     ends = t_end_ns[(t_end_ns - window_ns >= rec.truth_t_ns[0]) & (t_end_ns <= rec.truth_t_ns[-1])]
     total, horizontal, vertical = rec.window_speed_parts_mps(ends, window_s)
     return oracle_measurements(ends, window_ns, total, horizontal, vertical, sigma_mps=sigma_mps)
+
+
+def oracle_velocities(
+    rec: SimRecording, t_end_ns: IntArray, window_s: float, sigma_mps: float = ORACLE_SIGMA_MPS
+) -> list[SpeedMeasurement]:
+    """:func:`oracle_speeds`, each carrying the simulator's exact window velocity in the body frame at the
+    window end (covariance ``sigma_mps^2 I``): what speed mode ``velocity`` applies."""
+    speeds = oracle_speeds(rec, t_end_ns, window_s, sigma_mps)
+    ends = np.array([m.t_end_ns for m in speeds], dtype=np.int64)
+    v = rec.window_velocity_body_mps(ends, window_s)
+    cov = np.eye(3) * sigma_mps**2
+    return [
+        dataclasses.replace(m, velocity=VelocityMeasurement(m.t_start_ns, m.t_end_ns, v[i], cov))
+        for i, m in enumerate(speeds)
+    ]
 
 
 def _offline_run(
@@ -500,11 +519,21 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         cnn_options,
         oracle_speeds(recording, speed.t_ns, cnn_options.stream.window_s),
     )
+    vel_bag = out / ORACLE_VELOCITY_BAG_NAME
+    _remove_old_bag(vel_bag)
+    oracle_v, oracle_v_errors, oracle_v_odom = _offline_run(
+        bags[DEMO_BAG_NAME],
+        vel_bag,
+        recording,
+        ReplayOptions(speed_mode="velocity"),
+        oracle_velocities(recording, speed.t_ns, cnn_options.stream.window_s),
+    )
     cnn_errors = track_errors(recording, odom, speed)
     runs = {
         "CNN speed": (cnn_errors, odom, speed),
         "constant 0.75 m/s": (base_errors, base_odom, None),
         "oracle speed": (oracle_errors, oracle_odom, None),
+        "oracle velocity": (oracle_v_errors, oracle_v_odom, None),
     }
     _plot(out / PLOT_NAME, recording, runs)
     agreement = None
@@ -522,12 +551,14 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         "cnn": _errors_dict(cnn_errors),
         "constant_baseline": _errors_dict(base_errors),
         "oracle": {**_errors_dict(oracle_errors), "sigma_mps": ORACLE_SIGMA_MPS},
+        "oracle_velocity": {**_errors_dict(oracle_v_errors), "sigma_mps": ORACLE_SIGMA_MPS},
         "odometry_messages": int(odom.t_ns.shape[0]),
         "speed_messages": int(speed.t_ns.shape[0]),
         "live_vs_offline_final_m": agreement,
         "offline_replay_warnings": list(offline.warnings),
         "baseline_warnings": list(baseline.warnings),
         "oracle_warnings": list(oracle.warnings),
+        "oracle_velocity_warnings": list(oracle_v.warnings),
     }
     (out / SUMMARY_NAME).write_text(json.dumps(report, indent=2) + "\n")
     print(f"Run: {mode}; {odom.t_ns.shape[0]} odometry and {speed.t_ns.shape[0]} speed messages.")
@@ -548,10 +579,16 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         f"{oracle_errors.final_m:.2f} m ({oracle_errors.final_percent:.1f} %), largest "
         f"{oracle_errors.max_m:.2f} m."
     )
+    print(
+        f"Oracle velocity (the exact window velocity in the body frame, sigma {ORACLE_SIGMA_MPS:g} m/s per "
+        "axis, speed mode velocity: the bound of a learned direction of motion): final position error "
+        f"{oracle_v_errors.final_m:.2f} m ({oracle_v_errors.final_percent:.1f} %), largest "
+        f"{oracle_v_errors.max_m:.2f} m."
+    )
     if agreement is not None:
         print(f"Live and offline runs end {agreement * 1000:.1f} mm apart (the same core).")
     print(
-        f"Wrote {bags[ODOMETRY_BAG_NAME]}, {bags[BASELINE_BAG_NAME]}, {bags[ORACLE_BAG_NAME]}, "
+        f"Wrote {bags[ODOMETRY_BAG_NAME]}, {bags[BASELINE_BAG_NAME]}, {bags[ORACLE_BAG_NAME]}, {vel_bag}, "
         f"{out / PLOT_NAME}, {out / SUMMARY_NAME}."
     )
     return 0
