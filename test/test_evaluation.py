@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from deep_speed_ins.data.loaders import mode_intervals
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EXTRA_PATH_MODES, PATH_MODES, EvalConfig
 from deep_speed_ins.evaluation.experiments import (
@@ -157,6 +157,48 @@ def test_true_speeds_beat_no_speed_in_the_fix_point_experiment(walk: tuple[SimRe
     assert dr.distance_m == pytest.approx(path_length_m(sim.position_m), rel=0.05)
     assert dr.final_error_pct < 15.0
     assert dr.ate_m < 6.0
+
+
+def test_true_velocities_beat_true_speeds_in_dead_reckoning_and_the_fix_point_path(
+    walk: tuple[SimRecording, Recording],
+) -> None:
+    """Mode velocity in the evaluation: the speeds carry the true body-frame window velocities (sigma 0.1
+    m/s per axis); the dead reckoning and the fix-point path (the batch smoother's velocity factor) use
+    them. Measured on this 70 s walk with turns: dead reckoning 2.9 % of distance against 5.3 % with the
+    true speeds (sigma 0.05 m/s)."""
+    sim, rec = walk
+    cfg = EvalConfig()
+    ends = rec.window_end_ns
+    vel = sim.window_velocity_body_mps(ends, 2.0)
+    speeds = [
+        dataclasses.replace(
+            m, velocity=VelocityMeasurement(m.t_start_ns, m.t_end_ns, vel[i], np.eye(3) * 0.01)
+        )
+        for i, m in enumerate(_true_speeds(sim, rec))
+    ]
+    init0 = initial_state(rec, cfg)
+    dr_speed, init = dead_reckoning(rec, init0, speeds, cfg, 2.0)
+    dr_vel, _ = dead_reckoning(rec, init0, speeds, cfg, 2.0, velocity=True)
+    assert dr_vel.speeds_applied > 100
+    assert dr_speed.speeds_applied > 100
+    path_vel = path_experiment(rec, init, "velocity", speeds, config=cfg, window_s=2.0)
+    path_cnn = path_experiment(rec, init, "cnn", speeds, config=cfg, window_s=2.0)
+    path_none = path_experiment(rec, init, "none", speeds, config=cfg, window_s=2.0)
+    print(
+        "dead reckoning",
+        dr_speed.final_error_pct,
+        dr_vel.final_error_pct,
+        "path",
+        path_cnn.rmse_m,
+        path_vel.rmse_m,
+    )
+    assert dr_vel.final_error_pct < 0.75 * dr_speed.final_error_pct
+    assert dr_vel.ate_m < dr_speed.ate_m
+    assert path_vel.failure is None
+    # with fixes every 17 s both are a few cm (measured 4.6 cm velocity, 4.3 cm speeds at sigma 0.05)
+    assert path_vel.rmse_m < 0.1
+    assert path_vel.rmse_m < 0.5 * path_none.rmse_m
+    assert path_vel.rmse_m < 1.5 * path_cnn.rmse_m
 
 
 # ------------------------------------------------------------------------------------------- oracle

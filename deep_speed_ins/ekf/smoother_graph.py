@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.layout import Nominal
-from deep_speed_ins.ekf.records import ForwardPass, SpeedMeasurement
+from deep_speed_ins.ekf.records import ForwardPass, SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import (
     quat_conj,
@@ -104,6 +104,25 @@ def speed_factor(  # noqa: PLR0917
             H[0] = np.hstack([zero, -G @ ps.rotation().matrix()])
             H[1] = np.hstack([zero, G @ pe.rotation().matrix()])
         return np.asarray(rho / window_s - z)
+
+    return gtsam.CustomFactor(noise, [key_start, key_end], error)
+
+
+def velocity_factor(key_start: int, key_end: int, z: FloatArray, noise: Any, window_s: float) -> Any:
+    """``R_end^T (p_end - p_start) / W - z`` (3,): the window velocity in the body frame at the end
+    (:func:`deep_speed_ins.ekf.update_kernels.velocity_update`), on gtsam's Pose3 tangent
+    ``[omega_body, nu_body]``: ``R' = R Exp(omega)``, ``p' = p + R nu``."""
+    gtsam = _gtsam()
+    zero = np.zeros((3, 3))
+
+    def error(this: Any, values: Any, H: list[FloatArray] | None) -> FloatArray:
+        ps, pe = values.atPose3(key_start), values.atPose3(key_end)
+        r_e = pe.rotation().matrix()
+        hb = r_e.T @ (pe.translation() - ps.translation()) / window_s
+        if H is not None:
+            H[0] = np.hstack([zero, -r_e.T @ ps.rotation().matrix() / window_s])
+            H[1] = np.hstack([skew(hb), np.eye(3) / window_s])
+        return np.asarray(hb - z)
 
     return gtsam.CustomFactor(noise, [key_start, key_end], error)
 
@@ -268,8 +287,9 @@ def _add_speed_factors(
     nodes: IntArray,
     robust_k: float | None,
 ) -> None:
-    """Window speeds (mode ``cnn``: the given ones, with their speed-ZUPTs; ``constant``: the
-    filter's constant speed at every clone instant that is not still)."""
+    """Window speeds (mode ``cnn``: the given ones, with their speed-ZUPTs; ``velocity``: the window
+    velocities, with theirs; ``constant``: the filter's constant speed at every clone instant that is
+    not still)."""
     gtsam = _gtsam()
     X, V, _ = _symbols()
     t = fw.record.t_ns
@@ -286,15 +306,25 @@ def _add_speed_factors(
         graph.add(speed_factor(X(js), X(je), masks[keep], z[keep], noise, win))
 
     speed_zupt = _robust(gtsam.noiseModel.Isotropic.Sigma(3, cfg.speed_zupt_sigma_mps), robust_k)
-    for m in fw.speeds:
-        if m.invalid_reason() is not None or m.t_end_ns - m.t_start_ns != cfg.window_ns:
+    velocity_mode = cfg.speed_mode == SpeedMode.VELOCITY
+    for given in fw.speeds:
+        m: SpeedMeasurement | VelocityMeasurement | None = given
+        if velocity_mode and isinstance(given, SpeedMeasurement):
+            m = given.velocity  # what the filter applied (OdometryPipeline.push_speed)
+        if m is None or m.invalid_reason() is not None or m.t_end_ns - m.t_start_ns != cfg.window_ns:
             continue
         js, je = node_of_time.get(m.t_start_ns), node_of_time.get(m.t_end_ns)
         if je is None:
             continue
         if cfg.zupt_enabled and m.speed_mps < cfg.zupt_speed_threshold_mps:
             graph.add(gtsam.PriorFactorVector(V(je), np.zeros(3), speed_zupt))
-        if js is not None:
+        if js is None:
+            continue
+        if isinstance(m, VelocityMeasurement):
+            if velocity_mode:
+                noise = _robust(gtsam.noiseModel.Gaussian.Covariance(m.covariance_mps2), robust_k)
+                graph.add(velocity_factor(X(js), X(je), m.velocity_body_mps, noise, win))
+        elif not velocity_mode:
             add(js, je, *_speed_rows(m, cfg))
     if cfg.speed_mode == SpeedMode.CONSTANT:
         ones = np.ones((1, 3))

@@ -8,7 +8,14 @@ from dataclasses import dataclass, fields
 from deep_speed_ins.data.datasets import WindowingConfig
 from deep_speed_ins.errors import ConfigError
 
-__all__ = ["CONSTANT_BASELINE_MPS", "EXTRA_PATH_MODES", "ORACLE_SIGMA_MPS", "PATH_MODES", "EvalConfig"]
+__all__ = [
+    "CONSTANT_BASELINE_MPS",
+    "EXTRA_PATH_MODES",
+    "ORACLE_SIGMA_MPS",
+    "PATH_MODES",
+    "VELOCITY_PATH_MODE",
+    "EvalConfig",
+]
 
 CONSTANT_BASELINE_MPS = 0.75
 ORACLE_SIGMA_MPS = 0.1
@@ -18,6 +25,9 @@ EXTRA_PATH_MODES: tuple[str, ...] = ("ins_only", "cnn_no_gate", "oracle")
 ``cnn_no_gate``: mode ``cnn`` with the filter's chi-square gate off (an ablation); ``oracle``: the
 filter's mode ``cnn`` fed the ground-truth window speeds (:func:`oracle_speeds`), the bound any speed
 model can give this filter."""
+VELOCITY_PATH_MODE = "velocity"
+"""The filter's speed mode ``velocity`` fed the model's window velocities (a learned direction of
+motion); run only when the model has the velocity head, so its keys are absent otherwise."""
 
 
 def _positive(name: str, value: object) -> None:

@@ -71,7 +71,13 @@ from deep_speed_ins.data.datasets import window_speed_labels
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
-from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EXTRA_PATH_MODES, PATH_MODES, EvalConfig
+from deep_speed_ins.evaluation.config import (
+    CONSTANT_BASELINE_MPS,
+    EXTRA_PATH_MODES,
+    PATH_MODES,
+    VELOCITY_PATH_MODE,
+    EvalConfig,
+)
 from deep_speed_ins.evaluation.forward import ROWS_RATE_HZ, run_on_time
 from deep_speed_ins.evaluation.recordings import (
     InitialState,
@@ -337,15 +343,19 @@ def dead_reckoning(
     window_s: float,
     *,
     gate: bool = True,
+    velocity: bool = False,
 ) -> tuple[DeadReckoningResult, InitialState]:
     """Dead reckoning (mode ``cnn``, no fixes) and the initial yaw found on the way.
 
     Pass 1 starts with yaw 0 and only the vertical ground-truth velocity; its track's first
     ``align_distance_m`` metres are rotated onto the ground truth to give the yaw. Pass 2 starts with
     that yaw and the full ground-truth velocity: its metrics are returned, with ``init`` updated.
-    ``gate=False``: the filter's chi-square gate off (the ablation ``dead_reckoning_no_gate``).
+    ``gate=False``: the filter's chi-square gate off (the ablation ``dead_reckoning_no_gate``);
+    ``velocity=True``: speed mode ``velocity``, the window velocities the speeds carry
+    (``dead_reckoning_velocity``).
     """
-    cfg = _ekf_config("cnn" if gate else "cnn_no_gate", config, window_s)
+    mode = VELOCITY_PATH_MODE if velocity else ("cnn" if gate else "cnn_no_gate")
+    cfg = _ekf_config(mode, config, window_s)
     stream = _stream_config(config, window_s)
     v = np.array(init.velocity_mps)
     t1, p1, _ = _forward(rec, init, speeds, np.array([0.0, 0.0, v[2]]), stream=stream, cfg=cfg)
@@ -374,9 +384,11 @@ def dead_reckoning(
         final_error_pct=100.0 * final / distance if distance > 0 else math.nan,
         ate_m=ate,
         distance_m=distance,
-        speeds_in=int(counters.get("speed_in", 0)),
-        speeds_applied=int(counters.get("speed_applied", 0)),
-        speeds_rejected_gate=int(counters.get("speed_rejected_gate", 0)),
+        speeds_in=int(counters.get("velocity_in" if velocity else "speed_in", 0)),
+        speeds_applied=int(counters.get("velocity_applied" if velocity else "speed_applied", 0)),
+        speeds_rejected_gate=int(
+            counters.get("velocity_rejected_gate" if velocity else "speed_rejected_gate", 0)
+        ),
         non_finite_resets=int(counters.get("non_finite_resets", 0)),
     )
     return result, init2
@@ -395,8 +407,9 @@ def path_experiment(
     ``speeds`` are used by the modes the filter runs as ``cnn`` (``cnn``, ``cnn_no_gate``, ``oracle``)."""
     from deep_speed_ins.evaluation.fix_point import reconstruct_path  # noqa: PLC0415
 
-    if mode not in PATH_MODES + EXTRA_PATH_MODES:
-        raise ConfigError(f"mode must be one of {PATH_MODES + EXTRA_PATH_MODES}, got {mode!r}")
+    known = (*PATH_MODES, *EXTRA_PATH_MODES, VELOCITY_PATH_MODE)
+    if mode not in known:
+        raise ConfigError(f"mode must be one of {known}, got {mode!r}")
     t = rec.imu_t_ns[init.start : init.stop]
     step = max(1, round(config.fix_interval_s * 100.0))
     fix_idx = np.arange(0, t.shape[0], step)
@@ -404,7 +417,7 @@ def path_experiment(
     fix_t = t[fix_idx][fix_ok]
     fix_p = truth_at(rec, fix_t)
     cfg = _ekf_config(mode, config, window_s)
-    takes_speeds = _FILTER_MODE.get(mode, mode) == SpeedMode.CNN.value
+    takes_speeds = _FILTER_MODE.get(mode, mode) in (SpeedMode.CNN.value, SpeedMode.VELOCITY.value)
     use = [m for m in speeds if t[0] < m.t_end_ns <= t[-1]] if takes_speeds else []
     try:
         traj = reconstruct_path(
@@ -484,8 +497,13 @@ def evaluate_recording(
     dr, init = dead_reckoning(rec, init0, dr_speeds, config, window_s)
     dr_ng, _ = dead_reckoning(rec, init0, dr_speeds, config, window_s, gate=False)
     dr_or, _ = dead_reckoning(rec, init0, given["oracle"], config, window_s)
+    has_velocity = any(m.velocity is not None for m in dr_speeds)
+    dr_vel = (
+        dead_reckoning(rec, init0, dr_speeds, config, window_s, velocity=True)[0] if has_velocity else None
+    )
+    modes = (*PATH_MODES, *EXTRA_PATH_MODES, *((VELOCITY_PATH_MODE,) if has_velocity else ()))
     paths: dict[str, PathResult] = {}
-    for mode in PATH_MODES + EXTRA_PATH_MODES:
+    for mode in modes:
         paths[mode] = path_experiment(
             rec, init, mode, given.get(mode, speeds), config=config, window_s=window_s
         )
@@ -505,7 +523,7 @@ def evaluate_recording(
         "duration_s": rec.duration_s,
         "distance_m": dr.distance_m,
         "speed": speed,
-        "path_rmse_m": {m: paths[m].rmse_m for m in PATH_MODES + EXTRA_PATH_MODES},
+        "path_rmse_m": {m: paths[m].rmse_m for m in modes},
         "path_failures": {m: p.failure for m, p in paths.items() if p.failure is not None},
         "path": {
             "duration_s": float(rec.imu_t_ns[init.stop - 1] - rec.imu_t_ns[init.start]) / NS_PER_S,
@@ -541,6 +559,20 @@ def evaluate_recording(
             "speeds_applied": dr_or.speeds_applied,
             "speeds_rejected_gate": dr_or.speeds_rejected_gate,
         },
+        **(
+            {
+                "dead_reckoning_velocity": {
+                    "final_error_m": dr_vel.final_error_m,
+                    "final_error_pct": dr_vel.final_error_pct,
+                    "ate_m": dr_vel.ate_m,
+                    "speeds_in": dr_vel.speeds_in,
+                    "speeds_applied": dr_vel.speeds_applied,
+                    "speeds_rejected_gate": dr_vel.speeds_rejected_gate,
+                }
+            }
+            if dr_vel is not None
+            else {}
+        ),
         "n_speed_measurements": len(speeds),
         "n_oracle_speeds": len(given["oracle"]),
         "wall_s": 0.0,

@@ -169,5 +169,5 @@ def forward_pass(  # noqa: PLR0917 - the arguments of reconstruct_path
     if not np.array_equal(t[np.minimum(rows, t.shape[0] - 1)], record.t_ns):
         raise AssertionError("forward pass: a record step at no input sample")
     imu = np.concatenate([g[rows], a[rows]], axis=1)
-    used_speeds = list(speeds) if cfg.speed_mode == SpeedMode.CNN else []
+    used_speeds = list(speeds) if cfg.speed_mode in (SpeedMode.CNN, SpeedMode.VELOCITY) else []
     return ForwardPass(record, imu, record.still, fixes, used_speeds)

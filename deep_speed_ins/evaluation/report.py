@@ -14,7 +14,8 @@ removed or renamed), the stable keys::
                               "windows_without_speed" (labelled windows the speed chain refused),
                               "by_mode": {mode: rmse_mps}, "by_mode_n_windows": {mode: n},
                               "by_mode_const_mps": {mode: rmse_mps}},
-                    "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
+                    "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle",
+                                    "velocity" (only with a model that has the velocity head)},
                     "path_failures": {mode: reason} (modes whose run diverged numerically: no path),
                     "path": {"duration_s", "n_fixes", "n_samples", "init_still", "imu_quiet_at_start",
                              "initial_yaw_rad", "fix_interval_s"},
@@ -24,6 +25,7 @@ removed or renamed), the stable keys::
                     "dead_reckoning_no_gate": {"final_error_m", "final_error_pct", "ate_m"},
                     "dead_reckoning_oracle": {"final_error_m", "final_error_pct", "ate_m", "speeds_in",
                                               "speeds_applied", "speeds_rejected_gate"},
+                    "dead_reckoning_velocity": {the same keys} (only with the velocity head),
                     "n_speed_measurements", "n_oracle_speeds"}],
      "pooled": {"speed_rmse_mps", "speed_rmse_const_mps", "speed_rmse_mean_mps", "coverage_1sigma",
                 "coverage_2sigma", "n_windows", "by_mode": {mode: {"rmse_mps", "rmse_const_mps", "n"}},
@@ -31,9 +33,12 @@ removed or renamed), the stable keys::
                 "path_rmse_m_all", "path_rmse_m_median", "path_pool_excluded",
                 "path_failures": {mode: [sequence names]}, "dead_reckoning_non_finite_resets",
                 "path_rmse_ratio_cnn_constant", "path_rmse_ratio_oracle_constant",
+                "path_rmse_ratio_velocity_constant" (with the velocity head),
                 "dead_reckoning_final_error_pct_median", "dead_reckoning_ate_m_median",
                 "dead_reckoning_no_gate_final_error_pct_median",
-                "dead_reckoning_oracle_final_error_pct_median", "dead_reckoning_speeds_rejected_share"},
+                "dead_reckoning_oracle_final_error_pct_median", "dead_reckoning_speeds_rejected_share",
+                "dead_reckoning_velocity_final_error_pct_median", "dead_reckoning_velocity_ate_m_median"
+                (with the velocity head)},
      "wall_s"}
 
 Speeds in m/s, distances in m, times in s. Pooled speed numbers are over all windows of all sequences;
@@ -54,7 +59,12 @@ from typing import Any
 
 import numpy as np
 
-from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EXTRA_PATH_MODES, PATH_MODES
+from deep_speed_ins.evaluation.config import (
+    CONSTANT_BASELINE_MPS,
+    EXTRA_PATH_MODES,
+    PATH_MODES,
+    VELOCITY_PATH_MODE,
+)
 from deep_speed_ins.metrics import coverage, rmse
 
 __all__ = ["REPORT_VERSION", "jsonable", "pool_results"]
@@ -113,12 +123,16 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
     # Path numbers pool the sequences that start standing (roll and pitch can be initialised);
     # ``path_rmse_m_all`` pools every sequence.
     still = [e["path"]["init_still"] for e in entries]
+    # Mode velocity runs only with a model that has the velocity head: pooled over the entries that have it.
+    all_modes = (*PATH_MODES, *EXTRA_PATH_MODES)
+    if any(VELOCITY_PATH_MODE in e["path_rmse_m"] for e in entries):
+        all_modes = (*all_modes, VELOCITY_PATH_MODE)
     pools = {"path_rmse_m": [a for a, ok in zip(arrays, still, strict=True) if ok], "path_rmse_m_all": arrays}
     for key, pool in pools.items():
         path_k: dict[str, float] = {}
-        for mode in PATH_MODES + EXTRA_PATH_MODES:
-            s = sum(a["path_sq_err"][mode][0] for a in pool)
-            n = sum(a["path_sq_err"][mode][1] for a in pool)
+        for mode in all_modes:
+            s = sum(a["path_sq_err"].get(mode, (0.0, 0))[0] for a in pool)
+            n = sum(a["path_sq_err"].get(mode, (0.0, 0))[1] for a in pool)
             path_k[mode] = math.sqrt(s / n) if n else math.nan
         out[key] = path_k
     path = out["path_rmse_m"]
@@ -126,16 +140,16 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
     # Runs that diverged numerically give no path; they are named here and left out of the pools.
     out["path_failures"] = {
         mode: names
-        for mode in PATH_MODES + EXTRA_PATH_MODES
+        for mode in all_modes
         if (names := [e["name"] for e in entries if mode in e.get("path_failures", {})])
     }
     out["dead_reckoning_non_finite_resets"] = sum(
         int(e["dead_reckoning"].get("non_finite_resets", 0)) for e in entries
     )
     out["path_rmse_m_median"] = {
-        m: _median([e["path_rmse_m"][m] for e in entries]) for m in PATH_MODES + EXTRA_PATH_MODES
+        m: _median([e["path_rmse_m"].get(m, math.nan) for e in entries]) for m in all_modes
     }
-    for mode in ("cnn", "oracle"):
+    for mode in ("cnn", "oracle", VELOCITY_PATH_MODE)[: 3 if VELOCITY_PATH_MODE in all_modes else 2]:
         out[f"path_rmse_ratio_{mode}_constant"] = (
             path[mode] / path["constant"]
             if path["constant"] and math.isfinite(path["constant"])
@@ -148,6 +162,12 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
         [e["dead_reckoning_oracle"]["final_error_pct"] for e in entries]
     )
     out["dead_reckoning_ate_m_median"] = _median([e["dead_reckoning"]["ate_m"] for e in entries])
+    velocity_dr = [e["dead_reckoning_velocity"] for e in entries if "dead_reckoning_velocity" in e]
+    if velocity_dr:
+        out["dead_reckoning_velocity_final_error_pct_median"] = _median(
+            [d["final_error_pct"] for d in velocity_dr]
+        )
+        out["dead_reckoning_velocity_ate_m_median"] = _median([d["ate_m"] for d in velocity_dr])
     out["dead_reckoning_no_gate_final_error_pct_median"] = _median(
         [e["dead_reckoning_no_gate"]["final_error_pct"] for e in entries]
     )
