@@ -43,13 +43,13 @@ from test_nodes_harness import (
 )
 
 from deep_speed_ins.bags.messages import stamp_to_ns
-from deep_speed_ins.ekf.config import EkfConfig
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
-from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement
+from deep_speed_ins.ekf.records import OdometryEstimate, SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_euler_rpy, quat_to_rotmat
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream
-from deep_speed_ins.nodes.conversions import ns_to_stamp
+from deep_speed_ins.nodes.conversions import ns_to_stamp, velocity_measurement_to_msg
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 
 EKF_NODE = "deep_speed_ins.nodes.ekf_node"
@@ -58,6 +58,7 @@ WINDOW_NS = 2_000_000_000
 PERIOD_NS = 10_000_000
 SPEED_DELAY_NS = 100_000_000
 SPEED_VARIANCE_MPS2 = 0.01
+VELOCITY_COVARIANCE = np.eye(3) * 0.01
 FAST_DIAGNOSTICS = {"diagnostics_period_s": 0.25, "no_input_timeout_s": 0.5}
 INJECT = {"nan": 6, "ooo": 4, "dup": 3}
 NAN_SPEEDS = 2
@@ -92,6 +93,7 @@ class EkfRun:
     yaw0_rad: float
     odom: dict[str, list[Odometry]]
     offline_final: OdometryEstimate
+    offline_velocity_final: OdometryEstimate
     offline_odom_count: int
     statuses: dict[str, list[Status]]
     primers: dict[str, dict[str, int]]
@@ -101,16 +103,24 @@ class EkfRun:
 
 
 def _offline(
-    rec: SimRecording, inject: dict[int, str], ends: np.ndarray, speeds: np.ndarray, yaw0: float
+    rec: SimRecording,
+    inject: dict[int, str],
+    ends: np.ndarray,
+    speeds: np.ndarray,
+    yaw0: float,
+    *,
+    velocities: np.ndarray | None = None,
 ) -> tuple[OdometryEstimate, int, int]:
     """The core on the same IMU messages (injections included) with every speed applied on time.
 
     Returns the final estimate, the number of estimates (one per grid sample once initialised) and the
-    stamp of the first one.
+    stamp of the first one. ``velocities`` (k, 3): speed mode velocity with these window velocities.
     """
     stream = ImuStream(ImuStreamConfig(max_stream_lag_s=1.0), emit_windows=False)
-    ekf = InsEkf(EkfConfig(initial_yaw_rad=yaw0))
+    mode = SpeedMode.CNN if velocities is None else SpeedMode.VELOCITY
+    ekf = InsEkf(EkfConfig(initial_yaw_rad=yaw0, speed_mode=mode))
     by_end = dict(zip(ends.tolist(), speeds.tolist(), strict=True))
+    vel_by_end = {} if velocities is None else dict(zip(ends.tolist(), velocities, strict=True))
     published = 0
     first_ns = -1
     for i in range(rec.imu_t_ns.shape[0]):
@@ -123,7 +133,9 @@ def _offline(
         for k in range(samples.t_ns.shape[0]):
             ts = int(samples.t_ns[k])
             ekf.on_imu(ts, samples.gyro_rad_s[k], samples.accel_mps2[k])
-            if ts in by_end:
+            if ts in vel_by_end:
+                ekf.on_velocity(VelocityMeasurement(ts - WINDOW_NS, ts, vel_by_end[ts], VELOCITY_COVARIANCE))
+            elif ts in by_end:
                 ekf.on_speed(SpeedMeasurement(ts - WINDOW_NS, ts, by_end[ts], SPEED_VARIANCE_MPS2))
             if ekf.initialized:
                 published += 1
@@ -160,6 +172,8 @@ def ekf_run(tmp_path_factory: pytest.TempPathFactory) -> EkfRun:
     n = rec.imu_t_ns.shape[0]
     inject = _injection_plan(n)
     offline_final, offline_count, first_odom_ns = _offline(rec, inject, ends, speeds, yaw0)
+    velocities = rec.window_velocity_body_mps(ends, WINDOW_NS / 1e9)
+    offline_vel_final, _, _ = _offline(rec, inject, ends, speeds, yaw0, velocities=velocities)
 
     common = {"initial_yaw_rad": yaw0, **FAST_DIAGNOSTICS}
     nodes = {
@@ -179,6 +193,15 @@ def ekf_run(tmp_path_factory: pytest.TempPathFactory) -> EkfRun:
             ),
             tmp / "split.log",
         ),
+        "vel": NodeProcess(
+            node_command(
+                EKF_NODE,
+                {**common, "speed_mode": "velocity"},
+                {"odom": "odom_vel", "velocity": "velocity_vel"},
+                "ekf_vel",
+            ),
+            tmp / "vel.log",
+        ),
     }
     tester = RosTester("ekf_tester")
     try:
@@ -190,7 +213,8 @@ def ekf_run(tmp_path_factory: pytest.TempPathFactory) -> EkfRun:
             "imu": tester.publisher(TwistWithCovarianceStamped, "speed"),
             "split": tester.publisher(TwistWithCovarianceStamped, "speed_split"),
         }
-        pubs = (imu_pub, accel_pub, gyro_pub, *speed_pubs.values())
+        velocity_pub = tester.publisher(TwistWithCovarianceStamped, "velocity_vel")
+        pubs = (imu_pub, accel_pub, gyro_pub, *speed_pubs.values(), velocity_pub)
         assert wait_subscribed(pubs, nodes.values()), [n.log() for n in nodes.values()]
         for key, node in nodes.items():
             assert wait_published(tester, f"odom_{key}", node), node.log()
@@ -204,7 +228,13 @@ def ekf_run(tmp_path_factory: pytest.TempPathFactory) -> EkfRun:
             gyro_pub.publish(gyro_msg(t0, nan3, Vector3Stamped))
 
         primers = prime(
-            tester, {"/ekf_imu: IMU input": ["imu"], "/ekf_split: IMU input": ["accel", "gyro"]}, primer
+            tester,
+            {
+                "/ekf_imu: IMU input": ["imu"],
+                "/ekf_split: IMU input": ["accel", "gyro"],
+                "/ekf_vel: IMU input": ["imu"],
+            },
+            primer,
         )
         main = int(np.searchsorted(rec.imu_t_ns, main_end, side="right"))
         j = 0
@@ -216,6 +246,9 @@ def ekf_run(tmp_path_factory: pytest.TempPathFactory) -> EkfRun:
             while j < ends.shape[0] and ends[j] + SPEED_DELAY_NS <= until_ns:
                 for pub in speed_pubs.values():
                     pub.publish(speed_msg(int(ends[j]), float(speeds[j])))
+                te = int(ends[j])
+                vm = VelocityMeasurement(te - WINDOW_NS, te, velocities[j], VELOCITY_COVARIANCE)
+                velocity_pub.publish(velocity_measurement_to_msg(vm, "phone_imu"))
                 if int(ends[j]) in nan_speed_at:
                     speed_pubs["imu"].publish(speed_msg(int(ends[j]), math.nan))
                 sent_speeds += 1
@@ -261,12 +294,26 @@ def ekf_run(tmp_path_factory: pytest.TempPathFactory) -> EkfRun:
         odom_items = {key: c.items for key, c in odom.items()}
     finally:
         tester.close()
-    exits = {"imu": nodes["imu"].stop(signal.SIGINT), "split": nodes["split"].stop(signal.SIGTERM)}
+    exits = {
+        "imu": nodes["imu"].stop(signal.SIGINT),
+        "split": nodes["split"].stop(signal.SIGTERM),
+        "vel": nodes["vel"].stop(signal.SIGINT),
+    }
     logs = {key: node.log() for key, node in nodes.items()}
     for node in nodes.values():
         node.kill()
     return EkfRun(
-        rec, yaw0, odom_items, offline_final, offline_count, statuses, primers, sent_speeds, exits, logs
+        rec,
+        yaw0,
+        odom_items,
+        offline_final,
+        offline_vel_final,
+        offline_count,
+        statuses,
+        primers,
+        sent_speeds,
+        exits,
+        logs,
     )
 
 
@@ -363,6 +410,32 @@ def test_split_topics_in_a_rotated_device_frame_end_in_the_same_state_as_imu(ekf
     # Only the rotation's rounding (1e-16 relative) separates the two inputs.
     np.testing.assert_allclose(_position(a), _position(b), rtol=0, atol=1e-6)
     assert len(ekf_run.odom["imu"]) == len(ekf_run.odom["split"])
+
+
+@pytest.mark.dds
+def test_velocity_mode_takes_the_velocity_topic_and_ends_in_the_core_state(ekf_run: EkfRun) -> None:
+    """speed_mode:=velocity: the window velocities on ``velocity`` (0.1 s late, as a speed node sends
+    them) give the state of the core fed them on time, and hold the straight-line distance of the walk
+    that the total speed alone cannot (test_odometry_keeps_the_straight_line_distance_of_the_walk)."""
+    ref = ekf_run.offline_velocity_final
+    msgs = ekf_run.odom["vel"]
+    last = msgs[-1]
+    assert stamp_to_ns(last.header.stamp) == ref.t_ns
+    np.testing.assert_allclose(_position(last), ref.position_m, rtol=0, atol=1e-6)
+    f = _last(ekf_run.statuses["vel"], "filter")
+    assert f.number("speed_messages_in") == ekf_run.speeds_sent
+    assert f.number("filter_velocity_applied") >= ekf_run.speeds_sent - 3
+    assert f.number("filter_velocity_too_late") == 0
+    assert f.number("filter_speed_in") == 0
+    assert f.values["speed_mode"] == "velocity"
+    assert f.level == 0
+    rec = ekf_run.rec
+    by_t = {stamp_to_ns(m.header.stamp): _position(m) for m in msgs}
+    t_first, t_last = min(by_t), max(by_t)
+    dist = np.linalg.norm(by_t[t_last][:2] - by_t[t_first][:2])
+    true_dist = np.linalg.norm((rec.position_at(t_last) - rec.position_at(t_first))[0, :2])
+    assert true_dist > 30.0
+    assert abs(dist / true_dist - 1.0) < 0.05
 
 
 @pytest.mark.dds

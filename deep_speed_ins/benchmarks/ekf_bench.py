@@ -9,6 +9,8 @@
   odometry pipeline's batch path, what offline replay runs);
 * ``speed_update_us``: one ``on_speed`` arriving 0.1 s late (rollback, update, 10 samples replayed);
   ``speed_update_on_time_us``: one arriving on time;
+* ``velocity_update_on_time_us``: one ``on_velocity`` (speed mode ``velocity``, the 3-D window-velocity
+  update) arriving on time;
 * ``zupt_us``: one ZUPT kernel call on a state with every clone;
 * ``ekf_us_per_sample``: the whole filter at 100 Hz through the per-sample API, with a speed every
   0.5 s arriving 0.1 s late (what the ROS node does); ``ekf_batch_us_per_sample``: the same with the
@@ -26,10 +28,10 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.ekf.config import EkfConfig
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.layout import KIND_ZUPT
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.ekf.update_kernels import zupt_update
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
@@ -164,6 +166,22 @@ def run() -> dict[str, float]:
         n_late += 1
     out["speed_update_us"] = late_s / n_late * 1e6
     out["speed_update_on_time_us"] = on_time_s / n_late * 1e6
+
+    # window-velocity updates on time (speed mode velocity)
+    vel_cfg = dataclasses.replace(walk_cfg, speed_mode=SpeedMode.VELOCITY)
+    f = _start(vel_cfg, data)
+    vel_s = 0.0
+    i = 0
+    cov = np.diag([0.02, 0.02, 0.01])
+    for _, m in speeds:
+        j = int(np.searchsorted(t, m.t_end_ns, side="right"))
+        f.on_imu_batch(t[i:j], g[i:j], a[i:j])
+        i = j
+        v = VelocityMeasurement(m.t_start_ns, m.t_end_ns, np.array([m.speed_mps, 0.0, 0.0]), cov)
+        t0 = time.perf_counter()
+        f.on_velocity(v)
+        vel_s += time.perf_counter() - t0
+    out["velocity_update_on_time_us"] = vel_s / len(speeds) * 1e6
 
     # one ZUPT on a state with every clone
     reps = 2000

@@ -88,7 +88,10 @@ def register(subparsers: Subparsers) -> None:
         help="extra ROS parameter file",
     )
     parser.add_argument(
-        "--model", type=Path, metavar="FILE", help="speed model file (default: the shipped one)"
+        "--model",
+        type=Path,
+        metavar="FILE",
+        help="speed model file (default: the shipped one; --speed-mode velocity: the shipped velocity model)",
     )
     parser.add_argument(
         "--speed-mode", choices=_SPEED_MODES, help="EKF speed constraint (default: from YAML)"
@@ -139,6 +142,10 @@ def run(
     # Node-qualified: rcl lets a node's own entries in the YAML files win over unqualified ones.
     speed = ["-p", "speed_node:use_sim_time:=true"] if use_sim_time else []
     ekf = ["-p", "ekf_node:use_sim_time:=true"] if use_sim_time else []
+    if model is None and speed_mode == "velocity":  # the shipped model with the velocity head
+        from deep_speed_ins.speed.model_file import default_velocity_model_path  # noqa: PLC0415
+
+        model = default_velocity_model_path()
     speed += ["-p", f"speed_node:model_path:={model}"] if model is not None else []
     ekf += ["-p", f"ekf_node:speed_mode:={speed_mode}"] if speed_mode is not None else []
     commands = {

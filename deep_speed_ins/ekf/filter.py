@@ -731,20 +731,22 @@ class InsEkf:
         )
 
     def on_speed(self, m: SpeedMeasurement) -> MeasurementResult:
-        """A window speed (see the class docstring for timing, alignment and rejection rules)."""
+        """A window speed (see the class docstring for timing, alignment and rejection rules); taken in
+        speed modes ``cnn`` and ``velocity`` (there: a speed without a velocity, or the pipeline's
+        fallback pseudo-speed)."""
         if not isinstance(m, SpeedMeasurement):
             raise ConfigError(f"on_speed needs a SpeedMeasurement, got {type(m).__name__}")
-        return self._window_measurement(m, "speed", SpeedMode.CNN)
+        return self._window_measurement(m, "speed", (SpeedMode.CNN, SpeedMode.VELOCITY))
 
     def on_velocity(self, m: VelocityMeasurement) -> MeasurementResult:
         """A window's mean velocity in the body frame at its end (speed mode ``velocity``); timing,
         alignment and rejection rules are those of :meth:`on_speed`."""
         if not isinstance(m, VelocityMeasurement):
             raise ConfigError(f"on_velocity needs a VelocityMeasurement, got {type(m).__name__}")
-        return self._window_measurement(m, "velocity", SpeedMode.VELOCITY)
+        return self._window_measurement(m, "velocity", (SpeedMode.VELOCITY,))
 
     def _window_measurement(
-        self, m: SpeedMeasurement | VelocityMeasurement, kind: str, mode: SpeedMode
+        self, m: SpeedMeasurement | VelocityMeasurement, kind: str, modes: tuple[SpeedMode, ...]
     ) -> MeasurementResult:
         """Validate, then apply now, hold, or roll back for, a window measurement ending at ``t_end``."""
         cfg = self._cfg
@@ -753,7 +755,7 @@ class InsEkf:
         if invalid is not None:
             self._host_counts[f"{kind}_rejected_{invalid}"] += 1
             return MeasurementResult(False, invalid)
-        if cfg.speed_mode != mode:
+        if cfg.speed_mode not in modes:
             self._host_counts[f"{kind}_ignored_mode"] += 1
             return MeasurementResult(False, f"speed_mode_{cfg.speed_mode.value}")
         if not self._initialized:

@@ -58,13 +58,17 @@ class VelocityMeasurement:
         v, c = self.velocity_body_mps, self.covariance_mps2
         if v.shape != (3,) or c.shape != (3, 3):
             return "invalid"
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(c))):
+        vals = v.tolist() + c.ravel().tolist()  # plain floats: a few microseconds, not numpy's overheads
+        if not all(math.isfinite(x) for x in vals):
             return "non_finite"
-        if not np.allclose(c, c.T, rtol=1e-6, atol=1e-12):
+        a, b, d, b2, e, f, d2, f2, g = vals[3:]
+        tol = 1e-9 * max(abs(x) for x in (a, e, g)) + 1e-15
+        if abs(b - b2) > tol or abs(d - d2) > tol or abs(f - f2) > tol:
             return "invalid"
-        try:
-            np.linalg.cholesky(c)
-        except np.linalg.LinAlgError:
+        # positive definite: the leading principal minors (Sylvester's criterion)
+        m2 = a * e - b * b
+        det = a * (e * g - f * f) - b * (b * g - f * d) + d * (b * f - e * d)
+        if not (a > 0.0 and m2 > 0.0 and det > 0.0):
             return "invalid"
         return None
 

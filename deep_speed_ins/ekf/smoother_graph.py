@@ -308,10 +308,10 @@ def _add_speed_factors(
     speed_zupt = _robust(gtsam.noiseModel.Isotropic.Sigma(3, cfg.speed_zupt_sigma_mps), robust_k)
     velocity_mode = cfg.speed_mode == SpeedMode.VELOCITY
     for given in fw.speeds:
-        m: SpeedMeasurement | VelocityMeasurement | None = given
-        if velocity_mode and isinstance(given, SpeedMeasurement):
+        m: SpeedMeasurement | VelocityMeasurement = given
+        if velocity_mode and isinstance(given, SpeedMeasurement) and given.velocity is not None:
             m = given.velocity  # what the filter applied (OdometryPipeline.push_speed)
-        if m is None or m.invalid_reason() is not None or m.t_end_ns - m.t_start_ns != cfg.window_ns:
+        if m.invalid_reason() is not None or m.t_end_ns - m.t_start_ns != cfg.window_ns:
             continue
         js, je = node_of_time.get(m.t_start_ns), node_of_time.get(m.t_end_ns)
         if je is None:
@@ -321,10 +321,9 @@ def _add_speed_factors(
         if js is None:
             continue
         if isinstance(m, VelocityMeasurement):
-            if velocity_mode:
-                noise = _robust(gtsam.noiseModel.Gaussian.Covariance(m.covariance_mps2), robust_k)
-                graph.add(velocity_factor(X(js), X(je), m.velocity_body_mps, noise, win))
-        elif not velocity_mode:
+            noise = _robust(gtsam.noiseModel.Gaussian.Covariance(m.covariance_mps2), robust_k)
+            graph.add(velocity_factor(X(js), X(je), m.velocity_body_mps, noise, win))
+        else:
             add(js, je, *_speed_rows(m, cfg))
     if cfg.speed_mode == SpeedMode.CONSTANT:
         ones = np.ones((1, 3))

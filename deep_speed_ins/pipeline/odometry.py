@@ -310,8 +310,8 @@ class OdometryPipeline(BodyFrameInput):
         )
         self._ekf_config = ekf_config
         self._ekf = InsEkf(ekf_config, record=record)
-        self._cnn = ekf_config.speed_mode == SpeedMode.CNN
         self._velocity_mode = ekf_config.speed_mode == SpeedMode.VELOCITY
+        self._cnn = ekf_config.speed_mode == SpeedMode.CNN or self._velocity_mode  # measurements from outside
         self._watchdog_on = self._cnn and speed_timeout_s is not None  # the fallback may start
         self._timeout_ns = 0 if speed_timeout_s is None else round(float(speed_timeout_s) * NS_PER_S)
         self._publish_period_ns = round(NS_PER_S / publish_rate_hz) if publish_rate_hz > 0 else 0
@@ -452,8 +452,9 @@ class OdometryPipeline(BodyFrameInput):
         """A speed for ``(t_start, t_end]``: applied now (late: by rollback) or held until ``t_end``.
 
         Speed mode ``velocity`` takes window velocities: a :class:`VelocityMeasurement`, or the
-        ``velocity`` a speed carries (a speed without one is given to the filter, which ignores it and
-        counts it as ``speed_ignored_mode``).
+        ``velocity`` a speed carries; a speed without one is applied as a speed (the filter's
+        :meth:`~deep_speed_ins.ekf.filter.InsEkf.on_speed` takes speeds in both modes). Either keeps the
+        fallback pseudo-speed away.
 
         Judged in this order, each offer counted once: a non-finite or negative value or variance is
         given to the filter at once, which rejects and counts it (``speed_non_finite``,
