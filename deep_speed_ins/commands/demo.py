@@ -55,7 +55,7 @@ from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.commands import non_negative_int
 from deep_speed_ins.commands.simulate import describe_recording
 from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
-from deep_speed_ins.errors import BagError, DeepSpeedInsError
+from deep_speed_ins.errors import BagError, DeepSpeedInsError, ModelFileError
 from deep_speed_ins.evaluation.config import ORACLE_SIGMA_MPS
 from deep_speed_ins.evaluation.experiments import oracle_measurements
 from deep_speed_ins.geometry import quat_to_rotmat
@@ -65,6 +65,7 @@ from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
+from deep_speed_ins.speed.model_file import default_velocity_model_path
 from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
@@ -80,6 +81,7 @@ __all__ = [
     "ORACLE_BAG_NAME",
     "ORACLE_VELOCITY_BAG_NAME",
     "PLOT_NAME",
+    "VELOCITY_BAG_NAME",
     "TrackErrors",
     "oracle_speeds",
     "oracle_velocities",
@@ -93,6 +95,7 @@ ODOMETRY_BAG_NAME = "odometry.mcap"
 BASELINE_BAG_NAME = "baseline_constant.mcap"
 ORACLE_BAG_NAME = "baseline_oracle.mcap"
 ORACLE_VELOCITY_BAG_NAME = "baseline_oracle_velocity.mcap"
+VELOCITY_BAG_NAME = "odometry_velocity.mcap"
 PLOT_NAME = "demo.png"
 SUMMARY_NAME = "summary.json"
 DEMO_DURATION_S = 60.0
@@ -426,7 +429,7 @@ def _plot(
 
     fig, (ax_xy, ax_v) = plt.subplots(1, 2, figsize=(13, 5.5))
     ax_xy.plot(rec.position_m[:, 0], rec.position_m[:, 1], "k-", lw=2, label="ground truth")
-    for (label, (errors, _, _)), style in zip(runs.items(), ("C0-", "C3--", "C2:"), strict=False):
+    for (label, (errors, _, _)), style in zip(runs.items(), ("C0-", "C3--", "C2:", "C1-.", "C4-"), strict=False):
         ax_xy.plot(
             errors.aligned_xy_m[:, 0],
             errors.aligned_xy_m[:, 1],
@@ -439,7 +442,7 @@ def _plot(
     t0 = rec.truth_t_ns[0]
     ends = np.arange(t0 + 2_000_000_000, rec.truth_t_ns[-1] + 1, 500_000_000)
     ax_v.plot((ends - t0) / 1e9, rec.window_speed_mps(ends, 2.0), "k-", lw=2, label="true window speed")
-    for (label, (errors, odom, speed)), color in zip(runs.items(), ("C0", "C3", "C2"), strict=False):
+    for (label, (errors, odom, speed)), color in zip(runs.items(), ("C0", "C3", "C2", "C1", "C4"), strict=False):
         if speed is not None:
             rmse = f", RMSE {errors.speed_rmse_mps:.2f} m/s" if errors.speed_rmse_mps is not None else ""
             ax_v.plot(
@@ -528,6 +531,15 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         ReplayOptions(speed_mode="velocity"),
         oracle_velocities(recording, speed.t_ns, cnn_options.stream.window_s),
     )
+    cnn_v_bag = out / VELOCITY_BAG_NAME
+    _remove_old_bag(cnn_v_bag)
+    cnn_v: tuple[ReplaySummary, TrackErrors, OdometryArrays] | None = None
+    try:
+        default_velocity_model_path()
+    except ModelFileError as err:
+        print(f"No velocity model ({err}): the CNN velocity run is skipped.", file=sys.stderr)
+    else:
+        cnn_v = _offline_run(bags[DEMO_BAG_NAME], cnn_v_bag, recording, ReplayOptions(speed_mode="velocity"))
     cnn_errors = track_errors(recording, odom, speed)
     runs = {
         "CNN speed": (cnn_errors, odom, speed),
@@ -535,6 +547,8 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         "oracle speed": (oracle_errors, oracle_odom, None),
         "oracle velocity": (oracle_v_errors, oracle_v_odom, None),
     }
+    if cnn_v is not None:
+        runs["CNN velocity"] = (cnn_v[1], cnn_v[2], None)
     _plot(out / PLOT_NAME, recording, runs)
     agreement = None
     if use_live and reference_odom.t_ns.shape == odom.t_ns.shape:
@@ -560,6 +574,9 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         "oracle_warnings": list(oracle.warnings),
         "oracle_velocity_warnings": list(oracle_v.warnings),
     }
+    if cnn_v is not None:
+        report["cnn_velocity"] = _errors_dict(cnn_v[1])
+        report["cnn_velocity_warnings"] = list(cnn_v[0].warnings)
     (out / SUMMARY_NAME).write_text(json.dumps(report, indent=2) + "\n")
     print(f"Run: {mode}; {odom.t_ns.shape[0]} odometry and {speed.t_ns.shape[0]} speed messages.")
     print(
@@ -585,6 +602,13 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         f"{oracle_v_errors.final_m:.2f} m ({oracle_v_errors.final_percent:.1f} %), largest "
         f"{oracle_v_errors.max_m:.2f} m."
     )
+    if cnn_v is not None:
+        e = cnn_v[1]
+        print(
+            "CNN velocity (the shipped velocity model's window velocities, speed mode velocity, offline "
+            f"replay): final position error {e.final_m:.2f} m ({e.final_percent:.1f} %), "
+            f"largest {e.max_m:.2f} m."
+        )
     if agreement is not None:
         print(f"Live and offline runs end {agreement * 1000:.1f} mm apart (the same core).")
     print(
