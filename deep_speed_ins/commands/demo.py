@@ -429,7 +429,9 @@ def _plot(
 
     fig, (ax_xy, ax_v) = plt.subplots(1, 2, figsize=(13, 5.5))
     ax_xy.plot(rec.position_m[:, 0], rec.position_m[:, 1], "k-", lw=2, label="ground truth")
-    for (label, (errors, _, _)), style in zip(runs.items(), ("C0-", "C3--", "C2:", "C1-.", "C4-"), strict=False):
+    for (label, (errors, _, _)), style in zip(
+        runs.items(), ("C0-", "C3--", "C2:", "C1-.", "C4-"), strict=False
+    ):
         ax_xy.plot(
             errors.aligned_xy_m[:, 0],
             errors.aligned_xy_m[:, 1],
@@ -442,7 +444,9 @@ def _plot(
     t0 = rec.truth_t_ns[0]
     ends = np.arange(t0 + 2_000_000_000, rec.truth_t_ns[-1] + 1, 500_000_000)
     ax_v.plot((ends - t0) / 1e9, rec.window_speed_mps(ends, 2.0), "k-", lw=2, label="true window speed")
-    for (label, (errors, odom, speed)), color in zip(runs.items(), ("C0", "C3", "C2", "C1", "C4"), strict=False):
+    for (label, (errors, odom, speed)), color in zip(
+        runs.items(), ("C0", "C3", "C2", "C1", "C4"), strict=False
+    ):
         if speed is not None:
             rmse = f", RMSE {errors.speed_rmse_mps:.2f} m/s" if errors.speed_rmse_mps is not None else ""
             ax_v.plot(
