@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.data.velocity_labels import window_velocity_labels
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.feeding import stream_recording
@@ -150,6 +151,7 @@ class SequenceReport:
     n_uncovered: int
     accel_check: AccelCheck | None
     duration_s: float
+    velocity_label: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -172,6 +174,8 @@ class SequenceReport:
                 "still_interval_s": [round(v, 2) for v in c.still_interval_s],
                 "applied_sign": c.applied_sign,
             }
+        if self.velocity_label is not None:
+            out["velocity_label"] = self.velocity_label
         return out
 
 
@@ -180,7 +184,10 @@ class WindowSet:
     """Windows and labels of one or more sequences.
 
     ``windows`` ``(B, N, 6)`` float32; ``speed_mps``, ``horizontal_mps``, ``vertical_mps`` ``(B,)``
-    float32; ``t_end_ns`` ``(B,)`` int64; ``sequence`` and ``mode`` ``(B,)`` str arrays.
+    float32; ``t_end_ns`` ``(B,)`` int64; ``sequence`` and ``mode`` ``(B,)`` str arrays;
+    ``velocity_mps`` ``(B, 3)`` float32 or None: the window's mean velocity in the device frame at the
+    window end (:mod:`deep_speed_ins.data.velocity_labels`), NaN rows where a sequence has no usable
+    ground-truth orientation.
     """
 
     windows: F32
@@ -193,6 +200,7 @@ class WindowSet:
     window_s: float
     rate_hz: float
     reports: tuple[SequenceReport, ...] = field(default=())
+    velocity_mps: F32 | None = None
 
     def __post_init__(self) -> None:
         n = round(self.window_s * self.rate_hz)
@@ -205,6 +213,9 @@ class WindowSet:
             arr = getattr(self, name)
             if arr.shape != (b,):
                 raise ConfigError(f"WindowSet.{name} must have shape ({b},), got {arr.shape}")
+        if self.velocity_mps is not None and self.velocity_mps.shape != (b, 3):
+            shape = self.velocity_mps.shape
+            raise ConfigError(f"WindowSet.velocity_mps must have shape ({b}, 3), got {shape}")
 
     def __len__(self) -> int:
         return int(self.windows.shape[0])
@@ -222,6 +233,7 @@ class WindowSet:
             window_s=self.window_s,
             rate_hz=self.rate_hz,
             reports=self.reports,
+            velocity_mps=None if self.velocity_mps is None else self.velocity_mps[index],
         )
 
     def sequence_names(self) -> list[str]:
@@ -238,6 +250,14 @@ def concat_window_sets(sets: Sequence[WindowSet]) -> WindowSet:
     for s in sets[1:]:
         if s.window_s != first.window_s or s.rate_hz != first.rate_hz:
             raise DataError("cannot concatenate window sets with different window_s or rate_hz")
+    velocity = None
+    if any(s.velocity_mps is not None for s in sets):
+        velocity = np.concatenate(
+            [
+                s.velocity_mps if s.velocity_mps is not None else np.full((len(s), 3), np.nan, np.float32)
+                for s in sets
+            ]
+        )
     return WindowSet(
         windows=np.concatenate([s.windows for s in sets]),
         speed_mps=np.concatenate([s.speed_mps for s in sets]),
@@ -249,6 +269,7 @@ def concat_window_sets(sets: Sequence[WindowSet]) -> WindowSet:
         window_s=first.window_s,
         rate_hz=first.rate_hz,
         reports=tuple(r for s in sets for r in s.reports),
+        velocity_mps=velocity,
     )
 
 
@@ -441,6 +462,9 @@ def windows_from_arrays(
     merged: bool = False,
     source: str = "arrays",
     ground_truth: str = "arrays",
+    device_orientation: tuple[I64, F64] | None = None,
+    truth_offset_ns: int = 0,
+    velocity_label: dict[str, Any] | None = None,
 ) -> WindowSet:
     """Window one recording given as arrays and label every window from ``position_m``.
 
@@ -449,6 +473,12 @@ def windows_from_arrays(
     ``position_m`` ``(k, 3)`` with axis ``up_axis`` vertical. ``labels``: motion-mode intervals in
     seconds on the recording clock. The accelerometer sign is checked (and, with
     ``config.accel_sign``, changed) before windowing.
+
+    ``device_orientation``: ``(t_ns (j,), q_nd (j, 4))``, the device (IMU) frame's orientation in the
+    ground truth's navigation frame; with it the windows also get velocity labels
+    (:func:`deep_speed_ins.data.velocity_labels.window_velocity_labels`) taken at ``t + truth_offset_ns``
+    on the ground truth's clock (speed labels keep ``t``), NaN where that shifted window is not covered.
+    ``velocity_label`` (how the orientation was obtained) goes into the report.
     """
     cfg = config or WindowingConfig()
     if not 0 <= up_axis <= 2:
@@ -480,6 +510,22 @@ def windows_from_arrays(
     windows, t_end_ns = streamed.windows, streamed.window_end_ns
     speed, horizontal, vertical, covered, clean = _labels(cfg, t_end_ns, truth_t_ns, position_m, up_axis)
     keep = covered & clean
+    velocity: F32 | None = None
+    if device_orientation is not None:
+        o_t, q_nd = device_orientation
+        shifted = t_end_ns + int(truth_offset_ns)
+        v = window_velocity_labels(
+            shifted,
+            cfg.window_s,
+            truth_t_ns=truth_t_ns,
+            position_m=position_m,
+            orientation_t_ns=o_t,
+            q_nd=q_nd,
+        )
+        first, last = max(truth_t_ns[0], o_t[0]), min(truth_t_ns[-1], o_t[-1])
+        ok = (shifted - cfg.window_ns >= first) & (shifted <= last)
+        v[~ok] = np.nan
+        velocity = np.ascontiguousarray(v[keep].astype(np.float32))
     mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / NS_PER_S
     modes = _modes_at(mid_s, labels)
     b = int(keep.sum())
@@ -492,6 +538,7 @@ def windows_from_arrays(
         n_uncovered=int((~covered).sum()),
         accel_check=check,
         duration_s=float(max(gyro_t_ns[-1], accel_t_ns[-1]) - min(gyro_t_ns[0], accel_t_ns[0])) / NS_PER_S,
+        velocity_label=velocity_label,
     )
     return WindowSet(
         windows=np.ascontiguousarray(windows[keep]),
@@ -504,4 +551,5 @@ def windows_from_arrays(
         window_s=cfg.window_s,
         rate_hz=cfg.rate_hz,
         reports=(report,),
+        velocity_mps=velocity,
     )

@@ -21,7 +21,9 @@ from deep_speed_ins.data.datasets import (
     seconds_to_ns,
     windows_from_arrays,
 )
+from deep_speed_ins.data.velocity_labels import device_orientations, fit_mounting, fit_world_rotation
 from deep_speed_ins.errors import BagError, ConfigError, DataError
+from deep_speed_ins.geometry import quat_mul, quat_normalize
 from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
@@ -39,6 +41,8 @@ __all__ = [
 
 _AALTO_IMU_KIND = 34  # row kinds in the Aalto data.csv
 _AALTO_POSE_KIND = 7
+MAX_MOUNTING_RELATIVE_RESIDUAL = 0.05
+"""Velocity labels only where the camera -> IMU gyro fit leaves under 5 % of the rate energy."""
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -50,8 +54,11 @@ class RawSequence(NamedTuple):
 
     Stamps are integer ns on the recording's clock, rows sorted by time; values are as recorded
     (device frame, rad/s and m/s^2). The ground truth is y up, as both datasets store it:
-    ``truth_position_yup_m`` ``(k, 3)`` and, where the file has them, ``truth_orientation_wxyz``
-    ``(k, 4)`` (None for the Aalto pose rows). ``merged``: gyro and accel share their instants.
+    ``truth_position_yup_m`` ``(k, 3)`` and ``truth_orientation_wxyz`` ``(k, 4)``: the orientation of
+    the ARKit *camera* frame (not the IMU's; :func:`deep_speed_ins.data.velocity_labels.fit_mounting`
+    relates them), for the Aalto pose rows built from their Euler angles ``(rx, ry, rz)`` as
+    ``Ry Rx Rz`` (ARKit's ``eulerAngles`` order; checked by the gyro fit, see models/README.md).
+    ``merged``: gyro and accel share their instants.
     """
 
     name: str
@@ -136,14 +143,59 @@ def read_raw_sequence(
         accel_mps2=imu[:, 5:8],
         truth_t_ns=seconds_to_ns(pose[:, 0]),
         truth_position_yup_m=pose[:, 3:6],
-        truth_orientation_wxyz=None,
+        truth_orientation_wxyz=_arkit_euler_to_quat(pose[:, 6:9]),
         labels=(
             read_labels(labels_path, float(imu[0, 0]), float(imu[-1, 0])) if labels_path.is_file() else []
         ),
     )
 
 
+def _arkit_euler_to_quat(euler_rad: F64) -> F64:
+    """Quaternions ``(k, 4)`` of ARKit Euler angles ``(k, 3)`` ``(rx, ry, rz)``: ``R = Ry Rx Rz``."""
+    half = 0.5 * euler_rad
+    c, s = np.cos(half), np.sin(half)
+    zeros = np.zeros(euler_rad.shape[0])
+    qx = np.stack([c[:, 0], s[:, 0], zeros, zeros], axis=1)
+    qy = np.stack([c[:, 1], zeros, s[:, 1], zeros], axis=1)
+    qz = np.stack([c[:, 2], zeros, zeros, s[:, 2]], axis=1)
+    return quat_normalize(quat_mul(quat_mul(qy, qx), qz))
+
+
+def _device_orientation(raw: RawSequence) -> tuple[tuple[I64, F64] | None, int, dict[str, Any]]:
+    """The IMU-frame orientation of ``raw`` for velocity labels: ``((t_ns, q_nd) or None,
+    truth_offset_ns, report)``; None when the orientation is missing or the gyro fit is poor."""
+    if raw.truth_orientation_wxyz is None:
+        return None, 0, {"method": "none", "reason": "no ground-truth orientation"}
+    try:
+        fit = fit_mounting(raw.gyro_t_ns, raw.gyro_rad_s, raw.truth_t_ns, raw.truth_orientation_wxyz)
+    except DataError as err:
+        return None, 0, {"method": "none", "reason": str(err)}
+    report: dict[str, Any] = {"method": "gyro-aligned camera->IMU rotation (Kabsch)", **fit.as_dict()}
+    if fit.relative_residual > MAX_MOUNTING_RELATIVE_RESIDUAL:
+        report["reason"] = f"relative residual above {MAX_MOUNTING_RELATIVE_RESIDUAL}: no velocity labels"
+        return None, 0, report
+    offset_ns = round(fit.time_offset_s * NS_PER_S)
+    q_nd = device_orientations(raw.truth_orientation_wxyz, fit)
+    try:
+        world = fit_world_rotation(
+            raw.truth_t_ns,
+            raw.truth_position_yup_m,
+            up_axis=1,
+            orientation_t_ns=raw.truth_t_ns,
+            q_nd=q_nd,
+            accel_t_ns=raw.accel_t_ns,
+            accel_mps2=raw.accel_mps2,
+            truth_offset_ns=offset_ns,
+        )
+    except DataError as err:
+        return None, 0, {**report, "reason": str(err)}
+    report.update(world.as_dict())
+    report["method"] += " + accel-aligned attitude-world -> position-world rotation (Kabsch)"
+    return (raw.truth_t_ns, device_orientations(raw.truth_orientation_wxyz, fit, world)), offset_ns, report
+
+
 def _windows_of(raw: RawSequence, config: WindowingConfig | None) -> WindowSet:
+    orientation, offset_ns, velocity_report = _device_orientation(raw)
     return windows_from_arrays(
         raw.name,
         raw.gyro_t_ns,
@@ -158,6 +210,9 @@ def _windows_of(raw: RawSequence, config: WindowingConfig | None) -> WindowSet:
         merged=raw.merged,
         source=raw.source,
         ground_truth=raw.ground_truth,
+        device_orientation=orientation,
+        truth_offset_ns=offset_ns,
+        velocity_label=velocity_report,
     )
 
 
@@ -314,6 +369,8 @@ def load_simulation(
         merged=True,
         source="simulator",
         ground_truth="simulator",
+        device_orientation=(recording.truth_t_ns, recording.orientation_wxyz),
+        velocity_label={"method": "simulator truth"},
     )
 
 
