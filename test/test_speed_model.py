@@ -45,7 +45,7 @@ def test_default_shapes_nonnegative_and_lean() -> None:
     net = DefaultSpeedNet()
     assert sum(p.numel() for p in net.parameters()) < 100_000
     out = net(_windows(5) * 3.0)
-    for t in out:
+    for t in out[:6]:  # the speed fields; the velocity fields are the velocity network's
         assert t is not None
         assert t.shape == (5,)
     for t in (out.speed_mps, out.horizontal_mps, out.vertical_mps):

@@ -40,10 +40,20 @@ def register(subparsers: Subparsers) -> None:
     p.add_argument("data", nargs="+", type=Path, help="sequence folders, data roots or bags")
     p.add_argument("--out", type=Path, required=True, help="model file to write (.safetensors)")
     p.add_argument("--report-dir", type=Path, default=None, help="reports folder (default: MODEL's folder)")
-    p.add_argument("--arch", choices=("default", "paper"), default="default", help="network architecture")
+    p.add_argument(
+        "--arch",
+        "--architecture",
+        dest="arch",
+        choices=("default", "paper", "velocity"),
+        default="default",
+        help="network architecture (velocity: speed plus the device-frame mean velocity with covariance)",
+    )
     p.add_argument("--width", type=int, default=48, help="default net: conv channels")
     p.add_argument("--depth", type=int, default=4, help="default net: stride-2 conv blocks")
     p.add_argument("--hidden", type=int, default=64, help="default net: hidden units")
+    p.add_argument(
+        "--velocity-weight", type=float, default=1.0, help="velocity net: weight of the velocity NLL"
+    )
     p.add_argument("--cv", default="lso,random", help="protocols to run: comma list of lso, random, or none")
     p.add_argument("--lso-folds", type=int, default=5, help="leave-sequences-out folds")
     p.add_argument("--random-folds", type=int, default=10, help="random-window folds")
@@ -99,6 +109,7 @@ def _load(args: argparse.Namespace, windowing: Any) -> Any:
             mode=z["mode"],
             window_s=float(z["window_s"]),
             rate_hz=float(z["rate_hz"]),
+            velocity_mps=z["velocity_mps"] if "velocity_mps" in z.files else None,
         )
     sets = []
     for item in args.data:
@@ -114,18 +125,20 @@ def _load(args: argparse.Namespace, windowing: Any) -> Any:
     data = concat_window_sets(sets)
     if args.cache is not None:
         args.cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            args.cache,
-            windows=data.windows,
-            speed_mps=data.speed_mps,
-            horizontal_mps=data.horizontal_mps,
-            vertical_mps=data.vertical_mps,
-            t_end_ns=data.t_end_ns,
-            sequence=data.sequence,
-            mode=data.mode,
-            window_s=data.window_s,
-            rate_hz=data.rate_hz,
-        )
+        arrays: dict[str, Any] = {
+            "windows": data.windows,
+            "speed_mps": data.speed_mps,
+            "horizontal_mps": data.horizontal_mps,
+            "vertical_mps": data.vertical_mps,
+            "t_end_ns": data.t_end_ns,
+            "sequence": data.sequence,
+            "mode": data.mode,
+            "window_s": data.window_s,
+            "rate_hz": data.rate_hz,
+        }
+        if data.velocity_mps is not None:
+            arrays["velocity_mps"] = data.velocity_mps
+        np.savez(args.cache, **arrays)
     return data
 
 
@@ -146,9 +159,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"[{time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
     windowing = WindowingConfig(hop_s=args.hop_s)
-    hyper = (
-        {"width": args.width, "depth": args.depth, "hidden": args.hidden} if args.arch == "default" else {}
-    )
+    hyper = {"width": args.width, "depth": args.depth, "hidden": args.hidden} if args.arch != "paper" else {}
     config = TrainConfig(
         architecture=args.arch,
         hyperparameters=hyper,
@@ -158,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
         patience=args.patience,
         seed=args.seed,
         augment=not args.no_augment,
+        velocity_weight=args.velocity_weight,
         num_threads=args.threads,
         progress=not args.no_progress,
     )
@@ -182,6 +194,19 @@ def run(args: argparse.Namespace) -> int:
         },
         "sources": [str(p) for p in args.data],
         "reports": [r.as_dict() for r in data.reports],
+        **(
+            {}
+            if data.velocity_mps is None
+            else {
+                "velocity_labels": (
+                    "v_dev = R_nd(t_end)^T (p(t_end) - p(t_start)) / window_s from ARKit positions and "
+                    "orientations; camera->IMU rotation and time offset fitted per sequence from gyro vs "
+                    "ARKit rates, attitude-world->position-world rotation from accelerations "
+                    "(deep_speed_ins.data.velocity_labels; per-sequence fits in reports[].velocity_label)"
+                ),
+                "n_velocity_labels": int(np.sum(~np.isnan(data.velocity_mps[:, 0]))),
+            }
+        ),
         "license": (
             "ADVIO and Aalto recordings: CC BY-NC 4.0; these weights inherit the non-commercial condition"
         ),

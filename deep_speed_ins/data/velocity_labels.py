@@ -141,8 +141,9 @@ def fit_mounting(
 def _fit_on_grid(gyro_t_ns: I64, gyro_rad_s: F64, truth_t_ns: I64, q_nc: F64, grid: F64) -> MountingFit:
     _, w_c, ok = body_rates_from_orientations(truth_t_ns, q_nc)
     tg = (gyro_t_ns - gyro_t_ns[0]).astype(np.float64) / NS_PER_S
-    dtg = np.diff(tg, prepend=tg[0])
-    cum = np.concatenate([np.zeros((1, 3)), np.cumsum(gyro_rad_s * dtg[:, None], axis=0)])[1:]  # (n, 3)
+    # The gyro's running integral by the trapezoid rule (a rectangle rule would shift it half a sample).
+    steps = 0.5 * (gyro_rad_s[1:] + gyro_rad_s[:-1]) * np.diff(tg)[:, None]
+    cum = np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])  # (n, 3)
     t_a = (truth_t_ns[:-1] - gyro_t_ns[0]).astype(np.float64) / NS_PER_S
     t_b = (truth_t_ns[1:] - gyro_t_ns[0]).astype(np.float64) / NS_PER_S
     inside = ok & (t_a + grid.min() > tg[0]) & (t_b + grid.max() < tg[-1])

@@ -8,6 +8,10 @@ Models. Without cross-validation one model file is used for every sequence, and 
 held-out training sequences, per-fold variance scale) and cached under ``fold_cache_dir`` keyed by the
 fold's sequences and the training configuration; each sequence is evaluated only with the model of the
 fold that held it out.
+
+Any architecture of :class:`~deep_speed_ins.speed.training.TrainConfig` can be trained so, the
+``velocity`` one included (its data then needs velocity labels, which the ADVIO/Aalto loaders attach
+with ``ground_truth="arkit"``); the calibrated velocity variance scales go into the fold files too.
 """
 
 from __future__ import annotations
@@ -136,7 +140,7 @@ def prepare_fold_models(
                 rate_hz=windowing.rate_hz,
                 normalization=res.normalization,
                 extra_metadata={
-                    "variance_scale": res.variance_scale,
+                    **res.calibration_metadata(),
                     "training": {
                         "data": {
                             "sequences": train_names,

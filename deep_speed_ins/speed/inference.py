@@ -16,6 +16,12 @@ Variances: the default network predicts a log-variance per output; it is multipl
 absent). The ``paper`` network has no variance head: its variance is the cross-validation RMSE^2
 stored in the metadata (``metrics.variance_rmse_mps``), the same for every window, and
 :attr:`SpeedEstimator.variance_source` says so; its (linear, unclamped) output is clipped at 0 m/s.
+
+Velocity: a ``velocity`` model (:attr:`SpeedEstimator.provides_velocity`) also fills
+``velocity_mps`` ``(B, 3)`` and ``velocity_covariance_mps2`` ``(B, 3, 3)``: the window's mean velocity
+and its covariance in the device frame at the window end (``C = R_dev_G diag(h, h, v) R_dev_G^T``, the
+variances times ``velocity_variance_scale``). Its windows are canonicalised
+(:mod:`deep_speed_ins.speed.canonical`, per window, so still batch-invariant) before the padding.
 """
 
 from __future__ import annotations
@@ -30,8 +36,9 @@ import torch
 from numpy.typing import NDArray
 
 from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.speed.canonical import canonicalize
 from deep_speed_ins.speed.model_file import load_model
-from deep_speed_ins.speed.network import NUM_CHANNELS, SpeedOutput
+from deep_speed_ins.speed.network import NUM_CHANNELS, SpeedOutput, VelocityNet
 
 __all__ = ["BATCH_WINDOWS", "SpeedEstimator", "SpeedPrediction"]
 
@@ -43,7 +50,12 @@ F32 = NDArray[np.float32]
 
 @dataclass(frozen=True)
 class SpeedPrediction:
-    """Predictions for ``B`` windows; every array is ``(B,)`` float32 (components None if absent)."""
+    """Predictions for ``B`` windows; speed arrays are ``(B,)`` float32 (components None if absent).
+
+    ``velocity_mps`` ``(B, 3)`` and ``velocity_covariance_mps2`` ``(B, 3, 3)`` (symmetric positive
+    definite, calibrated): the window's mean velocity in the device frame at the window end, m/s and
+    m^2/s^2; None unless the model has the velocity head.
+    """
 
     speed_mps: F32
     variance_mps2: F32
@@ -51,6 +63,8 @@ class SpeedPrediction:
     horizontal_variance_mps2: F32 | None = None
     vertical_mps: F32 | None = None
     vertical_variance_mps2: F32 | None = None
+    velocity_mps: F32 | None = None
+    velocity_covariance_mps2: F32 | None = None
 
 
 def _to_np(t: torch.Tensor) -> F32:
@@ -74,6 +88,16 @@ class SpeedEstimator:
         if not (math.isfinite(scale) and scale > 0.0):
             raise ModelFileError(f"model variance_scale must be finite and > 0, got {scale}")
         self._variance_scale = scale
+        self._velocity_scales: tuple[float, float] | None = None
+        if isinstance(model, VelocityNet):
+            vs = metadata.get("velocity_variance_scale", [1.0, 1.0])
+            if not (
+                isinstance(vs, list)
+                and len(vs) == 2
+                and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in vs)
+            ):
+                raise ModelFileError(f"model velocity_variance_scale must be two numbers > 0, got {vs!r}")
+            self._velocity_scales = (float(vs[0]), float(vs[1]))
         self._constant_variance: float | None = None
         if self._architecture == "paper":
             rmse = (metadata.get("metrics") or {}).get("variance_rmse_mps")
@@ -125,6 +149,11 @@ class SpeedEstimator:
         return self._architecture != "paper"
 
     @property
+    def provides_velocity(self) -> bool:
+        """Whether the device-frame mean velocity and its 3x3 covariance are predicted."""
+        return self._velocity_scales is not None
+
+    @property
     def variance_source(self) -> str:
         """``"predicted"`` (network head x variance_scale) or ``"cv_rmse"`` (constant, paper model)."""
         return "cv_rmse" if self._constant_variance is not None else "predicted"
@@ -145,10 +174,16 @@ class SpeedEstimator:
         n = arr.shape[0]
         blocks = -(-n // BATCH_WINDOWS)
         x_np = np.zeros((blocks * BATCH_WINDOWS, *arr.shape[1:]), dtype=np.float32)
-        x_np[:n] = arr
+        rot: F32 | None = None
+        if self._velocity_scales is not None:
+            x_np[:n], rot = canonicalize(arr, float(getattr(self._model, "config").rate_hz))  # noqa: B009
+            net = getattr(self._model, "forward_canonical")  # noqa: B009
+        else:
+            x_np[:n] = arr
+            net = self._model
         x = torch.from_numpy(x_np)
         with torch.inference_mode():
-            parts = [self._model(x[i : i + BATCH_WINDOWS]) for i in range(0, x.shape[0], BATCH_WINDOWS)]
+            parts = [net(x[i : i + BATCH_WINDOWS]) for i in range(0, x.shape[0], BATCH_WINDOWS)]
 
         def cat(field: str) -> torch.Tensor | None:
             if getattr(parts[0], field) is None:
@@ -179,6 +214,20 @@ class SpeedEstimator:
 
         variance = var(out.speed_logvar)
         assert variance is not None
+        velocity: F32 | None = None
+        covariance: F32 | None = None
+        if self._velocity_scales is not None and rot is not None:
+            v_g = cat("velocity_g_mps")
+            lv = cat("velocity_logvar")
+            assert v_g is not None
+            assert lv is not None
+            sh, sv = self._velocity_scales
+            var_g = torch.exp(lv).numpy().astype(np.float64) * np.array([sh, sv])  # (B, 2)
+            diag = var_g[:, [0, 0, 1]]
+            r = rot.astype(np.float64)
+            velocity = np.einsum("bij,bj->bi", r, v_g.numpy().astype(np.float64)).astype(np.float32)
+            cov = np.einsum("bij,bj,bkj->bik", r, diag, r)
+            covariance = (0.5 * (cov + cov.transpose(0, 2, 1))).astype(np.float32)
         return SpeedPrediction(
             speed_mps=speed,
             variance_mps2=variance,
@@ -186,4 +235,6 @@ class SpeedEstimator:
             horizontal_variance_mps2=var(out.horizontal_logvar),
             vertical_mps=None if out.vertical_mps is None else _to_np(out.vertical_mps),
             vertical_variance_mps2=var(out.vertical_logvar),
+            velocity_mps=velocity,
+            velocity_covariance_mps2=covariance,
         )

@@ -4,7 +4,9 @@ Layout: a standard safetensors file whose header metadata holds one key, ``deep_
 object with (at least) ``format_version``, ``architecture`` (``{"name", "hyperparameters"}``),
 ``window_s``, ``rate_hz``, ``window_samples``, ``channels`` (order and units), ``normalization``,
 ``storage_dtype``, ``weights_sha256`` and whatever else the writer adds (training data description,
-cross-validation metrics, package version, training command, variance scale).
+cross-validation metrics, package version, training command, variance scale). A ``velocity`` model
+also carries ``velocity_head`` (:data:`VELOCITY_HEAD`: what the velocity output is, its frame and the
+covariance parametrisation) and ``velocity_variance_scale`` ``[horizontal, vertical]``.
 
 ``weights_sha256`` is the SHA-256 over the stored tensors in sorted name order; for each tensor it
 hashes ``name``, the safetensors dtype string (``"F16"``...), the shape as JSON, each followed by a NUL
@@ -39,10 +41,13 @@ from deep_speed_ins.speed.network import ARCHITECTURES, Normalization, build_mod
 __all__ = [
     "CHANNELS",
     "DEFAULT_MODEL_FILENAME",
+    "DEFAULT_VELOCITY_MODEL_FILENAME",
     "FORMAT_VERSION",
     "METADATA_KEY",
+    "VELOCITY_HEAD",
     "LoadedModel",
     "default_model_path",
+    "default_velocity_model_path",
     "load_model",
     "read_metadata",
     "save_model",
@@ -52,6 +57,21 @@ __all__ = [
 METADATA_KEY = "deep_speed_ins"
 FORMAT_VERSION = 1
 DEFAULT_MODEL_FILENAME = "speed_cnn_default.safetensors"
+DEFAULT_VELOCITY_MODEL_FILENAME = "velocity_cnn_default.safetensors"
+VELOCITY_HEAD = {
+    "output": "mean velocity over the window: (p(t_end) - p(t_start)) / window_s, m/s",
+    "frame": "device frame at window end (the IMU frame of the window's last sample, t_end)",
+    "covariance": (
+        "3x3, m^2/s^2: C_dev = R_dev_G diag(s_h exp(l_h), s_h exp(l_h), s_v exp(l_v)) R_dev_G^T, where G "
+        "is the gravity-aligned frame of the window (minimal rotation of the mean de-rotated specific "
+        "force to +z), l_h / l_v the predicted horizontal / vertical log-variances and s_h / s_v the "
+        "calibrated velocity_variance_scale"
+    ),
+    "preprocessing": (
+        "samples rotated into the device frame at t_end by integrating the window's gyro backwards, "
+        "then into G (deep_speed_ins.speed.canonical)"
+    ),
+}
 CHANNELS = [
     {"name": "gx", "unit": "rad/s"},
     {"name": "gy", "unit": "rad/s"},
@@ -135,6 +155,8 @@ def save_model(
             "weights_sha256": weights_sha256(tensors),
         }
     )
+    if architecture == "velocity":
+        metadata["velocity_head"] = VELOCITY_HEAD
     blob = st_save(tensors, metadata={METADATA_KEY: json.dumps(metadata, sort_keys=True)})
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -271,14 +293,14 @@ def _source_checkout_models() -> Path:
     return Path(__file__).resolve().parents[2] / "models"
 
 
-def default_model_path() -> Path:
-    """Path of the shipped default model file.
+def default_model_path(filename: str = DEFAULT_MODEL_FILENAME) -> Path:
+    """Path of the shipped default model file (or of another shipped file, ``filename``).
 
     Looks in, in order: ``models/`` of a source checkout (next to the package folder), the package's
     ament share directory (``ament_index_python``, when importable), ``<sys.prefix>/share/
     deep_speed_ins/models``. Raises ``ModelFileError`` when none holds the file.
     """
-    candidates = [_source_checkout_models() / DEFAULT_MODEL_FILENAME]
+    candidates = [_source_checkout_models() / filename]
     try:
         from ament_index_python.packages import (  # noqa: PLC0415  (optional dependency)
             PackageNotFoundError,
@@ -287,14 +309,19 @@ def default_model_path() -> Path:
 
         try:
             share = Path(get_package_share_directory("deep_speed_ins"))
-            candidates.append(share / "models" / DEFAULT_MODEL_FILENAME)
+            candidates.append(share / "models" / filename)
         except (PackageNotFoundError, ValueError, KeyError, OSError):  # OSError: no AMENT_PREFIX_PATH
             pass
     except ImportError:
         pass
-    candidates.append(Path(sys.prefix) / "share" / "deep_speed_ins" / "models" / DEFAULT_MODEL_FILENAME)
+    candidates.append(Path(sys.prefix) / "share" / "deep_speed_ins" / "models" / filename)
     for candidate in candidates:
         if candidate.is_file():
             return candidate
     searched = ", ".join(str(c) for c in candidates)
-    raise ModelFileError(f"default model {DEFAULT_MODEL_FILENAME} not found (searched {searched})")
+    raise ModelFileError(f"default model {filename} not found (searched {searched})")
+
+
+def default_velocity_model_path() -> Path:
+    """Path of the shipped velocity model file (searched like :func:`default_model_path`)."""
+    return default_model_path(DEFAULT_VELOCITY_MODEL_FILENAME)

@@ -17,6 +17,12 @@ transpose to channels-first for ``Conv1d``), and return a :class:`SpeedOutput`.
   mean and max pooling over time, one hidden Linear + ReLU, and six outputs: softplus speeds
   (total, horizontal, vertical; non-negative) and their log-variances (trained with the Gaussian
   negative log-likelihood).
+* ``velocity``: the ``default`` trunk on a canonicalised window (:mod:`deep_speed_ins.speed.canonical`:
+  every sample rotated into the device frame at the window end with the window's own gyro, then into
+  the gravity-aligned frame ``G`` of the mean specific force). Beside the six speed outputs it predicts
+  the window's mean velocity in ``G`` and two log-variances (horizontal, shared by ``x`` and ``y``, and
+  vertical: a diagonal covariance that is invariant to a rotation about ``+z``). ``R_dev_G`` maps both
+  back to the device frame at the window end: ``v_dev = R v_G``, ``C_dev = R C_G R^T``.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from torch import nn
 from torch.nn import functional as nnf
 
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.speed.canonical import canonicalize
 
 __all__ = [
     "ARCHITECTURES",
@@ -39,11 +46,13 @@ __all__ = [
     "PaperSpeedNet",
     "PaperSpeedNetConfig",
     "SpeedOutput",
+    "VelocityNet",
+    "VelocityNetConfig",
     "build_model",
     "gaussian_nll",
 ]
 
-ARCHITECTURES = ("default", "paper")
+ARCHITECTURES = ("default", "paper", "velocity")
 NUM_CHANNELS = 6
 LOGVAR_MIN = -12.0
 LOGVAR_MAX = 4.0
@@ -52,7 +61,10 @@ LOGVAR_MAX = 4.0
 class SpeedOutput(NamedTuple):
     """Network outputs for a batch of ``B`` windows (all tensors ``(B,)``, float32).
 
-    ``*_logvar`` and the component fields are None when the architecture lacks them.
+    ``*_logvar`` and the component fields are None when the architecture lacks them. The velocity
+    network adds ``velocity_g_mps`` ``(B, 3)`` (mean velocity in the gravity-aligned frame ``G``),
+    ``velocity_logvar`` ``(B, 2)`` (log-variance of each horizontal axis, of the vertical axis) and
+    ``rot_dev_g`` ``(B, 3, 3)`` (``R_dev_G``; None from :meth:`VelocityNet.forward_canonical`).
     """
 
     speed_mps: torch.Tensor
@@ -61,6 +73,9 @@ class SpeedOutput(NamedTuple):
     horizontal_logvar: torch.Tensor | None
     vertical_mps: torch.Tensor | None
     vertical_logvar: torch.Tensor | None
+    velocity_g_mps: torch.Tensor | None = None
+    velocity_logvar: torch.Tensor | None = None
+    rot_dev_g: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -227,10 +242,119 @@ class DefaultSpeedNet(nn.Module):
         return SpeedOutput(means[:, 0], logvars[:, 0], means[:, 1], logvars[:, 1], means[:, 2], logvars[:, 2])
 
 
+@dataclass(frozen=True)
+class VelocityNetConfig:
+    """Hyperparameters of the velocity network (the ``default`` trunk; ``rate_hz`` is the sample rate
+    the in-window de-rotation integrates the gyro with)."""
+
+    window_samples: int = 200
+    rate_hz: float = 100.0
+    width: int = 48
+    depth: int = 4
+    kernel: int = 5
+    hidden: int = 64
+    normalization: Normalization = Normalization()
+
+    def __post_init__(self) -> None:
+        DefaultSpeedNetConfig(
+            self.window_samples, self.width, self.depth, self.kernel, self.hidden, self.normalization
+        )
+        if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ConfigError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """JSON-ready hyperparameters (normalisation is stored separately in the model file)."""
+        return {
+            "window_samples": self.window_samples,
+            "rate_hz": float(self.rate_hz),
+            "width": self.width,
+            "depth": self.depth,
+            "kernel": self.kernel,
+            "hidden": self.hidden,
+        }
+
+
+VELOCITY_OUTPUTS = 11
+"""Six speed outputs (as ``default``), the velocity in G (3) and its two log-variances."""
+
+
+class VelocityNet(nn.Module):
+    """Speed and mean-velocity CNN on canonicalised windows (see the module docstring).
+
+    :meth:`forward` takes raw windows ``(B, N, 6)`` and canonicalises them
+    (:func:`deep_speed_ins.speed.canonical.canonicalize`, numpy, no gradient);
+    :meth:`forward_canonical` takes windows already in ``G`` (training canonicalises once per set).
+    """
+
+    input_scale: torch.Tensor
+    norm_mean: torch.Tensor
+    norm_std: torch.Tensor
+
+    def __init__(self, config: VelocityNetConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or VelocityNetConfig()
+        c = self.config
+        norm = c.normalization
+        scale = torch.tensor([norm.gyro_scale_rad_s] * 3 + [norm.accel_scale_mps2] * 3)
+        self.register_buffer("input_scale", scale.reshape(1, 6, 1).float())
+        self.register_buffer(
+            "norm_mean",
+            torch.tensor([norm.gyro_norm_mean_rad_s, norm.accel_norm_mean_mps2]).reshape(1, 2, 1).float(),
+        )
+        self.register_buffer(
+            "norm_std",
+            torch.tensor([norm.gyro_norm_std_rad_s, norm.accel_norm_std_mps2]).reshape(1, 2, 1).float(),
+        )
+        layers: list[nn.Module] = []
+        in_ch = NUM_CHANNELS + 2
+        for _ in range(c.depth):
+            layers.append(nn.Conv1d(in_ch, c.width, kernel_size=c.kernel, stride=2, padding=c.kernel // 2))
+            layers.append(nn.ReLU())
+            in_ch = c.width
+        self.features = nn.Sequential(*layers)
+        self.fc1 = nn.Linear(2 * c.width, c.hidden)
+        self.head = nn.Linear(c.hidden, VELOCITY_OUTPUTS)
+        with torch.no_grad():
+            self.head.bias[1:6:2].fill_(math.log(0.04))
+            self.head.bias[6:9].zero_()
+            self.head.bias[9:11].fill_(math.log(0.04))
+
+    def forward_canonical(self, x_g: torch.Tensor) -> SpeedOutput:
+        """Outputs for windows ``(B, N, 6)`` already in ``G`` (``rot_dev_g`` None)."""
+        _check_input(x_g, self.config.window_samples)
+        raw = x_g.transpose(1, 2)
+        norms = torch.stack([raw[:, 0:3].norm(dim=1), raw[:, 3:6].norm(dim=1)], dim=1)
+        h = torch.cat([raw / self.input_scale, (norms - self.norm_mean) / self.norm_std], dim=1)
+        h = self.features(h)
+        h = torch.cat([h.mean(dim=2), h.amax(dim=2)], dim=1)
+        h = nnf.relu(self.fc1(h))
+        out = self.head(h)
+        means = nnf.softplus(out[:, 0:6:2])
+        logvars = out[:, 1:6:2].clamp(LOGVAR_MIN, LOGVAR_MAX)
+        return SpeedOutput(
+            means[:, 0],
+            logvars[:, 0],
+            means[:, 1],
+            logvars[:, 1],
+            means[:, 2],
+            logvars[:, 2],
+            velocity_g_mps=out[:, 6:9],
+            velocity_logvar=out[:, 9:11].clamp(LOGVAR_MIN, LOGVAR_MAX),
+        )
+
+    def forward(self, x: torch.Tensor) -> SpeedOutput:
+        """Outputs for raw windows ``(B, N, 6)``, ``rot_dev_g`` included."""
+        _check_input(x, self.config.window_samples)
+        x_g, rot = canonicalize(x.detach().cpu().numpy(), self.config.rate_hz)
+        out = self.forward_canonical(torch.from_numpy(x_g).to(x.device))
+        return out._replace(rot_dev_g=torch.from_numpy(rot).to(x.device))
+
+
 def build_model(
     architecture: str, hyperparameters: dict[str, Any], normalization: Normalization | None = None
 ) -> nn.Module:
-    """Network of ``architecture`` (``"default"`` or ``"paper"``) with JSON ``hyperparameters``.
+    """Network of ``architecture`` (``"default"``, ``"paper"`` or ``"velocity"``) with JSON
+    ``hyperparameters``.
 
     Raises :class:`ConfigError` for an unknown architecture or invalid/unknown hyperparameters.
     """
@@ -240,6 +364,9 @@ def build_model(
         if architecture == "default":
             cfg = DefaultSpeedNetConfig(**hyperparameters, normalization=normalization or Normalization())
             return DefaultSpeedNet(cfg)
+        if architecture == "velocity":
+            vcfg = VelocityNetConfig(**hyperparameters, normalization=normalization or Normalization())
+            return VelocityNet(vcfg)
     except TypeError as err:
         raise ConfigError(f"invalid hyperparameters for {architecture!r}: {err}") from err
     raise ConfigError(f"unknown architecture {architecture!r}; expected one of {ARCHITECTURES}")
