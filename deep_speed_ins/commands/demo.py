@@ -65,7 +65,6 @@ from deep_speed_ins.replay.options import ReplayOptions
 from deep_speed_ins.replay.summary import ReplaySummary
 from deep_speed_ins.sim.recording_bag import write_recording
 from deep_speed_ins.sim.simulator import MODE_NAMES, SimRecording, simulate
-from deep_speed_ins.speed.model_file import default_velocity_model_path
 from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
@@ -538,6 +537,8 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
     cnn_v_bag = out / VELOCITY_BAG_NAME
     _remove_old_bag(cnn_v_bag)
     cnn_v: tuple[ReplaySummary, TrackErrors, OdometryArrays] | None = None
+    from deep_speed_ins.speed.model_file import default_velocity_model_path  # noqa: PLC0415 (torch)
+
     try:
         default_velocity_model_path()
     except ModelFileError as err:
