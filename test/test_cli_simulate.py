@@ -129,19 +129,27 @@ def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.Capture
         "Walked",
         "baseline",
         "Oracle speeds",
+        "Oracle velocity",
+        "CNN velocity",
     ):
         assert word in first
     for name in (
         "odometry.mcap",
         "baseline_constant.mcap",
         "baseline_oracle.mcap",
+        "baseline_oracle_velocity.mcap",
+        "odometry_velocity.mcap",
         "demo.png",
         "summary.json",
     ):
         assert (out_dir / name).exists(), name
     report = json.loads((out_dir / "summary.json").read_text())
-    for run in ("cnn", "constant_baseline", "oracle"):
+    for run in ("cnn", "constant_baseline", "oracle", "oracle_velocity", "cnn_velocity"):
         assert math.isfinite(report[run]["final_position_error_percent"]), run
+    # the direction of motion: the velocity model and its oracle well ahead of the constant
+    constant_pct = report["constant_baseline"]["final_position_error_percent"]
+    assert report["cnn_velocity"]["final_position_error_percent"] < 0.5 * constant_pct
+    assert report["oracle_velocity"]["final_position_error_percent"] < 3.0
     assert report["oracle"]["sigma_mps"] == 0.1
     # the oracle replay got the exact speed of every window the CNN run got a speed for
     oracle_speed = read_speed(out_dir / "baseline_oracle.mcap")
@@ -155,7 +163,14 @@ def test_demo_writes_and_replaces_its_bag(tmp_path: Path, capsys: pytest.Capture
     assert cli.main(["demo", "--out", str(out_dir), "--offline"]) == 0
     assert bag.is_file()
     assert sorted(p.name for p in out_dir.iterdir() if p.suffix == ".mcap") == sorted(
-        ["walk.mcap", "odometry.mcap", "baseline_constant.mcap", "baseline_oracle.mcap"]
+        [
+            "walk.mcap",
+            "odometry.mcap",
+            "baseline_constant.mcap",
+            "baseline_oracle.mcap",
+            "baseline_oracle_velocity.mcap",
+            "odometry_velocity.mcap",
+        ]
     )  # single files, nothing else
     assert capsys.readouterr().out == first  # deterministic
     # Something at OUT/walk.mcap that is not a bag is never removed.

@@ -47,7 +47,11 @@ from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream, ImuWindow
 from deep_speed_ins.sim.simulator import SimRecording, simulate
 from deep_speed_ins.speed.inference import SpeedEstimator, SpeedPrediction
-from deep_speed_ins.speed.model_file import DEFAULT_MODEL_FILENAME, save_model
+from deep_speed_ins.speed.model_file import (
+    DEFAULT_MODEL_FILENAME,
+    DEFAULT_VELOCITY_MODEL_FILENAME,
+    save_model,
+)
 from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig, PaperSpeedNet
 
 SPEED_NODE = "deep_speed_ins.nodes.speed_node"
@@ -395,6 +399,63 @@ def test_trained_model_tracks_the_simulated_speed(tmp_path: Path) -> None:
     truth = rec.window_speed_mps(ends, WINDOW_S)
     err = np.sqrt(np.mean((np.array([got[int(t)] for t in ends]) - truth) ** 2))
     assert err < max(0.2, 3.0 * rmse)
+
+
+@pytest.mark.dds
+def test_a_model_with_the_velocity_head_also_publishes_the_window_velocity(tmp_path: Path) -> None:
+    """The shipped velocity model: one ``velocity`` message per ``speed`` message, equal to the model run
+    offline on the same windows (mean velocity in the IMU frame, 3 x 3 covariance in the linear block)."""
+    model = Path(__file__).resolve().parent.parent / "models" / DEFAULT_VELOCITY_MODEL_FILENAME
+    if not model.is_file():
+        pytest.skip(f"no velocity model at {model}")
+    estimator = SpeedEstimator.load(model)
+    assert estimator.provides_velocity
+    rec = simulate("walk_turns", 12.0, seed=12)
+    windows = offline_windows(rec)
+    ends = np.array([w.t_end_ns for w in windows], dtype=np.int64)
+    offline = estimator.predict(np.stack([w.data for w in windows]))
+    assert offline.velocity_mps is not None
+    assert offline.velocity_covariance_mps2 is not None
+    node = NodeProcess(
+        node_command(SPEED_NODE, {"model_path": str(model), **FAST_DIAGNOSTICS}), tmp_path / "velocity.log"
+    )
+    tester = RosTester("velocity_tester")
+    try:
+        speeds = tester.collect(TwistWithCovarianceStamped, "speed", depth=500)
+        velocities = tester.collect(TwistWithCovarianceStamped, "velocity", depth=500)
+        wait_until(lambda: tester.node.count_publishers("velocity") > 0 or not node.running, 60.0)
+        assert node.running, node.log()
+        pub = tester.publisher(Imu, "imu")
+        assert wait_matched(pub)
+        nan3 = [math.nan] * 3
+        prime(
+            tester,
+            {"/speed_node: IMU input": ["imu"]},
+            lambda: pub.publish(imu_msg(int(ends[0]), nan3, nan3)),
+        )
+        for start, stop in chunks(rec.imu_t_ns, HOP_NS):
+            for i in range(start, stop):
+                pub.publish(imu_msg(int(rec.imu_t_ns[i]), rec.gyro_rad_s[i], rec.accel_mps2[i]))
+            due = int(np.count_nonzero(ends <= rec.imu_t_ns[stop - 1]))
+            flow(partial(at_least, [speeds, velocities], due), HOP_NS)
+        got = {stamp_to_ns(m.header.stamp): m for m in velocities.items}
+        n_speeds = len(speeds.items)
+    finally:
+        tester.close()
+        rc, _ = node.stop()
+        node.kill()
+    assert rc == 0
+    assert sorted(got) == ends.tolist()
+    assert n_speeds == len(got)
+    for k, t in enumerate(ends.tolist()):
+        m = got[int(t)]
+        assert m.header.frame_id == IMU_FRAME
+        lin = m.twist.twist.linear
+        np.testing.assert_allclose([lin.x, lin.y, lin.z], offline.velocity_mps[k], atol=1e-5)
+        cov = np.array(m.twist.covariance).reshape(6, 6)
+        np.testing.assert_allclose(cov[:3, :3], offline.velocity_covariance_mps2[k], rtol=1e-4, atol=1e-9)
+        assert np.all(cov[3:, :] == 0.0)
+        assert np.all(cov[:, 3:] == 0.0)
 
 
 @pytest.mark.dds

@@ -28,7 +28,7 @@ from deep_speed_ins.bags.reader import read_odometry, read_speed, summarize_bag
 from deep_speed_ins.bags.storage import STORAGES
 from deep_speed_ins.bags.writer import BagWriter
 from deep_speed_ins.ekf.records import SpeedMeasurement
-from deep_speed_ins.errors import BagError, ConfigError
+from deep_speed_ins.errors import BagError, ConfigError, ModelFileError
 from deep_speed_ins.geometry import quat_to_rotmat
 from deep_speed_ins.metrics import path_length_m
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
@@ -527,3 +527,32 @@ def test_replay_speed_messages_are_byte_for_byte_the_speed_nodes() -> None:
     assert [bytes(r) for r in raws] == expected
     one = speed_message(int(t_end[1]), 0.5, 0.04, frame_id="p")
     assert zero_padding(bytes(store.serialize_cdr(one, MSGTYPE_SPEED))) == expected[1]
+
+
+def test_the_shipped_velocity_model_beats_the_constant_and_no_speed_on_the_demo_walk(tmp_path: Path) -> None:
+    """``make demo``'s walk (60 s, mixed, seed 0), replayed offline: speed mode velocity with the shipped
+    velocity model against the constant pseudo-speed and no speed (ZUPTs only), scored against the truth
+    over the whole track. Measured: final / largest error 5.0 / 7.1 m (10.1 % of 50 m), constant 26.2 /
+    41.9 m, none 2.4 / 38.4 m, CNN speed 42.7 / 42.7 m."""
+    from deep_speed_ins.commands.demo import DEMO_DURATION_S, DEMO_SCENARIO, track_errors
+    from deep_speed_ins.sim.recording_bag import write_recording
+    from deep_speed_ins.sim.simulator import simulate
+    from deep_speed_ins.speed.model_file import default_velocity_model_path
+
+    try:
+        default_velocity_model_path()
+    except ModelFileError as err:
+        pytest.skip(f"no shipped velocity model: {err}")
+    demo = simulate(DEMO_SCENARIO, DEMO_DURATION_S, seed=0)
+    bag = tmp_path / "walk.mcap"
+    write_recording(bag, demo, storage="mcap")
+    errors = {}
+    for mode in ("velocity", "constant", "none"):
+        replay_bag(bag, tmp_path / mode, ReplayOptions(speed_mode=mode))
+        errors[mode] = track_errors(demo, read_odometry(tmp_path / mode), None)
+    vel = errors["velocity"]
+    assert vel.final_percent < 15.0
+    assert vel.final_m < 0.5 * errors["constant"].final_m
+    for other in ("constant", "none"):  # none may end near the truth by chance: the largest error tells
+        assert vel.max_m < 0.5 * errors[other].max_m, other
+    assert read_speed(tmp_path / "velocity", "/velocity").t_ns.shape[0] > 100

@@ -210,6 +210,11 @@ def run(
         _linger(pubs)
     except KeyboardInterrupt:
         pass
+    except Exception:
+        # rclpy's own SIGINT handler shuts the context down; a publish racing it raises RCLError
+        # ("publisher's context is invalid") instead of KeyboardInterrupt: that is the same stop.
+        if node.context.ok():
+            raise
     finally:
         node.destroy_node()  # type: ignore[no-untyped-call]
         rclpy.utilities.try_shutdown()

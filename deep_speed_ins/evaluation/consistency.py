@@ -13,6 +13,9 @@ comparable), then every window speed is applied at its window end. Two speed sou
 * ``exact``: the simulator's window speeds (total, horizontal, vertical), each with standard deviation
   ``exact_sigma_mps`` (no noise is added: the oracle of ``evaluate``);
 * ``cnn``: the shipped model (or ``model_path``) on the windows the stream emitted;
+* ``exact_velocity``: the simulator's window velocity in the body frame at the window end, covariance
+  ``exact_sigma_mps^2 I``, filter in speed mode ``velocity`` (the oracle of a learned direction of motion);
+* ``cnn_velocity``: the shipped velocity model's window velocities (speed mode ``velocity``);
 * ``constant`` / ``none``: no speeds given, the filter in speed mode ``constant`` (the pseudo-speed of
   Solin et al. 2018) or ``none`` (ZUPTs only): the baselines.
 
@@ -68,7 +71,7 @@ __all__ = [
     "summarize",
 ]
 
-SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant", "none", "exact_velocity")
+SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant", "none", "exact_velocity", "cnn_velocity")
 DEFAULT_SPEED_SOURCES: tuple[str, ...] = ("exact", "cnn", "constant")
 _NEES_EVERY = 10
 
@@ -81,8 +84,8 @@ class StudyConfig:
     """What the study runs: scenarios x seeds x speed sources, each for ``duration_s``.
 
     ``ekf``: the filter configuration (defaults: the node's); ``exact_sigma_mps``: the standard deviation
-    given with the exact speeds; ``model_path``: the model of the ``cnn`` source (None: the shipped
-    one); ``workers``: processes (None: ``min(2, cpu_count)``).
+    given with the exact speeds; ``model_path``: the model of the ``cnn`` and ``cnn_velocity`` sources
+    (None: the shipped ones); ``workers``: processes (None: ``min(2, cpu_count)``).
     """
 
     scenarios: tuple[str, ...] = SCENARIOS
@@ -176,23 +179,30 @@ def exact_velocities(
     ]
 
 
-_MODEL: Any = None
+_MODELS: dict[str, Any] = {}
 
 
 def _cnn_speeds(
-    window_data: NDArray[np.float32], ends: I64, model_path: str | None
+    window_data: NDArray[np.float32], ends: I64, model_path: str | None, velocity: bool = False
 ) -> list[SpeedMeasurement]:
-    global _MODEL  # noqa: PLW0603 - one model per worker process, loaded on first use
+    """The model's speeds (``velocity``: the shipped velocity model's, each carrying its window velocity)
+    on the windows the stream emitted."""
     from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction  # noqa: PLC0415
     from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415 (torch only for this source)
-    from deep_speed_ins.speed.model_file import default_model_path  # noqa: PLC0415
+    from deep_speed_ins.speed.model_file import (  # noqa: PLC0415
+        default_model_path,
+        default_velocity_model_path,
+    )
 
-    if _MODEL is None:
-        _MODEL = SpeedEstimator.load(model_path or default_model_path())
+    key = "velocity" if velocity else "speed"
+    if key not in _MODELS:  # one model per worker process, loaded on first use
+        default = default_velocity_model_path() if velocity else default_model_path()
+        _MODELS[key] = SpeedEstimator.load(model_path or default)
+    model = _MODELS[key]
     if window_data.shape[0] == 0:
         return []
-    pred = _MODEL.predict(window_data)
-    return speed_measurements_from_prediction(ends.tolist(), round(_MODEL.window_s * NS_PER_S), pred)
+    pred = model.predict(window_data)
+    return speed_measurements_from_prediction(ends.tolist(), round(model.window_s * NS_PER_S), pred)
 
 
 def _nees(e: F64, P: F64) -> F64:
@@ -207,7 +217,7 @@ def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunRe
     cfg = config.ekf
     if speeds in ("constant", "none"):
         cfg = dataclasses.replace(cfg, speed_mode=SpeedMode(speeds))
-    elif speeds == "exact_velocity":
+    elif speeds in ("exact_velocity", "cnn_velocity"):
         cfg = dataclasses.replace(cfg, speed_mode=SpeedMode.VELOCITY)
     rec = simulate(scenario, config.duration_s, seed=seed, config=SimConfig(imu_rate_hz=cfg.rate_hz))
     grid = recording_from_arrays(
@@ -247,7 +257,9 @@ def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunRe
         meas = []
     else:
         keep = grid.window_end_ns > t_init
-        meas = _cnn_speeds(grid.window_data[keep], ends, config.model_path)
+        velocity = speeds == "cnn_velocity"
+        made = _cnn_speeds(grid.window_data[keep], ends, config.model_path, velocity)
+        meas = [m.velocity if velocity and m.velocity is not None else m for m in made]
     for m in meas:
         j = int(np.searchsorted(t, m.t_end_ns, side="right"))
         if j > i:
