@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.data.velocity_labels import window_velocity_labels
+from deep_speed_ins.data.velocity_labels import window_velocity_labels_covered
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.feeding import stream_recording
@@ -513,18 +513,15 @@ def windows_from_arrays(
     velocity: F32 | None = None
     if device_orientation is not None:
         o_t, q_nd = device_orientation
-        shifted = t_end_ns + int(truth_offset_ns)
-        v = window_velocity_labels(
-            shifted,
+        v = window_velocity_labels_covered(
+            t_end_ns,
             cfg.window_s,
             truth_t_ns=truth_t_ns,
             position_m=position_m,
             orientation_t_ns=o_t,
             q_nd=q_nd,
+            truth_offset_ns=truth_offset_ns,
         )
-        first, last = max(truth_t_ns[0], o_t[0]), min(truth_t_ns[-1], o_t[-1])
-        ok = (shifted - cfg.window_ns >= first) & (shifted <= last)
-        v[~ok] = np.nan
         velocity = np.ascontiguousarray(v[keep].astype(np.float32))
     mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / NS_PER_S
     modes = _modes_at(mid_s, labels)

@@ -28,6 +28,7 @@ from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "RawSequence",
+    "device_orientation_of",
     "discover_sequences",
     "load_aalto_sequence",
     "load_advio_sequence",
@@ -161,7 +162,7 @@ def _arkit_euler_to_quat(euler_rad: F64) -> F64:
     return quat_normalize(quat_mul(quat_mul(qy, qx), qz))
 
 
-def _device_orientation(raw: RawSequence) -> tuple[tuple[I64, F64] | None, int, dict[str, Any]]:
+def device_orientation_of(raw: RawSequence) -> tuple[tuple[I64, F64] | None, int, dict[str, Any]]:
     """The IMU-frame orientation of ``raw`` for velocity labels: ``((t_ns, q_nd) or None,
     truth_offset_ns, report)``; None when the orientation is missing or the gyro fit is poor."""
     if raw.truth_orientation_wxyz is None:
@@ -195,7 +196,7 @@ def _device_orientation(raw: RawSequence) -> tuple[tuple[I64, F64] | None, int, 
 
 
 def _windows_of(raw: RawSequence, config: WindowingConfig | None) -> WindowSet:
-    orientation, offset_ns, velocity_report = _device_orientation(raw)
+    orientation, offset_ns, velocity_report = device_orientation_of(raw)
     return windows_from_arrays(
         raw.name,
         raw.gyro_t_ns,

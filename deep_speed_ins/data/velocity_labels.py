@@ -49,6 +49,7 @@ __all__ = [
     "fit_world_rotation",
     "interpolate_orientations",
     "window_velocity_labels",
+    "window_velocity_labels_covered",
 ]
 
 F64 = NDArray[np.float64]
@@ -314,3 +315,31 @@ def window_velocity_labels(
     r_nd = quat_to_rotmat(interpolate_orientations(t_end_ns, orientation_t_ns, q_nd))  # (B, 3, 3)
     out: F64 = np.einsum("bji,bj->bi", r_nd, dp) / window_s
     return out
+
+
+def window_velocity_labels_covered(
+    t_end_ns: I64,
+    window_s: float,
+    *,
+    truth_t_ns: I64,
+    position_m: F64,
+    orientation_t_ns: I64,
+    q_nd: F64,
+    truth_offset_ns: int = 0,
+) -> F64:
+    """:func:`window_velocity_labels` of the windows ending at ``t_end_ns`` (IMU clock), taken at
+    ``t_end_ns + truth_offset_ns`` on the ground truth's clock; NaN rows where the window is not inside
+    both the positions' and the orientations' span."""
+    shifted = t_end_ns + int(truth_offset_ns)
+    v = window_velocity_labels(
+        shifted,
+        window_s,
+        truth_t_ns=truth_t_ns,
+        position_m=position_m,
+        orientation_t_ns=orientation_t_ns,
+        q_nd=q_nd,
+    )
+    first, last = max(truth_t_ns[0], orientation_t_ns[0]), min(truth_t_ns[-1], orientation_t_ns[-1])
+    ok = (shifted - round(window_s * NS_PER_S) >= first) & (shifted <= last)
+    v[~ok] = np.nan
+    return v

@@ -17,6 +17,7 @@ no path error is counted there.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +28,8 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, windows_from_arrays
-from deep_speed_ins.data.loaders import discover_sequences, read_raw_sequence
+from deep_speed_ins.data.loaders import device_orientation_of, discover_sequences, read_raw_sequence
+from deep_speed_ins.data.velocity_labels import window_velocity_labels_covered
 from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EvalConfig
 from deep_speed_ins.geometry import quat_from_euler_rpy, roll_pitch_from_accel
@@ -222,7 +224,7 @@ def load_recording(
     if not (root / "iphone").is_dir():
         raise DataError(f"{root} is neither an ADVIO nor an Aalto sequence folder nor a bag")
     raw = read_raw_sequence(root, ground_truth=cfg.ground_truth)
-    return recording_from_arrays(
+    rec = recording_from_arrays(
         raw.name,
         raw.gyro_t_ns,
         raw.gyro_rad_s,
@@ -236,6 +238,22 @@ def load_recording(
         source=raw.source,
         ground_truth=raw.ground_truth,
     )
+    # Velocity labels (the training's: device orientation from the gyro-fitted ground-truth attitude),
+    # so that fold models with the velocity head can be trained on these windows.
+    orientation, offset_ns, _ = device_orientation_of(raw)
+    if orientation is None or len(rec.labelled) == 0:
+        return rec
+    velocity = window_velocity_labels_covered(
+        rec.labelled.t_end_ns,
+        cfg.windowing().window_s,
+        truth_t_ns=raw.truth_t_ns,
+        position_m=raw.truth_position_yup_m,
+        orientation_t_ns=orientation[0],
+        q_nd=orientation[1],
+        truth_offset_ns=offset_ns,
+    )
+    labelled = dataclasses.replace(rec.labelled, velocity_mps=velocity.astype(np.float32))
+    return dataclasses.replace(rec, labelled=labelled)
 
 
 # ------------------------------------------------------------------------------------------ truth
