@@ -14,6 +14,7 @@ import pytest
 from conftest import shared_data_dir
 
 from deep_speed_ins.data.datasets import resolve_data_dir
+from deep_speed_ins.data.loaders import load_sequence
 from deep_speed_ins.evaluation.config import EvalConfig
 from deep_speed_ins.evaluation.recordings import load_recording
 from deep_speed_ins.evaluation.run import run_evaluation
@@ -62,3 +63,21 @@ def test_aalto_recording_is_z_up_and_windows_match_training() -> None:
     assert np.all(np.isfinite(step))
     assert np.all(np.diff(rec.imu_t_ns) > 0)
     assert np.all(rec.imu_t_ns % 10_000_000 == 0)
+
+
+def test_evaluation_windows_carry_the_training_velocity_labels() -> None:
+    """Fold models of the velocity architecture train on the evaluation's labelled windows, so they carry
+    the training's velocity labels; their norm is the speed label up to the ARKit time offset the velocity
+    labels correct (measured RMS difference: advio-05 0.026 m/s, swing-01 0.0006 m/s)."""
+    for name, bound in (("advio/advio-05", 0.06), ("aalto/swing-01", 0.01)):
+        folder = _data() / name
+        rec = load_recording(folder, EvalConfig(hop_s=0.2))
+        v = rec.labelled.velocity_mps
+        assert v is not None, name
+        assert np.all(np.isfinite(v)), name
+        d = np.linalg.norm(v, axis=1) - rec.labelled.speed_mps
+        assert float(np.sqrt(np.mean(d**2))) < bound, name
+        trained = load_sequence(folder, ground_truth="arkit", config=EvalConfig(hop_s=0.2).windowing())
+        assert trained.velocity_mps is not None
+        np.testing.assert_array_equal(rec.labelled.t_end_ns, trained.t_end_ns)
+        np.testing.assert_allclose(v, trained.velocity_mps, atol=1e-6)
