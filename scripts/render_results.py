@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """Render docs/RESULTS.md from an ``deep-speed-ins evaluate`` JSON report.
 
-Usage: ``python scripts/render_results.py eval-out/report.json --out docs/RESULTS.md --plots results``
-(``--plots``: the figures' folder relative to the Markdown file). Every number on the page comes from
+Usage: ``python scripts/render_results.py eval-out/report.json --out docs/RESULTS.md --plots results
+[--velocity-report eval-out/report_velocity.json]`` (``--plots``: the figures' folder relative to the
+Markdown file; ``--velocity-report``: the same evaluation of the shipped velocity model, rendered as the
+section on the learned direction of motion). Every number on the page comes from
 the report; the seed paper's numbers (Cortés, Solin, Kannala, MLSP 2018) are quoted as the reference.
 """
 
@@ -15,7 +17,7 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PAPER", "main", "render"]
+__all__ = ["PAPER", "main", "render", "render_velocity"]
 
 PAPER_SPEED_RMSE_CV_MPS = 0.13
 PAPER_SPEED_RMSE_HELDOUT_MPS = 0.20
@@ -27,6 +29,8 @@ PAPER: dict[str, Any] = {
 }
 TARGET_RATIO = 0.6
 TARGET_DR_PCT = 5.0
+TARGET_VELOCITY_DR_PCT = 5.0  # issue "Beyond the paper: a learned direction of motion"
+TARGET_VELOCITY_PATH_RATIO = 0.5
 
 
 def _f(value: Any, spec: str = ".3f") -> str:
@@ -501,18 +505,115 @@ def _discussion(report: dict[str, Any]) -> list[str]:
     return out
 
 
+def render_velocity(report: dict[str, Any]) -> str:
+    """The section on the learned direction of motion from an evaluation of a model with the velocity
+    head (its speed heads give the ``cnn`` rows, its window velocities the ``velocity`` rows)."""
+    pooled = report["pooled"]
+    seqs = report["sequences"]
+    model = report["model"]
+    path = pooled["path_rmse_m"]
+    cv = model.get("source") == "cross_validated"
+    dr_v = pooled.get("dead_reckoning_velocity_final_error_pct_median")
+    dr_c = pooled.get("dead_reckoning_final_error_pct_median")
+    ratio_v = pooled.get("path_rmse_ratio_velocity_constant")
+    wins = sum(
+        1
+        for s in seqs
+        if (s["path_rmse_m"].get("velocity") or math.inf) < (s["path_rmse_m"]["constant"] or 0)
+    )
+    dr_wins = sum(
+        1
+        for s in seqs
+        if (s.get("dead_reckoning_velocity", {}).get("final_error_pct") or math.inf)
+        < (s["dead_reckoning"]["final_error_pct"] or 0)
+    )
+    lines = [
+        "## The learned direction of motion (speed mode `velocity`)",
+        "",
+        (
+            f"Model `{Path(model['path']).name}` "
+            f"({'leave-sequences-out fold models' if cv else 'the model file itself'}): its speed heads "
+            "give the CNN rows, its window velocity (device frame at the window end, 3 x 3 covariance) the "
+            "velocity rows, through the filter's window-velocity update (`docs/FILTER.md`) and the batch "
+            "smoother's velocity factor. Same sequences, fixes and initial states as above."
+        ),
+        "",
+        "| | none | constant | CNN speed | CNN velocity |",
+        "|---|---|---|---|---|",
+        (
+            f"| path RMSE, fixes every {_f(report['config']['fix_interval_s'], 'g')} s, pooled (m) | "
+            f"{_f(path['none'], '.2f')} | {_f(path['constant'], '.2f')} | {_f(path['cnn'], '.2f')} | "
+            f"{_f(path.get('velocity'), '.2f')} |"
+        ),
+        (
+            "| path RMSE, median over sequences (m) | "
+            f"{_f(pooled['path_rmse_m_median']['none'], '.2f')} | "
+            f"{_f(pooled['path_rmse_m_median']['constant'], '.2f')} | "
+            f"{_f(pooled['path_rmse_m_median']['cnn'], '.2f')} | "
+            f"{_f(pooled['path_rmse_m_median'].get('velocity'), '.2f')} |"
+        ),
+        (
+            f"| dead reckoning final error, median (% of distance) | | | {_f(dr_c, '.1f')} | "
+            f"{_f(dr_v, '.1f')} |"
+        ),
+        (
+            "| dead reckoning ATE, median (m) | | | "
+            f"{_f(pooled.get('dead_reckoning_ate_m_median'), '.1f')} | "
+            f"{_f(pooled.get('dead_reckoning_velocity_ate_m_median'), '.1f')} |"
+        ),
+        "",
+        (
+            f"The velocity path beats the constant's on {wins} of {len(seqs)} sequences; its dead reckoning "
+            f"beats the CNN speed's on {dr_wins} of {len(seqs)}."
+        ),
+        "",
+        "| target (learned direction of motion) | measured | met? |",
+        "|---|---|---|",
+        (
+            f"| dead reckoning final error <= {TARGET_VELOCITY_DR_PCT:g} % of distance with `velocity` "
+            f"(median) | {_f(dr_v, '.1f')} % | {_yes(_lt(dr_v, TARGET_VELOCITY_DR_PCT))} |"
+        ),
+        (
+            f"| fix-point path RMSE <= {TARGET_VELOCITY_PATH_RATIO:g} x the constant's (pooled) | "
+            f"{_f(ratio_v, '.2f')} | {_yes(_lt(ratio_v, TARGET_VELOCITY_PATH_RATIO))} |"
+        ),
+        "",
+        (
+            "| sequence | dist m | path constant | path CNN speed | path velocity | DR speed % | "
+            "DR velocity % | ATE velocity m | velocities gated % |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in seqs:
+        pr, dr = s["path_rmse_m"], s["dead_reckoning"]
+        dv = s.get("dead_reckoning_velocity", {})
+        lines.append(
+            f"| {s['name']} | {_f(s['distance_m'], '.0f')} | {_f(pr['constant'], '.2f')} | "
+            f"{_f(pr['cnn'], '.2f')} | {_f(pr.get('velocity'), '.2f')} | "
+            f"{_f(dr['final_error_pct'], '.1f')} | "
+            f"{_f(dv.get('final_error_pct'), '.1f')} | {_f(dv.get('ate_m'), '.1f')} | "
+            f"{_gated_pct(dv) if dv else 'n/a'} |"
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: render the report to Markdown."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("report", type=Path)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--plots", default="results", help="figures folder relative to --out")
+    parser.add_argument("--velocity-report", type=Path, default=None, help="the velocity model's report")
     args = parser.parse_args(argv)
     report = json.loads(args.report.read_text())
     folder = args.out.parent / args.plots
     available = {p.name for p in folder.glob("*.png")} if folder.is_dir() else set()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(render(report, args.plots, available))
+    page = render(report, args.plots, available)
+    if args.velocity_report is not None:
+        page = page.rstrip("\n") + "\n\n" + render_velocity(json.loads(args.velocity_report.read_text()))
+    args.out.write_text(page)
     return 0
 
 
