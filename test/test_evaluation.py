@@ -336,6 +336,29 @@ def test_shipped_model_report_has_documented_keys_and_in_sample_flag(
     assert "Protocol: one model file" in page
 
 
+def test_velocity_model_report_has_the_velocity_rows_and_renders_them(fixture_root: Path) -> None:
+    """A model with the velocity head adds mode velocity: path, dead reckoning, pooled numbers and the
+    results page's section; the rows of the other modes stay."""
+    from deep_speed_ins.speed.model_file import default_velocity_model_path
+
+    cfg = EvalConfig(ground_truth="pose", max_path_s=20.0)
+    report = run_evaluation([fixture_root / "sim-a"], config=cfg, model_path=default_velocity_model_path())
+    json.dumps(report, allow_nan=False)
+    _check_keys(report)
+    seq = report["sequences"][0]
+    assert math.isfinite(seq["path_rmse_m"]["velocity"])
+    dv = seq["dead_reckoning_velocity"]
+    assert dv["speeds_in"] > 0
+    assert dv["speeds_applied"] + dv["speeds_rejected_gate"] <= dv["speeds_in"]
+    pooled = report["pooled"]
+    for key in ("path_rmse_ratio_velocity_constant", "dead_reckoning_velocity_final_error_pct_median"):
+        assert math.isfinite(pooled[key]), key
+    page = _render_module().render_velocity(report)
+    assert f"{pooled['path_rmse_m']['velocity']:.2f}" in page
+    assert f"{pooled['dead_reckoning_velocity_final_error_pct_median']:.1f} %" in page
+    assert "| sim-a |" in page
+
+
 def _render_module() -> Any:
     import importlib.util
 
