@@ -154,8 +154,13 @@ def run_evaluation(
                 f"none/const/cnn {entry['path_rmse_m']['none']:.2f}/{entry['path_rmse_m']['constant']:.2f}/"
                 f"{entry['path_rmse_m']['cnn']:.2f} m (oracle {entry['path_rmse_m']['oracle']:.2f}), "
                 f"DR {entry['dead_reckoning']['final_error_pct']:.1f} % "
-                f"(oracle {entry['dead_reckoning_oracle']['final_error_pct']:.1f}), "
-                f"{entry['wall_s']:.0f} s"
+                f"(oracle {entry['dead_reckoning_oracle']['final_error_pct']:.1f}"
+                + (
+                    f", velocity {entry['dead_reckoning_velocity']['final_error_pct']:.1f}"
+                    if "dead_reckoning_velocity" in entry
+                    else ""
+                )
+                + f"), {entry['wall_s']:.0f} s"
             )
         del rec
     pooled = pool_results(state.entries, state.arrays)
