@@ -15,8 +15,8 @@ PY="${PYTHON:-.venv/bin/python}"
   --plots docs/results --plot-sequences advio-11,advio-20
 # The same leave-sequences-out evaluation of the shipped velocity model (its own fold models): the
 # section on the learned direction of motion.
-"$PY" -m deep_speed_ins.cli evaluate "$DATA" --cross-validate --model models/velocity_cnn_default.safetensors \
-  --json eval-out/report_velocity.json
+"$PY" -m deep_speed_ins.cli evaluate "$DATA" --cross-validate \
+  --model models/velocity_cnn_default.safetensors --json eval-out/report_velocity.json
 "$PY" scripts/render_results.py eval-out/report.json --out docs/RESULTS.md --plots results \
   --velocity-report eval-out/report_velocity.json
 echo "wrote docs/RESULTS.md"

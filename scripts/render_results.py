@@ -79,7 +79,10 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
         "```",
         "deep-speed-ins evaluate ../shared/data --cross-validate --json eval-out/report.json \\",
         "  --plots docs/results --plot-sequences advio-11,advio-20",
-        "python scripts/render_results.py eval-out/report.json --out docs/RESULTS.md --plots results",
+        "deep-speed-ins evaluate ../shared/data --cross-validate \\",
+        "  --model models/velocity_cnn_default.safetensors --json eval-out/report_velocity.json",
+        "python scripts/render_results.py eval-out/report.json --out docs/RESULTS.md --plots results \\",
+        "  --velocity-report eval-out/report_velocity.json",
         "```",
         "",
         (
