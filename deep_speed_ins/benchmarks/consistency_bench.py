@@ -1,5 +1,6 @@
 """The filter consistency study (:mod:`deep_speed_ins.evaluation.consistency`) at its default size: every
-scenario x 10 seeds x 120 s with exact, CNN and constant speeds (about 2-3 min on 2 cores).
+scenario x 10 seeds x 120 s with exact, CNN and constant speeds, and the exact and CNN window velocities
+(speed mode ``velocity``; about 4-6 min on 2 cores).
 
 Returns the headline numbers per speed source (``consistency_<source>_<figure>``); the full report, every
 run included, goes to ``bench-out/consistency.json`` and its tables to ``bench-out/consistency.md``
@@ -13,7 +14,13 @@ import json
 import time
 from pathlib import Path
 
-from deep_speed_ins.evaluation.consistency import StudyConfig, render_markdown, run_study, summarize
+from deep_speed_ins.evaluation.consistency import (
+    DEFAULT_SPEED_SOURCES,
+    StudyConfig,
+    render_markdown,
+    run_study,
+    summarize,
+)
 
 __all__ = ["run"]
 
@@ -23,7 +30,7 @@ OUT_DIR = Path("bench-out")
 def run() -> dict[str, float]:
     """Run the default study; write its report and tables under ``bench-out/``."""
     start = time.perf_counter()
-    results = run_study(StudyConfig())
+    results = run_study(StudyConfig(speeds=(*DEFAULT_SPEED_SOURCES, "exact_velocity", "cnn_velocity")))
     summary = summarize(results)
     wall_s = time.perf_counter() - start
     OUT_DIR.mkdir(parents=True, exist_ok=True)
