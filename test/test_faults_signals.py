@@ -154,7 +154,15 @@ def test_replay_interrupted_mid_way_leaves_a_valid_finalised_bag(tmp_path: Path,
     )
 
     def written_bytes() -> int:
-        return sum(f.stat().st_size for f in out.glob("*.mcap")) if out.is_dir() else 0
+        # rosbags creates out/out.mcap and the writer renames it to out/out_0.mcap at once: a file the
+        # glob saw may be gone by the time it is measured.
+        total = 0
+        for f in out.glob("*.mcap") if out.is_dir() else ():
+            try:
+                total += f.stat().st_size
+            except FileNotFoundError:
+                continue
+        return total
 
     try:
         # Mid-way: the writer has flushed some output (its chunks are about 1 MB), the process still runs.

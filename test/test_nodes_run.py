@@ -35,7 +35,9 @@ HOP_NS = 500_000_000
 
 
 def _speeds_in_reached(want: int, status: Status) -> bool:
-    return status.number("speed_messages_in") >= want
+    """Every speed received, and all but the last handed to the filter: the EKF node has worked through
+    its IMU backlog (on a slow machine it is still behind when the last speed message arrives)."""
+    return status.number("speed_messages_in") >= want and status.number("filter_speed_in") >= want - 1
 
 
 def _run_command(*args: str) -> list[str]:
