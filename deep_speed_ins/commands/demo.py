@@ -618,7 +618,8 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
         print(f"Live and offline runs end {agreement * 1000:.1f} mm apart (the same core).")
     print(
         f"Wrote {bags[ODOMETRY_BAG_NAME]}, {bags[BASELINE_BAG_NAME]}, {bags[ORACLE_BAG_NAME]}, {vel_bag}, "
-        f"{out / PLOT_NAME}, {out / SUMMARY_NAME}."
+        + (f"{cnn_v_bag}, " if cnn_v is not None else "")
+        + f"{out / PLOT_NAME}, {out / SUMMARY_NAME}."
     )
     return 0
 
