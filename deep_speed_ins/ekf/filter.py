@@ -667,16 +667,18 @@ class InsEkf:
                 out,
             )
         )
-        dof = int(out[1])
-        innovation = tuple(float(v) for v in out[2 : 2 + dof])
-        reason = _SPEED_REASONS[res]
-        nis = float(out[0])
         self._speed_zupt(m.speed_mps)
+        return self._window_result(res)
+
+    def _window_result(self, res: int) -> MeasurementResult:
+        """The result of a speed or velocity kernel call (code ``res``, NIS and innovation in ``_out``)."""
+        out = self._out
+        dof = int(out[1])
         return MeasurementResult(
             accepted=res == layout.SPEED_APPLIED,
-            reason=reason,
-            nis=nis,
-            innovation=innovation,
+            reason=_SPEED_REASONS[res],
+            nis=float(out[0]),
+            innovation=tuple(float(v) for v in out[2 : 2 + dof]),
             dof=dof,
             t_applied_ns=int(self._istate[layout.ISTATE_TIME_NS]),
         )
@@ -718,17 +720,8 @@ class InsEkf:
                 out,
             )
         )
-        dof = int(out[1])
-        innovation = tuple(float(v) for v in out[2 : 2 + dof])
         self._speed_zupt(m.speed_mps)
-        return MeasurementResult(
-            accepted=res == layout.SPEED_APPLIED,
-            reason=_SPEED_REASONS[res],
-            nis=float(out[0]),
-            innovation=innovation,
-            dof=dof,
-            t_applied_ns=int(self._istate[layout.ISTATE_TIME_NS]),
-        )
+        return self._window_result(res)
 
     def on_speed(self, m: SpeedMeasurement) -> MeasurementResult:
         """A window speed (see the class docstring for timing, alignment and rejection rules); taken in

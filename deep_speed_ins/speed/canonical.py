@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.geometry import quat_to_rotmat
+
 __all__ = ["canonicalize", "derotate", "end_frame_rotations", "tilt_rotation"]
 
 F32 = NDArray[np.float32]
@@ -56,26 +58,6 @@ def _quat_exp(phi: F64) -> F64:
     return np.stack([w, half_sinc * phi[0], half_sinc * phi[1], half_sinc * phi[2]])
 
 
-def _quat_to_matrix(q: F64) -> F64:
-    """Rotation matrices ``(..., 3, 3)`` of component-major quaternions ``(4, ...)``."""
-    w, x, y, z = q
-    r = np.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return r.reshape(*q.shape[1:], 3, 3)
-
-
 def end_frame_rotations(gyro_rad_s: NDArray[np.floating], dt_s: float) -> F64:
     """``M`` ``(B, N, 3, 3)``: sample ``k``'s device frame into the end frame (module docstring).
 
@@ -93,7 +75,7 @@ def end_frame_rotations(gyro_rad_s: NDArray[np.floating], dt_s: float) -> F64:
         prod[:, :, : n - 1 - span] = _quat_mul(prod[:, :, span : n - 1], prod[:, :, : n - 1 - span])
         span *= 2
     prod /= np.sqrt(np.sum(prod * prod, axis=0))
-    return _quat_to_matrix(prod)
+    return quat_to_rotmat(np.moveaxis(prod, 0, -1))  # component-major (4, ...) -> (..., 3, 3)
 
 
 def _apply(m: F64, v: F64) -> F64:
