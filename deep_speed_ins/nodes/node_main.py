@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -128,6 +129,20 @@ def run_node(
     spin_nodes([node], num_threads=num_threads)
 
 
+SIGNAL_SHUTDOWN_WAIT_S = 2.0
+"""How long :func:`spin_nodes` waits, after the executor raised, for a signal's context shutdown."""
+
+
+def _context_goes_down(nodes: Sequence[Node], wait_s: float) -> bool:
+    """True once the context of any of ``nodes`` is shut down, polled for up to ``wait_s``."""
+    deadline = time.monotonic() + wait_s
+    while all(node.context.ok() for node in nodes):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def spin_nodes(nodes: Sequence[Node], *, num_threads: int) -> None:
     """Spin ``nodes`` on one executor of ``num_threads`` threads until Ctrl-C, SIGTERM or shutdown,
     then destroy them and shut rclpy down (returns normally in each of those cases)."""
@@ -149,7 +164,10 @@ def spin_nodes(nodes: Sequence[Node], *, num_threads: int) -> None:
         # the executor's ``context.ok()`` check and its next wait set, rclpy raises RCLError ("failed to
         # initialize wait set: the given context is not valid") instead of ExternalShutdownException.
         # Seen under load with SIGTERM (exit status 1 and a traceback); it is a shutdown all the same.
-        if all(node.context.ok() for node in nodes):
+        # The Ctrl-C can also land inside ``take_message`` while it builds the Python message: pybind11
+        # then raises RuntimeError ("Unable to convert call argument '0' to Python object") before
+        # rclpy's signal thread has shut the context down, so give that shutdown a moment to arrive.
+        if not _context_goes_down(nodes, SIGNAL_SHUTDOWN_WAIT_S):
             raise
     finally:
         executor.shutdown(timeout_sec=1.0)
