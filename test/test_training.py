@@ -16,19 +16,21 @@ from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.geometry import quat_from_euler_rpy, quat_to_rotmat
 from deep_speed_ins.metrics import coverage, fit_variance_scale, regression_summary, rmse
 from deep_speed_ins.sim.simulator import simulate
+from deep_speed_ins.speed.cross_validation import (
+    cross_validate,
+    random_window_folds,
+    sequence_folds,
+    summarize,
+)
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.training import (
     TrainConfig,
     augment_windows,
     compute_normalization,
-    cross_validate,
     random_rotations,
-    random_window_folds,
-    run_training,
-    sequence_folds,
-    summarize,
     train_model,
 )
+from deep_speed_ins.speed.training_report import run_training
 
 SMALL = {"width": 16, "depth": 3, "hidden": 16}
 WIN = WindowingConfig(hop_s=0.2)

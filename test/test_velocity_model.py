@@ -33,7 +33,8 @@ from deep_speed_ins.speed.model_file import (
     save_model,
 )
 from deep_speed_ins.speed.network import SpeedOutput, VelocityNet, VelocityNetConfig
-from deep_speed_ins.speed.training import TrainConfig, predict, random_rotations, train_model
+from deep_speed_ins.speed.predictions import predict
+from deep_speed_ins.speed.training import TrainConfig, random_rotations, train_model
 from deep_speed_ins.units import NS_PER_S
 
 WIN = WindowingConfig(hop_s=0.5)

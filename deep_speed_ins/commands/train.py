@@ -151,7 +151,8 @@ def _command_line() -> str:
 def run(args: argparse.Namespace) -> int:
     """Run ``train``; returns the process exit status."""
     from deep_speed_ins.data.datasets import WindowingConfig  # noqa: PLC0415
-    from deep_speed_ins.speed.training import TrainConfig, run_training  # noqa: PLC0415
+    from deep_speed_ins.speed.training import TrainConfig  # noqa: PLC0415
+    from deep_speed_ins.speed.training_report import run_training  # noqa: PLC0415
 
     start = time.perf_counter()
 

@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.layout import CORE_DIM, ErrorState
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.units import NS_PER_S
+from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS, NS_PER_S
 
 __all__ = ["EkfConfig", "SpeedMode"]
 
@@ -103,7 +103,7 @@ class EkfConfig:
     gravity_mps2: float = 9.81
     rate_hz: float = 100.0
     speed_mode: SpeedMode = SpeedMode.CNN  # a string ("cnn", ...) is accepted and converted
-    constant_speed_mps: float = 0.75
+    constant_speed_mps: float = CONSTANT_PSEUDO_SPEED_MPS
     constant_speed_sigma_mps: float = 0.5
     window_s: float = 2.0
     clone_interval_s: float = 0.5

@@ -7,9 +7,9 @@ from dataclasses import dataclass, fields
 
 from deep_speed_ins.data.datasets import WindowingConfig
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS
 
 __all__ = [
-    "CONSTANT_BASELINE_MPS",
     "EXTRA_PATH_MODES",
     "ORACLE_SIGMA_MPS",
     "PATH_MODES",
@@ -17,7 +17,6 @@ __all__ = [
     "EvalConfig",
 ]
 
-CONSTANT_BASELINE_MPS = 0.75
 ORACLE_SIGMA_MPS = 0.1
 PATH_MODES: tuple[str, ...] = ("none", "constant", "cnn")
 EXTRA_PATH_MODES: tuple[str, ...] = ("ins_only", "cnn_no_gate", "oracle")
@@ -64,7 +63,7 @@ class EvalConfig:
     align_distance_m: float = 10.0
     max_path_s: float | None = None
     initial_yaw_sigma_rad: float = 0.1
-    constant_speed_mps: float = CONSTANT_BASELINE_MPS
+    constant_speed_mps: float = CONSTANT_PSEUDO_SPEED_MPS
     oracle_sigma_mps: float = ORACLE_SIGMA_MPS
     ground_truth: str = "arkit"
     max_truth_gap_s: float = 0.2

@@ -3,7 +3,7 @@
 Models. Without cross-validation one model file is used for every sequence, and each sequence is flagged
 ``in_sample`` when the model's metadata lists it among its training sequences. With
 :func:`prepare_fold_models` (``--cross-validate``), one model per leave-sequences-out fold
-(:func:`deep_speed_ins.speed.training.sequence_folds`) is trained like the shipped model's cross-validation
+(:func:`deep_speed_ins.speed.cross_validation.sequence_folds`) is trained like the shipped model's cross-validation
 (the same :class:`~deep_speed_ins.speed.training.TrainConfig`, windows at hop 0.2 s, early stopping on
 held-out training sequences, per-fold variance scale) and cached under ``fold_cache_dir`` keyed by the
 fold's sequences and the training configuration; each sequence is evaluated only with the model of the
@@ -81,7 +81,7 @@ def fold_key(
 
 def _val_sequences(names: Sequence[str], seed: int) -> list[str]:
     """Held-out training sequences for early stopping, as :func:`training.cross_validate` picks them."""
-    from deep_speed_ins.speed.training import sequence_folds  # noqa: PLC0415
+    from deep_speed_ins.speed.cross_validation import sequence_folds  # noqa: PLC0415
 
     if len(names) < 3:
         return []
@@ -101,13 +101,14 @@ def prepare_fold_models(
 ) -> list[FoldModel]:
     """Train (or reuse from ``cache_dir``) one model per leave-sequences-out fold of ``data``.
 
-    Folds: :func:`deep_speed_ins.speed.training.sequence_folds` (sorted names dealt round-robin). Fold ``k``
+    Folds: :func:`deep_speed_ins.speed.cross_validation.sequence_folds` (sorted names dealt round-robin). Fold ``k``
     trains with seed ``seed + 1000 k`` and stops early on held-out training sequences (seed
     ``seed + k``), its variance scale fitted there, exactly like the LSO cross-validation of
-    :func:`deep_speed_ins.speed.training.cross_validate` that the shipped model's card reports.
+    :func:`deep_speed_ins.speed.cross_validation.cross_validate` that the shipped model's card reports.
     """
+    from deep_speed_ins.speed.cross_validation import random_window_folds, sequence_folds  # noqa: PLC0415
     from deep_speed_ins.speed.model_file import save_model  # noqa: PLC0415
-    from deep_speed_ins.speed.training import random_window_folds, sequence_folds, train_model  # noqa: PLC0415
+    from deep_speed_ins.speed.training import train_model  # noqa: PLC0415
 
     names = data.sequence_names()
     groups = sequence_folds(names, folds)

@@ -72,7 +72,6 @@ from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import (
-    CONSTANT_BASELINE_MPS,
     EXTRA_PATH_MODES,
     PATH_MODES,
     VELOCITY_PATH_MODE,
@@ -98,7 +97,7 @@ from deep_speed_ins.metrics import (
 from deep_speed_ins.pipeline.config import ekf_config_for_stream
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
 from deep_speed_ins.pipeline.speed import SpeedPipeline
-from deep_speed_ins.units import NS_PER_S
+from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS, NS_PER_S
 
 __all__ = [
     "DeadReckoningResult",
@@ -146,7 +145,7 @@ def speed_metrics(
             "by_mode_n_windows": {},
             "by_mode_const_mps": {},
         }
-    const = np.full(b, CONSTANT_BASELINE_MPS)
+    const = np.full(b, CONSTANT_PSEUDO_SPEED_MPS)
     out: dict[str, Any] = {
         "rmse_mps": rmse(predicted_mps, target_mps),
         "rmse_const_mps": rmse(const, target_mps),

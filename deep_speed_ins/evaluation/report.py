@@ -60,12 +60,12 @@ from typing import Any
 import numpy as np
 
 from deep_speed_ins.evaluation.config import (
-    CONSTANT_BASELINE_MPS,
     EXTRA_PATH_MODES,
     PATH_MODES,
     VELOCITY_PATH_MODE,
 )
 from deep_speed_ins.metrics import coverage, rmse
+from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS
 
 __all__ = ["REPORT_VERSION", "jsonable", "pool_results"]
 
@@ -96,7 +96,7 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
     out: dict[str, Any] = {"n_sequences": len(entries), "n_windows": int(true.size)}
     if true.size:
         out["speed_rmse_mps"] = rmse(pred, true)
-        out["speed_rmse_const_mps"] = rmse(np.full(true.size, CONSTANT_BASELINE_MPS), true)
+        out["speed_rmse_const_mps"] = rmse(np.full(true.size, CONSTANT_PSEUDO_SPEED_MPS), true)
         out["speed_rmse_mean_mps"] = rmse(means, true)
         out["coverage_1sigma"] = coverage(pred, true, var, 1.0)
         out["coverage_2sigma"] = coverage(pred, true, var, 2.0)
@@ -104,7 +104,7 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
             str(m): {
                 "rmse_mps": rmse(pred[modes == m], true[modes == m]),
                 "rmse_const_mps": rmse(
-                    np.full(int((modes == m).sum()), CONSTANT_BASELINE_MPS), true[modes == m]
+                    np.full(int((modes == m).sum()), CONSTANT_PSEUDO_SPEED_MPS), true[modes == m]
                 ),
                 "coverage_1sigma": coverage(pred[modes == m], true[modes == m], var[modes == m], 1.0),
                 "n": int((modes == m).sum()),

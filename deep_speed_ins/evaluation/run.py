@@ -17,11 +17,12 @@ import numpy as np
 from deep_speed_ins import __version__
 from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH
 from deep_speed_ins.data.datasets import WindowingConfig, concat_window_sets
-from deep_speed_ins.evaluation.config import CONSTANT_BASELINE_MPS, EvalConfig
+from deep_speed_ins.evaluation.config import EvalConfig
 from deep_speed_ins.evaluation.cross_validation import FoldModel, prepare_fold_models
 from deep_speed_ins.evaluation.experiments import evaluate_recording
 from deep_speed_ins.evaluation.recordings import Recording, discover_inputs, load_recording
 from deep_speed_ins.evaluation.report import REPORT_VERSION, jsonable, pool_results
+from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS
 
 __all__ = ["run_evaluation"]
 
@@ -136,7 +137,7 @@ def run_evaluation(
             # which favours the baseline.
             mean_source = "own_sequence"
             mean_speed = (
-                float(np.mean(rec.labelled.speed_mps)) if len(rec.labelled) else CONSTANT_BASELINE_MPS
+                float(np.mean(rec.labelled.speed_mps)) if len(rec.labelled) else CONSTANT_PSEUDO_SPEED_MPS
             )
         entry, arrays = evaluate_recording(
             rec, model, config, mean_baseline_mps=mean_speed, plot=plotter, log=log

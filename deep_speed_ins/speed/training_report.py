@@ -1,0 +1,242 @@
+"""``train``'s whole job: cross-validate, train the final model, write it and its reports.
+
+:func:`run_training` runs the protocols of :mod:`deep_speed_ins.speed.cross_validation` (and the
+``paper`` network as a baseline), trains the final model on all the data for the median best epoch of
+the leave-sequences-out folds, calibrates its variances on the out-of-fold predictions, and writes the
+model file (:func:`deep_speed_ins.speed.model_file.save_model`) with the metrics in its metadata, the
+metrics JSON, the plots and the out-of-fold predictions.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deep_speed_ins import __version__
+from deep_speed_ins.data.datasets import WindowingConfig, WindowSet
+from deep_speed_ins.metrics import fit_variance_scale
+from deep_speed_ins.speed.cross_validation import CvResult, cross_validate, summarize
+from deep_speed_ins.speed.model_file import save_model
+from deep_speed_ins.speed.predictions import labels_in_g, velocity_variance_scales
+from deep_speed_ins.speed.training import TrainConfig, train_model
+
+__all__ = ["run_training"]
+
+
+def _plot_loss(path: Path, curves: dict[str, list[float]], ylabel: str) -> None:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, values in curves.items():
+        ax.plot(np.arange(1, len(values) + 1), values, label=label)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_scatter(path: Path, data: WindowSet, cv: CvResult, title: str) -> None:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    for m in sorted(set(data.mode.tolist())):
+        sel = data.mode == m
+        ax.scatter(
+            data.speed_mps[sel], cv.predictions.speed_mps[sel], s=2, alpha=0.35, label=f"{m} ({sel.sum()})"
+        )
+    top = float(max(data.speed_mps.max(), cv.predictions.speed_mps.max(), 0.5))
+    ax.plot([0, top], [0, top], "k--", lw=0.8)
+    ax.set_xlabel("true speed [m/s]")
+    ax.set_ylabel("predicted speed [m/s]")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, markerscale=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _save_oof(path: Path, data: WindowSet, cv: CvResult) -> None:
+    """Out-of-fold predictions with window end times and sequence names (for later re-evaluation)."""
+    p = cv.predictions
+    variance = p.variance_mps2 if p.variance_mps2 is not None else np.full(len(data), np.nan)
+    extra: dict[str, Any] = {}
+    if p.velocity_g_mps is not None:
+        extra = {
+            "velocity_g_mps": p.velocity_g_mps,
+            "velocity_g_variance_mps2": p.velocity_g_variance_mps2,
+            "rot_dev_g": p.rot_dev_g,
+            "label_velocity_mps": data.velocity_mps,
+        }
+    np.savez_compressed(
+        path,
+        **extra,
+        t_end_ns=data.t_end_ns,
+        sequence=data.sequence,
+        mode=data.mode,
+        fold=cv.fold,
+        speed_mps=p.speed_mps,
+        variance_mps2=variance,
+        label_speed_mps=data.speed_mps,
+    )
+
+
+def run_training(
+    data: WindowSet,
+    out_model: Path,
+    config: TrainConfig,
+    *,
+    windowing: WindowingConfig,
+    report_dir: Path,
+    protocols: Sequence[str] = ("lso", "random"),
+    lso_folds: int = 5,
+    random_folds: int = 10,
+    paper_baseline: Sequence[str] = ("lso",),
+    paper_config: TrainConfig | None = None,
+    data_description: dict[str, Any] | None = None,
+    command: str = "",
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Cross-validate, train the final model on all of ``data``, write the model file and the reports.
+
+    The final model trains for the median best epoch of the leave-sequences-out folds (or
+    ``config.epochs`` without LSO); its variance scale is fitted on the LSO out-of-fold predictions
+    of the fold models (raw variances), i.e. on sequences those models never saw. Writes
+    ``out_model``, ``report_dir/metrics.json``, ``loss_curve.png`` and ``scatter_<protocol>.png``.
+    ``oof_<protocol>.npz`` keeps the out-of-fold predictions. Returns the metrics dict.
+    """
+    report_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results: dict[str, Any] = {"cross_validation": {}, "paper_baseline": {}}
+    cvs: dict[str, CvResult] = {}
+    for protocol in protocols:
+        folds = lso_folds if protocol == "lso" else random_folds
+        cv = cross_validate(data, protocol, folds, config, log=log)
+        cvs[protocol] = cv
+        _save_oof(report_dir / f"oof_{protocol}.npz", data, cv)
+        results["cross_validation"][protocol] = summarize(data, cv)
+        _plot_scatter(
+            report_dir / f"scatter_{protocol}.png",
+            data,
+            cv,
+            f"{config.architecture}, {protocol} CV, RMSE "
+            f"{results['cross_validation'][protocol]['pooled']['speed']['rmse']:.3f} m/s",
+        )
+        (report_dir / "metrics.json").write_text(json.dumps(results, indent=1))
+    pcfg = paper_config or replace(config, architecture="paper", hyperparameters={})
+    for protocol in paper_baseline:
+        folds = lso_folds if protocol == "lso" else random_folds
+        cv = cross_validate(data, protocol, folds, pcfg, log=log)
+        _save_oof(report_dir / f"oof_paper_{protocol}.npz", data, cv)
+        results["paper_baseline"][protocol] = summarize(data, cv)
+        (report_dir / "metrics.json").write_text(json.dumps(results, indent=1))
+
+    if "lso" in cvs:
+        final_epochs = int(np.median(cvs["lso"].best_epochs))
+        raw = cvs["lso"].predictions
+        assert raw.variance_mps2 is not None or config.architecture == "paper"
+    else:
+        final_epochs = config.epochs
+    final_epochs = max(final_epochs, 1)
+    res = train_model(data, None, config, epochs=final_epochs, desc="final", log=log)
+    variance_scale = 1.0
+    velocity_scales: tuple[float, float] | None = None
+    if "lso" in cvs and config.architecture == "velocity":
+        cv = cvs["lso"]
+        pv = cv.predictions
+        assert pv.velocity_g_variance_mps2 is not None
+        assert pv.rot_dev_g is not None
+        raw_vv = np.empty_like(pv.velocity_g_variance_mps2)
+        for k, (sh, sv) in enumerate(cv.velocity_variance_scales):
+            sel = cv.fold == k
+            raw_vv[sel] = pv.velocity_g_variance_mps2[sel] / np.array([sh, sh, sv])
+        raw_p = replace(pv, velocity_g_variance_mps2=raw_vv)
+        velocity_scales = velocity_variance_scales(raw_p, labels_in_g(data.velocity_mps, pv.rot_dev_g))
+    elif config.architecture == "velocity":
+        velocity_scales = (1.0, 1.0)
+    if "lso" in cvs and config.architecture != "paper":
+        cv = cvs["lso"]
+        raw_var = np.empty(len(data))
+        for k, s in enumerate(cv.variance_scales):
+            sel = cv.fold == k
+            assert cv.predictions.variance_mps2 is not None
+            raw_var[sel] = cv.predictions.variance_mps2[sel] / s
+        variance_scale = fit_variance_scale(cv.predictions.speed_mps, data.speed_mps, raw_var)
+    lso_pooled = results["cross_validation"].get("lso", {}).get("pooled", {})
+    metrics_meta = {
+        "lso_speed_rmse_mps": lso_pooled.get("speed", {}).get("rmse"),
+        "random_speed_rmse_mps": results["cross_validation"]
+        .get("random", {})
+        .get("pooled", {})
+        .get("speed", {})
+        .get("rmse"),
+        "lso_coverage_1sigma": lso_pooled.get("speed", {}).get("coverage_1sigma"),
+        "lso_coverage_2sigma": lso_pooled.get("speed", {}).get("coverage_2sigma"),
+        "baseline_constant_rmse_mps": lso_pooled.get("baseline_constant_rmse"),
+        "baseline_mean_rmse_mps": lso_pooled.get("baseline_mean_rmse"),
+        "paper_lso_speed_rmse_mps": results["paper_baseline"]
+        .get("lso", {})
+        .get("pooled", {})
+        .get("speed", {})
+        .get("rmse"),
+        "variance_rmse_mps": lso_pooled.get("speed", {}).get("rmse"),
+        **({"lso_velocity": lso_pooled["velocity"]} if "velocity" in lso_pooled else {}),
+        "protocol_note": "lso = leave-sequences-out (honest); random = random-window k-fold (optimistic)",
+    }
+    total_wall = time.perf_counter() - t0
+    meta = save_model(
+        out_model,
+        res.model,
+        architecture=config.architecture,
+        hyperparameters=res.hyperparameters,
+        window_s=windowing.window_s,
+        rate_hz=windowing.rate_hz,
+        normalization=res.normalization,
+        storage_dtype="float16",
+        extra_metadata={
+            "variance_scale": variance_scale,
+            **({} if velocity_scales is None else {"velocity_variance_scale": list(velocity_scales)}),
+            "training": {
+                "data": data_description or {},
+                "config": {k: v for k, v in asdict(config).items() if k != "progress"},
+                "windowing": asdict(windowing),
+                "final_epochs": final_epochs,
+                "final_train_wall_s": round(res.wall_s, 1),
+                "total_wall_s": round(total_wall, 1),
+                "command": command,
+            },
+            "metrics": metrics_meta,
+        },
+    )
+    results["final"] = {
+        "epochs": final_epochs,
+        "train_loss": res.train_loss,
+        "wall_s": round(res.wall_s, 1),
+        "variance_scale": variance_scale,
+        "velocity_variance_scale": None if velocity_scales is None else list(velocity_scales),
+        "model": str(out_model),
+        "weights_sha256": meta["weights_sha256"],
+        "package_version": __version__,
+        "total_wall_s": round(total_wall, 1),
+    }
+    curves = {"final: train loss (beta-NLL / MSE)": res.train_loss}
+    for protocol, cv in cvs.items():
+        for k, curve in enumerate(cv.val_curves):
+            curves[f"{protocol} fold {k + 1}: val RMSE [m/s]"] = curve
+    _plot_loss(report_dir / "loss_curve.png", curves, "loss / validation RMSE")
+    (report_dir / "metrics.json").write_text(json.dumps(results, indent=1))
+    return results
