@@ -107,7 +107,8 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
         lines += [
             (
                 f"**Protocol: leave-sequences-out.** One model per fold ({len(folds)} folds, "
-                "`speed.cross_validation.sequence_folds`: names sorted, dealt round-robin), trained with the shipped"
+                "`speed.cross_validation.sequence_folds`: names sorted, dealt round-robin), trained with the "
+                "shipped"
             ),
             "model's settings (`models/README.md`: default network, beta-NLL, augmentation, AdamW one-cycle,",
             (

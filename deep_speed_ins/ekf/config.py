@@ -7,13 +7,13 @@ import math
 from dataclasses import dataclass, fields
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.ekf.layout import CORE_DIM, ErrorState
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS, NS_PER_S
 
-__all__ = ["EkfConfig", "SpeedMode"]
+__all__ = ["EkfConfig", "SpeedMode", "as_float_array", "to_ns"]
 
 FloatArray = NDArray[np.float64]
 
@@ -46,6 +46,14 @@ def _finite_positive(name: str, value: float, allow_zero: bool = False) -> None:
         raise ConfigError(
             f"EkfConfig.{name} must be finite and {'>= 0' if allow_zero else '> 0'}, got {value!r}"
         )
+
+
+def as_float_array(name: str, value: ArrayLike, shape: tuple[int, ...]) -> FloatArray:
+    """``value`` as a float64 array of ``shape``; ConfigError naming ``name`` otherwise."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != shape:
+        raise ConfigError(f"{name} must have shape {shape}, got {arr.shape}")
+    return arr
 
 
 def to_ns(seconds: float) -> int:

@@ -38,13 +38,14 @@ applied at that sample. The heavy lifting is in :mod:`deep_speed_ins.ekf.kernels
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.ekf import layout
-from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.config import EkfConfig, SpeedMode, as_float_array
 from deep_speed_ins.ekf.kernels import add_clone, imu_one, imu_run
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.odometry_covariance import estimate_from_state
@@ -55,8 +56,8 @@ from deep_speed_ins.ekf.records import (
     SpeedMeasurement,
     VelocityMeasurement,
 )
-from deep_speed_ins.ekf.rollback import FixEvent, HeldMeasurement, Measurement, RollbackLog, Snapshot
-from deep_speed_ins.ekf.still_init import StillInitializer
+from deep_speed_ins.ekf.rollback import FixEvent, Measurement, RollbackLog, Snapshot, TimeQueue
+from deep_speed_ins.ekf.still_init import StillInitializer, explicit_start
 from deep_speed_ins.ekf.update_kernels import (
     fix_update,
     nullspace_init,
@@ -65,7 +66,6 @@ from deep_speed_ins.ekf.update_kernels import (
     zupt_update,
 )
 from deep_speed_ins.errors import ConfigError
-from deep_speed_ins.geometry import quat_normalize
 
 __all__ = ["InsEkf"]
 
@@ -82,13 +82,6 @@ _SPEED_REASONS = {
 
 _INT64_MIN = int(np.iinfo(np.int64).min)
 _INT64_MAX = int(np.iinfo(np.int64).max)
-
-
-def _as_vec(name: str, value: ArrayLike, shape: tuple[int, ...]) -> FloatArray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != shape:
-        raise ConfigError(f"{name} must have shape {shape}, got {arr.shape}")
-    return arr
 
 
 class InsEkf:
@@ -137,7 +130,7 @@ class InsEkf:
         self._log_t = np.zeros(cap, dtype=np.int64)
         self._log_u = np.zeros((cap, 6))
         self._history = RollbackLog()
-        self._pending: list[HeldMeasurement] = []
+        self._pending: TimeQueue[Measurement] = TimeQueue()
         self._host_counts = dict.fromkeys(layout.HOST_COUNTER_NAMES, 0)
         self._initialized = False
         self._still_init = StillInitializer(self._cfg)
@@ -281,25 +274,16 @@ class InsEkf:
     ) -> None:
         """Start from a given state at ``t_ns``; biases default to zero, ``covariance`` (15, 15) to
         :meth:`EkfConfig.initial_covariance`. Clears the history (clones, snapshots, pending)."""
-        p = _as_vec("position_m", position_m, (3,))
-        v = _as_vec("velocity_mps", velocity_mps, (3,))
-        q = _as_vec("orientation_wxyz", orientation_wxyz, (4,))
-        ba = np.zeros(3) if accel_bias_mps2 is None else _as_vec("accel_bias_mps2", accel_bias_mps2, (3,))
-        bg = np.zeros(3) if gyro_bias_rad_s is None else _as_vec("gyro_bias_rad_s", gyro_bias_rad_s, (3,))
-        P0 = (
-            self._cfg.initial_covariance()
-            if covariance is None
-            else _as_vec("covariance", covariance, (layout.CORE_DIM, layout.CORE_DIM))
+        start = explicit_start(
+            position_m,
+            velocity_mps,
+            orientation_wxyz,
+            accel_bias_mps2,
+            gyro_bias_rad_s,
+            self._cfg.initial_covariance() if covariance is None else covariance,
         )
-        if not all(np.all(np.isfinite(a)) for a in (p, v, q, ba, bg, P0)):
-            raise ConfigError("initialize: every value must be finite")
-        if np.linalg.norm(q) < 0.5:
-            raise ConfigError("initialize: orientation_wxyz must be (close to) a unit quaternion")
-        if not np.allclose(P0, P0.T, atol=1e-12 * max(1.0, float(np.max(np.abs(P0))))):
-            raise ConfigError("initialize: covariance must be symmetric")
-        if np.min(np.linalg.eigvalsh(0.5 * (P0 + P0.T))) <= 0.0:
-            raise ConfigError("initialize: covariance must be positive definite")
-        self._start(int(t_ns), p, v, quat_normalize(q), ba, bg, 0.5 * (P0 + P0.T), None)
+        p, v, q, ba, bg, P0 = start
+        self._start(int(t_ns), p, v, q, ba, bg, P0, None)
 
     def _start(  # noqa: PLR0917
         self,
@@ -333,7 +317,7 @@ class InsEkf:
             istate[layout.ISTATE_STILL_COUNT] = tail.shape[0]
             istate[layout.ISTATE_STILL_IDX] = tail.shape[0] % nstill
         self._history.clear()
-        self._pending = []
+        self._pending.clear()
         self._initialized = True
         self._host_counts["initializations"] += 1
         seq = int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1
@@ -486,7 +470,7 @@ class InsEkf:
             if step_stop:
                 stop_t = _INT64_MIN
             elif live and self._pending:
-                stop_t = min(p.t_apply_ns for p in self._pending)
+                stop_t = self._pending.first_t_ns()
             else:
                 stop_t = _INT64_MAX
             i_next = int(
@@ -580,44 +564,18 @@ class InsEkf:
         """Roll back to the newest snapshot at or before ``target_seq``, replay up to that sample and
         the measurements already applied there, apply ``event``, replay the rest."""
         snap = self._history.latest_at_or_before(target_seq)
-        events = self._history.events
         self._fstate[:] = snap.fstate
         self._istate[:] = snap.istate
         if self._record is not None:
             self._record.truncate(snap.seq - self._record_seq0 + 1)
         newest = int(self._arrivals[layout.ARRIVAL_LOG_SEQ]) - 1
-        ev_i = self._history.first_event_at_or_after(snap.seq)
-        cur = snap.seq
-        result: MeasurementResult | None = None
-        while True:
-            while ev_i < len(events) and events[ev_i][0] == cur:
-                self._apply_event(events[ev_i][1])
-                ev_i += 1
-            if cur == target_seq and result is None:
-                result = self._apply_event(event)
-                events.insert(ev_i, (cur, event))
-                ev_i += 1
-            if cur >= newest:
-                break
-            nxt = events[ev_i][0] if ev_i < len(events) else newest
-            if result is None:
-                nxt = min(nxt, target_seq)
-            nxt = min(nxt, newest)
-            self._replay_samples(cur + 1, nxt)
-            cur = nxt
+        result = self._history.insert_and_replay(
+            snap, target_seq, newest, event, apply=self._apply_event, replay_samples=self._replay_samples
+        )
         replayed = newest - snap.seq
         self._host_counts["rollbacks"] += 1
         self._host_counts["replayed_samples"] += replayed
-        assert result is not None
-        return MeasurementResult(
-            accepted=result.accepted,
-            reason=result.reason,
-            nis=result.nis,
-            innovation=result.innovation,
-            dof=result.dof,
-            t_applied_ns=result.t_applied_ns,
-            replayed_samples=replayed,
-        )
+        return dataclasses.replace(result, replayed_samples=replayed)
 
     def _apply_and_log(self, event: Measurement) -> MeasurementResult:
         """Apply ``event`` at the newest sample and log it (a rollback replays it in order)."""
@@ -628,23 +586,18 @@ class InsEkf:
     def _hold_until_due(self, t_apply_ns: int, event: Measurement, kind: str) -> MeasurementResult:
         """Hold a measurement for the future until the IMU reaches ``t_apply_ns``; it is applied inside
         that sample's step (:meth:`_apply_due`), before the caller sees the sample's state. The odometry
-        pipeline never relies on this: it holds speeds itself so that the odometry of the sample at
-        ``t_end`` is taken before the speed (``deep_speed_ins.pipeline.odometry._HeldSpeed``)."""
+        pipeline holds speeds in a :class:`~deep_speed_ins.ekf.rollback.TimeQueue` of its own, so that
+        the odometry of the sample at ``t_end`` is taken before the speed is applied."""
         if len(self._pending) >= self._cfg.max_pending:
             self._host_counts[f"{kind}_pending_overflow"] += 1
             return MeasurementResult(False, "pending_overflow")
-        self._pending.append(HeldMeasurement(t_apply_ns, event))
+        self._pending.push(t_apply_ns, event)
         self._host_counts[f"{kind}_held"] += 1
         return MeasurementResult(False, "held_until_imu_reaches_it", pending=True)
 
     def _apply_due(self) -> None:
-        t = int(self._istate[layout.ISTATE_TIME_NS])
-        due = [p for p in self._pending if p.t_apply_ns <= t]
-        if not due:
-            return
-        self._pending = [p for p in self._pending if p.t_apply_ns > t]
-        for p in due:
-            self._apply_and_log(p.event)
+        for event in self._pending.pop_due(int(self._istate[layout.ISTATE_TIME_NS])):
+            self._apply_and_log(event)
 
     # ---- speed ----
 
@@ -794,8 +747,8 @@ class InsEkf:
         """A navigation-frame position (3,) with covariance (3, 3) at ``t_ns``; applied after the first
         IMU sample at or after ``t_ns`` (held when in the future, rolled back when in the past)."""
         self._host_counts["fix_in"] += 1
-        z = _as_vec("position_m", position_m, (3,)).copy()
-        R = _as_vec("covariance_m2", covariance_m2, (3, 3)).copy()
+        z = as_float_array("position_m", position_m, (3,)).copy()
+        R = as_float_array("covariance_m2", covariance_m2, (3, 3)).copy()
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
             self._host_counts["fix_rejected_non_finite"] += 1
             return MeasurementResult(False, "non_finite")

@@ -1,4 +1,5 @@
-"""The EKF's still initialisation: attitude and gyro bias from the first still interval."""
+"""How the EKF gets its first state: from the first still interval (:class:`StillInitializer`: attitude
+and gyro bias), or given explicitly (:func:`explicit_start`, validated)."""
 
 from __future__ import annotations
 
@@ -6,17 +7,46 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from deep_speed_ins.ekf.config import EkfConfig, to_ns
-from deep_speed_ins.ekf.layout import ErrorState
-from deep_speed_ins.geometry import quat_from_euler_rpy, roll_pitch_from_accel
+from deep_speed_ins.ekf.config import EkfConfig, as_float_array, to_ns
+from deep_speed_ins.ekf.layout import CORE_DIM, ErrorState
+from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.geometry import quat_from_euler_rpy, quat_normalize, roll_pitch_from_accel
 
-__all__ = ["StillInitializer", "StillStart"]
+__all__ = ["StillInitializer", "StillStart", "explicit_start"]
 
 FloatArray = NDArray[np.float64]
 
 _INT64_MIN = int(np.iinfo(np.int64).min)
+
+
+def explicit_start(  # noqa: PLR0917 - InsEkf.initialize's arguments, in its order
+    position_m: ArrayLike,
+    velocity_mps: ArrayLike,
+    orientation_wxyz: ArrayLike,
+    accel_bias_mps2: ArrayLike | None,
+    gyro_bias_rad_s: ArrayLike | None,
+    covariance: ArrayLike,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``(p, v, q_nb, ba, bg, P0)`` of :meth:`~deep_speed_ins.ekf.filter.InsEkf.initialize`: biases
+    default to zero, ``q`` is normalised and ``P0`` (15, 15) symmetrised; ConfigError unless every
+    value is finite, ``q`` (close to) a unit quaternion and ``P0`` symmetric positive definite."""
+    p = as_float_array("position_m", position_m, (3,))
+    v = as_float_array("velocity_mps", velocity_mps, (3,))
+    q = as_float_array("orientation_wxyz", orientation_wxyz, (4,))
+    ba = np.zeros(3) if accel_bias_mps2 is None else as_float_array("accel_bias_mps2", accel_bias_mps2, (3,))
+    bg = np.zeros(3) if gyro_bias_rad_s is None else as_float_array("gyro_bias_rad_s", gyro_bias_rad_s, (3,))
+    P0 = as_float_array("covariance", covariance, (CORE_DIM, CORE_DIM))
+    if not all(np.all(np.isfinite(a)) for a in (p, v, q, ba, bg, P0)):
+        raise ConfigError("initialize: every value must be finite")
+    if np.linalg.norm(q) < 0.5:
+        raise ConfigError("initialize: orientation_wxyz must be (close to) a unit quaternion")
+    if not np.allclose(P0, P0.T, atol=1e-12 * max(1.0, float(np.max(np.abs(P0))))):
+        raise ConfigError("initialize: covariance must be symmetric")
+    if np.min(np.linalg.eigvalsh(0.5 * (P0 + P0.T))) <= 0.0:
+        raise ConfigError("initialize: covariance must be positive definite")
+    return p, v, quat_normalize(q), ba, bg, 0.5 * (P0 + P0.T)
 
 
 @dataclass(frozen=True, eq=False)

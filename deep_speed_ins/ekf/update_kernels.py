@@ -669,37 +669,44 @@ def speed_update(
             out[0] = nis_prior[0]
     else:
         res = _update_oc(fstate, istate, fparams, iparams, cols, Hs, r, R, m, gate, kind, out)
-    return _speed_result(istate, fparams, iparams, kind, const, recover, res, m, r, out)
+    applied = COUNTER_CONST_APPLIED if const else COUNTER_SPEED_APPLIED
+    gated = COUNTER_CONST_GATED if const else COUNTER_SPEED_GATED
+    return _window_result(
+        istate, fparams, iparams, applied, gated, kind == KIND_SPEED, recover, res, m, r, out
+    )
 
 
 @jit
-def _speed_result(
+def _window_result(
     istate: IntArray,
     fparams: FloatArray,
     iparams: IntArray,
-    kind: int,
-    const: bool,
+    applied: int,
+    gated: int,
+    gate_run: bool,
     recover: bool,
     res: int,
     m: int,
     r: FloatArray,
     out: FloatArray,
 ) -> int:
-    """Count a speed update's outcome ``res`` (:func:`update_sparse`), fill ``out`` and return its code."""
+    """Count a window update's outcome ``res`` (:func:`update_sparse`) in the counters ``applied`` /
+    ``gated``, fill ``out`` and return its ``SPEED_*`` code; with ``gate_run`` (the CNN speeds and the
+    velocities) also keep the run of gated updates and count a gate recovery."""
     tc = iparams[IPARAM_OFF_COUNTERS]
     out[1] = m
     for a in range(m):
         out[2 + a] = r[a]
     if res == 1:
-        istate[tc + (COUNTER_CONST_APPLIED if const else COUNTER_SPEED_APPLIED)] += 1
-        if kind == KIND_SPEED:
+        istate[tc + applied] += 1
+        if gate_run:
             istate[ISTATE_SPEED_GATE_RUN] = 0
             if recover and not out[0] <= fparams[FPARAM_GATE + m]:  # it would have been gated
                 istate[tc + COUNTER_SPEED_RECOVERIES] += 1
         return SPEED_APPLIED
     if res == 0:
-        istate[tc + (COUNTER_CONST_GATED if const else COUNTER_SPEED_GATED)] += 1
-        if kind == KIND_SPEED:
+        istate[tc + gated] += 1
+        if gate_run:
             istate[ISTATE_SPEED_GATE_RUN] += 1
         return SPEED_GATED
     return SPEED_ILL
@@ -785,17 +792,5 @@ def velocity_update(
     if recover:
         gate = math.inf
     res = _update_oc(fstate, istate, fparams, iparams, cols, Hs, r, R, 3, gate, KIND_VELOCITY, out)
-    out[1] = 3
-    for a in range(3):
-        out[2 + a] = r[a]
-    if res == 1:
-        istate[tc + COUNTER_VELOCITY_APPLIED] += 1
-        istate[ISTATE_SPEED_GATE_RUN] = 0
-        if recover and not out[0] <= fparams[FPARAM_GATE + 3]:
-            istate[tc + COUNTER_SPEED_RECOVERIES] += 1
-        return SPEED_APPLIED
-    if res == 0:
-        istate[tc + COUNTER_VELOCITY_GATED] += 1
-        istate[ISTATE_SPEED_GATE_RUN] += 1
-        return SPEED_GATED
-    return SPEED_ILL
+    applied, gated = COUNTER_VELOCITY_APPLIED, COUNTER_VELOCITY_GATED
+    return _window_result(istate, fparams, iparams, applied, gated, True, recover, res, 3, r, out)

@@ -3,11 +3,11 @@
 Models. Without cross-validation one model file is used for every sequence, and each sequence is flagged
 ``in_sample`` when the model's metadata lists it among its training sequences. With
 :func:`prepare_fold_models` (``--cross-validate``), one model per leave-sequences-out fold
-(:func:`deep_speed_ins.speed.cross_validation.sequence_folds`) is trained like the shipped model's cross-validation
-(the same :class:`~deep_speed_ins.speed.training.TrainConfig`, windows at hop 0.2 s, early stopping on
-held-out training sequences, per-fold variance scale) and cached under ``fold_cache_dir`` keyed by the
-fold's sequences and the training configuration; each sequence is evaluated only with the model of the
-fold that held it out.
+(:func:`deep_speed_ins.speed.cross_validation.sequence_folds`) is trained like the shipped model's
+cross-validation (the same :class:`~deep_speed_ins.speed.training.TrainConfig`, windows at hop
+0.2 s, early stopping on held-out training sequences, per-fold variance scale) and cached under
+``fold_cache_dir`` keyed by the fold's sequences and the training configuration; each sequence is
+evaluated only with the model of the fold that held it out.
 
 Any architecture of :class:`~deep_speed_ins.speed.training.TrainConfig` can be trained so, the
 ``velocity`` one included (its data then needs velocity labels, which the ADVIO/Aalto loaders attach
@@ -101,9 +101,9 @@ def prepare_fold_models(
 ) -> list[FoldModel]:
     """Train (or reuse from ``cache_dir``) one model per leave-sequences-out fold of ``data``.
 
-    Folds: :func:`deep_speed_ins.speed.cross_validation.sequence_folds` (sorted names dealt round-robin). Fold ``k``
-    trains with seed ``seed + 1000 k`` and stops early on held-out training sequences (seed
-    ``seed + k``), its variance scale fitted there, exactly like the LSO cross-validation of
+    Folds: :func:`deep_speed_ins.speed.cross_validation.sequence_folds` (sorted names dealt
+    round-robin). Fold ``k`` trains with seed ``seed + 1000 k`` and stops early on held-out training
+    sequences (seed ``seed + k``), its variance scale fitted there, exactly like the LSO cross-validation of
     :func:`deep_speed_ins.speed.cross_validation.cross_validate` that the shipped model's card reports.
     """
     from deep_speed_ins.speed.cross_validation import random_window_folds, sequence_folds  # noqa: PLC0415

@@ -12,7 +12,7 @@ Speed timing (the latency model)
     A speed for the window ending at ``t_end`` is applied right after the IMU grid sample at ``t_end``
     has been processed and its odometry taken (the EKF's ordering rule). A speed that arrives before the
     filter has reached ``t_end`` (offline replay pushes a chunk's speeds before processing the chunk) is
-    held by the pipeline until then (not by the filter: see ``_HeldSpeed``); one that arrives later
+    held by the pipeline until then (not by the filter: see ``_held_speeds``); one that arrives later
     (live: after inference) is applied by the filter's rollback, which gives the state of applying it
     on time. Odometry already produced is not changed. So offline replay equals a live run with zero
     inference latency, and a live run differs from it only in the odometry published between ``t_end``
@@ -57,7 +57,6 @@ Not thread-safe; call it from one thread (or one single-threaded executor).
 
 from __future__ import annotations
 
-import bisect
 import collections
 import math
 from collections.abc import Sequence
@@ -77,6 +76,7 @@ from deep_speed_ins.ekf.records import (
     SpeedMeasurement,
     VelocityMeasurement,
 )
+from deep_speed_ins.ekf.rollback import TimeQueue
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.epochs import epoch_breaks
@@ -209,26 +209,6 @@ def odometry_from_states(
     )
 
 
-@dataclass(frozen=True)
-class _HeldSpeed:
-    """A speed that arrived before the filter reached its window end ``t_end_ns``.
-
-    The pipeline holds such speeds itself rather than giving them to
-    :meth:`~deep_speed_ins.ekf.filter.InsEkf.on_speed`, which would hold them too (``InsEkf._pending``):
-    the filter applies a held measurement inside the IMU step that reaches it, before the caller can
-    read that sample's state, whereas the pipeline's latency model takes the odometry row of the sample
-    at ``t_end`` first and applies the speed after it (module docstring). The pipeline's hold also knows
-    the clock epochs (held speeds of an old epoch are dropped at a backward jump) and bounds the batch
-    runs (:meth:`OdometryPipeline._batch_run_end`). So the filter's own hold is never used by the
-    pipeline (every speed it passes on ends at or before the filter's newest sample); it serves callers
-    that drive :class:`~deep_speed_ins.ekf.filter.InsEkf` directly, and a position fix pushed ahead of
-    the IMU (:meth:`OdometryPipeline.push_fix`).
-    """
-
-    t_end_ns: int
-    measurement: SpeedMeasurement | VelocityMeasurement
-
-
 class OdometryPipeline(BodyFrameInput):
     """IMU and speeds -> InsEkf -> odometry, with the cnn fallback and clock resets (module docstring).
 
@@ -320,7 +300,12 @@ class OdometryPipeline(BodyFrameInput):
         self._window_ns = stream_config.window_ns
         self._reset_ns = stream_config.backward_jump_reset_ns
         self._max_held = max_held
-        self._held_speeds: list[_HeldSpeed] = []
+        # Speeds ahead of the filter, held here and not by InsEkf (which would hold them too): the
+        # filter applies a held measurement inside the IMU step that reaches it, before the caller can
+        # read that sample's state, whereas this pipeline takes the odometry row of the sample at
+        # t_end first and applies the speed after it (module docstring). This hold also knows the
+        # clock epochs (a backward jump drops it) and bounds the batch runs (_batch_run_end).
+        self._held_speeds: TimeQueue[SpeedMeasurement | VelocityMeasurement] = TimeQueue()
         self._events: collections.deque[PipelineEvent] = collections.deque(maxlen=max_events)
         self._t_last = -1  # newest processed grid instant (-1: none in this epoch)
         self._jump_from_ns: int | None = None  # a backward jump was pushed: reset at the next sample
@@ -491,9 +476,9 @@ class OdometryPipeline(BodyFrameInput):
         self._speed_ends.add(t_end)
         if t_end > self._t_last:
             if len(self._held_speeds) >= self._max_held:
-                self._held_speeds.pop(0)
+                self._held_speeds.drop_first()
                 self._counts["speeds_dropped_overflow"] += 1
-            bisect.insort(self._held_speeds, _HeldSpeed(t_end, measurement), key=lambda h: h.t_end_ns)
+            self._held_speeds.push(t_end, measurement)
             self._counts["speeds_held"] += 1
             return MeasurementResult(False, "held_until_imu_reaches_it", pending=True)
         return self._apply_speed(measurement, self._t_last)
@@ -592,7 +577,7 @@ class OdometryPipeline(BodyFrameInput):
             end = min(end, i + int(np.searchsorted(t_ns[i:end], ref + self._timeout_ns, side="right")))
         if self._held_speeds:
             # Held speeds are applied after the first sample at or after their window end: stop there.
-            first_end = self._held_speeds[0].t_end_ns
+            first_end = self._held_speeds.first_t_ns()
             end = min(end, i + int(np.searchsorted(t_ns[i:end], first_end, side="left")) + 1)
         return end
 
@@ -631,8 +616,8 @@ class OdometryPipeline(BodyFrameInput):
             covs[k : k + m] = p[idx]
             rows[k : k + m] = i + idx
             k += m
-        while self._held_speeds and self._held_speeds[0].t_end_ns <= t_last:
-            self._apply_speed(self._held_speeds.pop(0).measurement, t_last)
+        for held in self._held_speeds.pop_due(t_last):
+            self._apply_speed(held, t_last)
         return k
 
     def process(self) -> OdometryBatch:
@@ -690,8 +675,8 @@ class OdometryPipeline(BodyFrameInput):
             if not ekf.initialized:
                 # A window ending before the filter starts: offered now, refused as not initialised
                 # (held on, it would reach the filter at its start and be refused as too late).
-                while self._held_speeds and self._held_speeds[0].t_end_ns <= t:
-                    self._apply_speed(self._held_speeds.pop(0).measurement, t)
+                for held in self._held_speeds.pop_due(t):
+                    self._apply_speed(held, t)
                 continue
             if not was_initialized:
                 self._events.append(PipelineEvent(t, "initialized", "still interval found"))
@@ -705,8 +690,8 @@ class OdometryPipeline(BodyFrameInput):
                     covs[k] = ekf.covariance()
                     rows[k] = i
                     k += 1
-            while self._held_speeds and self._held_speeds[0].t_end_ns <= t:
-                self._apply_speed(self._held_speeds.pop(0).measurement, t)
+            for held in self._held_speeds.pop_due(t):
+                self._apply_speed(held, t)
         self._counts["samples"] += n
         states, covs, idx = states[:k], covs[:k], rows[:k]
         finite = np.isfinite(states).all(axis=1) & np.isfinite(covs).all(axis=(1, 2))

@@ -193,18 +193,17 @@ class PaperSpeedNet(nn.Module):
         return SpeedOutput(speed, None, None, None, None, None)
 
 
-class DefaultSpeedNet(nn.Module):
-    """Lean probabilistic speed CNN; input ``(B, N, 6)``, six outputs (see module docstring)."""
+class _ConvTrunk(nn.Module):
+    """The trunk of ``default`` and ``velocity`` (module docstring): fixed input scaling plus the two
+    norm channels, ``depth`` strided Conv1d + ReLU blocks, mean and max pooling over time, one hidden
+    Linear + ReLU. :meth:`hidden_features` maps windows ``(B, N, 6)`` to ``(B, hidden)``."""
 
     input_scale: torch.Tensor  # (1, 6, 1) buffers, saved with the weights
     norm_mean: torch.Tensor  # (1, 2, 1)
     norm_std: torch.Tensor  # (1, 2, 1)
 
-    def __init__(self, config: DefaultSpeedNetConfig | None = None) -> None:
+    def __init__(self, width: int, depth: int, kernel: int, hidden: int, norm: Normalization) -> None:
         super().__init__()
-        self.config = config or DefaultSpeedNetConfig()
-        c = self.config
-        norm = c.normalization
         scale = torch.tensor([norm.gyro_scale_rad_s] * 3 + [norm.accel_scale_mps2] * 3)
         self.register_buffer("input_scale", scale.reshape(1, 6, 1).float())
         self.register_buffer(
@@ -217,12 +216,29 @@ class DefaultSpeedNet(nn.Module):
         )
         layers: list[nn.Module] = []
         in_ch = NUM_CHANNELS + 2
-        for _ in range(c.depth):
-            layers.append(nn.Conv1d(in_ch, c.width, kernel_size=c.kernel, stride=2, padding=c.kernel // 2))
+        for _ in range(depth):
+            layers.append(nn.Conv1d(in_ch, width, kernel_size=kernel, stride=2, padding=kernel // 2))
             layers.append(nn.ReLU())
-            in_ch = c.width
+            in_ch = width
         self.features = nn.Sequential(*layers)
-        self.fc1 = nn.Linear(2 * c.width, c.hidden)
+        self.fc1 = nn.Linear(2 * width, hidden)
+
+    def hidden_features(self, x: torch.Tensor) -> torch.Tensor:
+        raw = x.transpose(1, 2)  # (B, 6, N)
+        norms = torch.stack([raw[:, 0:3].norm(dim=1), raw[:, 3:6].norm(dim=1)], dim=1)  # (B, 2, N)
+        h = torch.cat([raw / self.input_scale, (norms - self.norm_mean) / self.norm_std], dim=1)
+        h = self.features(h)
+        h = torch.cat([h.mean(dim=2), h.amax(dim=2)], dim=1)
+        return nnf.relu(self.fc1(h))
+
+
+class DefaultSpeedNet(_ConvTrunk):
+    """Lean probabilistic speed CNN; input ``(B, N, 6)``, six outputs (see module docstring)."""
+
+    def __init__(self, config: DefaultSpeedNetConfig | None = None) -> None:
+        c = config or DefaultSpeedNetConfig()
+        super().__init__(c.width, c.depth, c.kernel, c.hidden, c.normalization)
+        self.config = c
         self.head = nn.Linear(c.hidden, 6)
         # Start the log-variances near a plausible (0.2 m/s)^2 so early NLL gradients are sane.
         with torch.no_grad():
@@ -230,13 +246,7 @@ class DefaultSpeedNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> SpeedOutput:
         _check_input(x, self.config.window_samples)
-        raw = x.transpose(1, 2)  # (B, 6, N)
-        norms = torch.stack([raw[:, 0:3].norm(dim=1), raw[:, 3:6].norm(dim=1)], dim=1)  # (B, 2, N)
-        h = torch.cat([raw / self.input_scale, (norms - self.norm_mean) / self.norm_std], dim=1)
-        h = self.features(h)
-        h = torch.cat([h.mean(dim=2), h.amax(dim=2)], dim=1)
-        h = nnf.relu(self.fc1(h))
-        out = self.head(h)
+        out = self.head(self.hidden_features(x))
         means = nnf.softplus(out[:, 0::2])
         logvars = out[:, 1::2].clamp(LOGVAR_MIN, LOGVAR_MAX)
         return SpeedOutput(means[:, 0], logvars[:, 0], means[:, 1], logvars[:, 1], means[:, 2], logvars[:, 2])
@@ -278,7 +288,7 @@ VELOCITY_OUTPUTS = 11
 """Six speed outputs (as ``default``), the velocity in G (3) and its two log-variances."""
 
 
-class VelocityNet(nn.Module):
+class VelocityNet(_ConvTrunk):
     """Speed and mean-velocity CNN on canonicalised windows (see the module docstring).
 
     :meth:`forward` takes raw windows ``(B, N, 6)`` and canonicalises them
@@ -286,33 +296,10 @@ class VelocityNet(nn.Module):
     :meth:`forward_canonical` takes windows already in ``G`` (training canonicalises once per set).
     """
 
-    input_scale: torch.Tensor
-    norm_mean: torch.Tensor
-    norm_std: torch.Tensor
-
     def __init__(self, config: VelocityNetConfig | None = None) -> None:
-        super().__init__()
-        self.config = config or VelocityNetConfig()
-        c = self.config
-        norm = c.normalization
-        scale = torch.tensor([norm.gyro_scale_rad_s] * 3 + [norm.accel_scale_mps2] * 3)
-        self.register_buffer("input_scale", scale.reshape(1, 6, 1).float())
-        self.register_buffer(
-            "norm_mean",
-            torch.tensor([norm.gyro_norm_mean_rad_s, norm.accel_norm_mean_mps2]).reshape(1, 2, 1).float(),
-        )
-        self.register_buffer(
-            "norm_std",
-            torch.tensor([norm.gyro_norm_std_rad_s, norm.accel_norm_std_mps2]).reshape(1, 2, 1).float(),
-        )
-        layers: list[nn.Module] = []
-        in_ch = NUM_CHANNELS + 2
-        for _ in range(c.depth):
-            layers.append(nn.Conv1d(in_ch, c.width, kernel_size=c.kernel, stride=2, padding=c.kernel // 2))
-            layers.append(nn.ReLU())
-            in_ch = c.width
-        self.features = nn.Sequential(*layers)
-        self.fc1 = nn.Linear(2 * c.width, c.hidden)
+        c = config or VelocityNetConfig()
+        super().__init__(c.width, c.depth, c.kernel, c.hidden, c.normalization)
+        self.config = c
         self.head = nn.Linear(c.hidden, VELOCITY_OUTPUTS)
         with torch.no_grad():
             self.head.bias[1:6:2].fill_(math.log(0.04))
@@ -322,13 +309,7 @@ class VelocityNet(nn.Module):
     def forward_canonical(self, x_g: torch.Tensor) -> SpeedOutput:
         """Outputs for windows ``(B, N, 6)`` already in ``G`` (``rot_dev_g`` None)."""
         _check_input(x_g, self.config.window_samples)
-        raw = x_g.transpose(1, 2)
-        norms = torch.stack([raw[:, 0:3].norm(dim=1), raw[:, 3:6].norm(dim=1)], dim=1)
-        h = torch.cat([raw / self.input_scale, (norms - self.norm_mean) / self.norm_std], dim=1)
-        h = self.features(h)
-        h = torch.cat([h.mean(dim=2), h.amax(dim=2)], dim=1)
-        h = nnf.relu(self.fc1(h))
-        out = self.head(h)
+        out = self.head(self.hidden_features(x_g))
         means = nnf.softplus(out[:, 0:6:2])
         logvars = out[:, 1:6:2].clamp(LOGVAR_MIN, LOGVAR_MAX)
         return SpeedOutput(
