@@ -10,10 +10,12 @@ from typing import Any
 import gtsam
 import numpy as np
 import pytest
+from support.ekf_reference import propagate_nominal
 
 from deep_speed_ins.ekf import smoother_graph
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
+from deep_speed_ins.ekf.kernels import propagate_between_nodes
 from deep_speed_ins.ekf.records import ForwardRecord, SpeedMeasurement
 from deep_speed_ins.ekf.smoother import SmoothedTrajectory, rts_smooth
 from deep_speed_ins.errors import ConfigError
@@ -330,6 +332,46 @@ def test_interpolation_between_nodes_follows_the_imu() -> None:
     assert np.max(np.linalg.norm(out[:, 0:3] - states[:, 0:3], axis=1)) < 2e-3
     assert np.max(np.linalg.norm(out[:, 3:6] - states[:, 3:6], axis=1)) < 2e-2
     np.testing.assert_array_equal(out[nodes], states[nodes])
+
+
+def _reference_chain(x: np.ndarray, t: np.ndarray, imu: np.ndarray, gravity: float) -> np.ndarray:
+    """States (len(t), 16) from ``x`` at ``t[0]`` by :func:`support.ekf_reference.propagate_nominal`."""
+    out = np.empty((t.shape[0], 16))
+    out[0] = x
+    for r in range(1, t.shape[0]):
+        dt = (t[r] - t[r - 1]) * 1e-9
+        out[r] = propagate_nominal(
+            out[r - 1], imu[r - 1, 0:3], imu[r - 1, 3:6], imu[r, 0:3], imu[r, 3:6], dt, gravity
+        )
+    return out
+
+
+def test_between_node_propagation_is_the_reference_mechanization() -> None:
+    """From each node with its own state and biases, the smoother's states up to the next node are the
+    filter's mechanization (:func:`support.ekf_reference.propagate_nominal`) to 1e-12; with the nodes
+    on one such chain nothing is corrected and the smoother's output is the chain."""
+    rng = np.random.default_rng(7)
+    n = 400
+    t = np.cumsum(rng.integers(9_000_000, 11_000_000, size=n)).astype(np.int64)
+    imu = np.concatenate([rng.normal(size=(n, 3)) * 2.0, rng.normal(size=(n, 3)) * 3.0 + [0, 0, 9.8]], axis=1)
+    nodes = np.unique(np.concatenate([[0, 1, 2, n - 1], rng.choice(np.arange(3, n - 1), 12, replace=False)]))
+    gravity = 9.806
+
+    def random_state() -> np.ndarray:
+        q = quat_exp(rng.normal(size=3))
+        return np.concatenate([rng.normal(size=6), q, 0.1 * rng.normal(size=3), 0.01 * rng.normal(size=3)])
+
+    states = np.stack([random_state() for _ in nodes])
+    pred, end = propagate_between_nodes(nodes, states, t, imu, gravity)
+    for j in range(nodes.shape[0] - 1):
+        a, b = int(nodes[j]), int(nodes[j + 1])
+        ref = _reference_chain(states[j], t[a : b + 1], imu[a : b + 1], gravity)
+        np.testing.assert_allclose(pred[a + 1 : b], ref[1:-1, :10], rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(end[j], ref[-1, :10], rtol=0.0, atol=1e-12)
+    chain = _reference_chain(random_state(), t, imu, gravity)
+    out = smoother_graph.interpolate_between_nodes(nodes, chain[nodes], t, imu, gravity)
+    np.testing.assert_allclose(out, chain, rtol=0.0, atol=1e-12)
+    np.testing.assert_array_equal(out[nodes], chain[nodes])
 
 
 def _numeric_jacobians(factor: Any, values: Any, kinds: dict[int, str]) -> list[np.ndarray]:

@@ -17,7 +17,8 @@ back. ``fparams``/``iparams`` hold the configuration and the buffer layout
 Error state (15 + 3 clones): ``[dp, dv, dtheta, dba, dbg, dc_0, ...]`` with the attitude error a
 rotation about the navigation axes, ``q_true = exp(dtheta) ⊗ q``.
 
-Nominal propagation (:func:`_propagate`) is the package's one midpoint mechanisation: the midpoint
+Nominal propagation (:func:`nominal_step`, run by :func:`_propagate` and, from each node of the batch
+smoother, by :func:`propagate_between_nodes`) is the package's one midpoint mechanisation: the midpoint
 step of the test reference ``support.strapdown.strapdown_step`` with the bias-corrected means of two
 consecutive samples and a coning term; ``F`` is its exact Jacobian (tested against the numpy reference
 ``support.ekf_reference`` and finite differences through boxplus). The measurement updates are in
@@ -146,6 +147,8 @@ __all__ = [
     "add_clone",
     "imu_one",
     "imu_run",
+    "nominal_step",
+    "propagate_between_nodes",
     "work_buffer",
 ]
 
@@ -283,6 +286,97 @@ def _m3(wk: FloatArray, k: int) -> FloatArray:
 
 
 @jit
+def nominal_step(
+    x: FloatArray,
+    w0: FloatArray,
+    w1: FloatArray,
+    f0: FloatArray,
+    f1: FloatArray,
+    dt: float,
+    gravity: float,
+    wk: FloatArray,
+) -> None:
+    """The package's one midpoint mechanisation: position, velocity and ``q_nb`` of the nominal core
+    ``x`` (``X_POS`` ... ``X_BG``: the filter's ``fstate`` or one ``(16,)`` state) over ``dt`` between the
+    (gyro, accel) samples ``w0, f0`` and ``w1, f1`` with ``x``'s biases; the biases stay.
+
+    Leaves in ``wk`` what the Jacobian of :func:`_propagate` reads: the bias-corrected rates ``a0``
+    (0:3), ``a1`` (3:6), their mean ``wm`` (6:9), the mean specific force ``f`` (9:12), the half- and
+    full-step rotation vectors ``ph`` (12:15), ``p1`` (15:18), the mid-step specific force in the
+    navigation frame ``fn`` (18:21) and the mid-step attitude ``R(q ⊗ exp(ph))`` (:func:`_m3` 0).
+    """
+    a0 = wk[0:3]
+    a1 = wk[3:6]
+    wm = wk[6:9]
+    f = wk[9:12]
+    for i in range(3):
+        a0[i] = w0[i] - x[X_BG + i]
+        a1[i] = w1[i] - x[X_BG + i]
+        wm[i] = 0.5 * (a0[i] + a1[i])
+        f[i] = 0.5 * (f0[i] + f1[i]) - x[X_BA + i]
+    # rotation vectors of the half and the full step, with the coning terms of a linear rate
+    c12 = dt * dt / 12.0
+    c48 = dt * dt / 48.0
+    ph = wk[12:15]
+    p1 = wk[15:18]
+    ph[0] = 0.5 * dt * wm[0] + c48 * (a0[1] * wm[2] - a0[2] * wm[1])
+    ph[1] = 0.5 * dt * wm[1] + c48 * (a0[2] * wm[0] - a0[0] * wm[2])
+    ph[2] = 0.5 * dt * wm[2] + c48 * (a0[0] * wm[1] - a0[1] * wm[0])
+    p1[0] = dt * wm[0] + c12 * (a0[1] * a1[2] - a0[2] * a1[1])
+    p1[1] = dt * wm[1] + c12 * (a0[2] * a1[0] - a0[0] * a1[2])
+    p1[2] = dt * wm[2] + c12 * (a0[0] * a1[1] - a0[1] * a1[0])
+    qw, qx, qy, qz = x[X_QUAT], x[X_QUAT + 1], x[X_QUAT + 2], x[X_QUAT + 3]
+    hw, hx, hy, hz = qexp(ph[0], ph[1], ph[2])
+    mw, mx, my, mz = qmul(qw, qx, qy, qz, hw, hx, hy, hz)
+    ew, ex, ey, ez = qexp(p1[0], p1[1], p1[2])
+    nw, nx, ny, nz = qmul(qw, qx, qy, qz, ew, ex, ey, ez)
+    nw, nx, ny, nz = qnormalize(nw, nx, ny, nz)
+    rh = _m3(wk, 0)
+    rotmat(mw, mx, my, mz, rh)
+    fn = wk[18:21]
+    for i in range(3):
+        fn[i] = rh[i, 0] * f[0] + rh[i, 1] * f[1] + rh[i, 2] * f[2]
+    acc0 = fn[0]
+    acc1 = fn[1]
+    acc2 = fn[2] - gravity
+    half_dt2 = 0.5 * dt * dt
+    vx, vy, vz = x[X_VEL], x[X_VEL + 1], x[X_VEL + 2]
+    x[X_POS] += vx * dt + half_dt2 * acc0
+    x[X_POS + 1] += vy * dt + half_dt2 * acc1
+    x[X_POS + 2] += vz * dt + half_dt2 * acc2
+    x[X_VEL] = vx + acc0 * dt
+    x[X_VEL + 1] = vy + acc1 * dt
+    x[X_VEL + 2] = vz + acc2 * dt
+    x[X_QUAT], x[X_QUAT + 1], x[X_QUAT + 2], x[X_QUAT + 3] = nw, nx, ny, nz
+
+
+@jit
+def propagate_between_nodes(
+    nodes: IntArray, states: FloatArray, t_ns: IntArray, imu: FloatArray, gravity: float
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`nominal_step` from each node ``j`` (``states[j]``, (m, 16)) with its biases through the
+    samples ``imu`` (n, 6: gyro, accel) at ``t_ns`` (n,) up to node ``j + 1``.
+
+    Returns ``[p, v, q]`` (n, 10) at the rows strictly between nodes (other rows unset) and (m - 1, 10)
+    at each next node, as reached from the node before.
+    """
+    pred = np.empty((t_ns.shape[0], 10))
+    end = np.empty((max(nodes.shape[0] - 1, 0), 10))
+    wk = np.empty(36)
+    x = np.empty(NOMINAL_DIM)
+    for j in range(nodes.shape[0] - 1):
+        x[:] = states[j]
+        a, b = nodes[j], nodes[j + 1]
+        for r in range(a + 1, b + 1):
+            dt = (t_ns[r] - t_ns[r - 1]) * 1e-9
+            nominal_step(x, imu[r - 1, 0:3], imu[r, 0:3], imu[r - 1, 3:6], imu[r, 3:6], dt, gravity, wk)
+            if r < b:
+                pred[r] = x[:10]
+        end[j] = x[:10]
+    return pred, end
+
+
+@jit
 def _propagate(
     fstate: FloatArray,
     istate: IntArray,
@@ -296,55 +390,23 @@ def _propagate(
     record: bool,
     wk: FloatArray,
 ) -> None:
-    """Nominal midpoint step and ``P <- F P F^T + Q`` (clone blocks: ``F P_xc``; ``P_cc`` unchanged).
+    """Nominal midpoint step (:func:`nominal_step`) and ``P <- F P F^T + Q`` (clone blocks: ``F P_xc``;
+    ``P_cc`` unchanged).
 
     ``wk`` (:func:`work_buffer`) holds every temporary, so a step allocates nothing.
     """
+    nominal_step(fstate, w0, w1, f0, f1, dt, fparams[FPARAM_GRAVITY], wk)
     a0 = wk[0:3]
     a1 = wk[3:6]
     wm = wk[6:9]
-    f = wk[9:12]
-    for i in range(3):
-        a0[i] = w0[i] - fstate[X_BG + i]
-        a1[i] = w1[i] - fstate[X_BG + i]
-        wm[i] = 0.5 * (a0[i] + a1[i])
-        f[i] = 0.5 * (f0[i] + f1[i]) - fstate[X_BA + i]
-    # rotation vectors of the half and the full step, with the coning terms of a linear rate
-    c12 = dt * dt / 12.0
-    c48 = dt * dt / 48.0
     ph = wk[12:15]
     p1 = wk[15:18]
-    ph[0] = 0.5 * dt * wm[0] + c48 * (a0[1] * wm[2] - a0[2] * wm[1])
-    ph[1] = 0.5 * dt * wm[1] + c48 * (a0[2] * wm[0] - a0[0] * wm[2])
-    ph[2] = 0.5 * dt * wm[2] + c48 * (a0[0] * wm[1] - a0[1] * wm[0])
-    p1[0] = dt * wm[0] + c12 * (a0[1] * a1[2] - a0[2] * a1[1])
-    p1[1] = dt * wm[1] + c12 * (a0[2] * a1[0] - a0[0] * a1[2])
-    p1[2] = dt * wm[2] + c12 * (a0[0] * a1[1] - a0[1] * a1[0])
-    qw, qx, qy, qz = fstate[X_QUAT], fstate[X_QUAT + 1], fstate[X_QUAT + 2], fstate[X_QUAT + 3]
-    hw, hx, hy, hz = qexp(ph[0], ph[1], ph[2])
-    mw, mx, my, mz = qmul(qw, qx, qy, qz, hw, hx, hy, hz)
-    ew, ex, ey, ez = qexp(p1[0], p1[1], p1[2])
-    nw, nx, ny, nz = qmul(qw, qx, qy, qz, ew, ex, ey, ez)
-    nw, nx, ny, nz = qnormalize(nw, nx, ny, nz)
-    rh = _m3(wk, 0)
-    rotmat(mw, mx, my, mz, rh)
-    r1 = _m3(wk, 1)
-    rotmat(nw, nx, ny, nz, r1)
     fn = wk[18:21]
-    for i in range(3):
-        fn[i] = rh[i, 0] * f[0] + rh[i, 1] * f[1] + rh[i, 2] * f[2]
-    acc0 = fn[0]
-    acc1 = fn[1]
-    acc2 = fn[2] - fparams[FPARAM_GRAVITY]
-    half_dt2 = 0.5 * dt * dt
-    vx, vy, vz = fstate[X_VEL], fstate[X_VEL + 1], fstate[X_VEL + 2]
-    fstate[X_POS] += vx * dt + half_dt2 * acc0
-    fstate[X_POS + 1] += vy * dt + half_dt2 * acc1
-    fstate[X_POS + 2] += vz * dt + half_dt2 * acc2
-    fstate[X_VEL] = vx + acc0 * dt
-    fstate[X_VEL + 1] = vy + acc1 * dt
-    fstate[X_VEL + 2] = vz + acc2 * dt
-    fstate[X_QUAT], fstate[X_QUAT + 1], fstate[X_QUAT + 2], fstate[X_QUAT + 3] = nw, nx, ny, nz
+    rh = _m3(wk, 0)
+    r1 = _m3(wk, 1)
+    rotmat(fstate[X_QUAT], fstate[X_QUAT + 1], fstate[X_QUAT + 2], fstate[X_QUAT + 3], r1)
+    c12 = dt * dt / 12.0
+    c48 = dt * dt / 48.0
 
     # Jacobian blocks (derivation in ekf.propagation_jacobian). d(phi)/d(bg):
     # half step -dt/2 I + [wm - a0]x dt^2/48, full step -dt I - [a0 - a1]x dt^2/12.

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
+from deep_speed_ins.ekf.kernels import propagate_between_nodes
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.records import ForwardPass, SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError
@@ -449,8 +450,8 @@ def interpolate_between_nodes(
     nodes: IntArray, states: FloatArray, t: IntArray, imu: FloatArray, gravity_mps2: float
 ) -> FloatArray:
     """States ``[p, v, q, ba, bg]`` (n, 16) at every step: from each node, the filter's midpoint
-    mechanization (:func:`deep_speed_ins.ekf.filter.propagate_nominal`) with the node's bias through the
-    samples up to the next node, corrected to meet it (module docstring)."""
+    mechanization (:func:`deep_speed_ins.ekf.kernels.propagate_between_nodes`) with the node's bias
+    through the samples up to the next node, corrected to meet it (module docstring)."""
     n = t.shape[0]
     out = np.empty((n, 16))
     out[nodes] = states
@@ -458,33 +459,13 @@ def interpolate_between_nodes(
     length = b - a
     if length.max(initial=0) <= 1:
         return out
-    p = states[:-1, Nominal.POSITION].copy()
-    v = states[:-1, Nominal.VELOCITY].copy()
-    q = states[:-1, Nominal.ORIENTATION].copy()
-    ba = states[:-1, Nominal.ACCEL_BIAS]
-    bg = states[:-1, Nominal.GYRO_BIAS]
-    g = np.array([0.0, 0.0, -gravity_mps2])
-    pred = np.empty((n, 10))  # p, v, q predicted from the node before (rows that are not nodes)
-    end_pred = np.empty((a.shape[0], 10))
-    for s in range(1, int(length.max()) + 1):
-        act = np.flatnonzero(length >= s)
-        r = a[act] + s
-        dt = ((t[r] - t[r - 1]) * 1e-9)[:, None]
-        w0 = imu[r - 1, 0:3] - bg[act]
-        w1 = imu[r, 0:3] - bg[act]
-        wm = 0.5 * (w0 + w1)
-        fm = 0.5 * (imu[r - 1, 3:6] + imu[r, 3:6]) - ba[act]
-        phi_h = 0.5 * dt * wm + np.cross(w0, wm) * dt * dt / 48.0
-        phi_1 = dt * wm + np.cross(w0, w1) * dt * dt / 12.0
-        qa = q[act]
-        acc = np.einsum("nij,nj->ni", quat_to_rotmat(quat_mul(qa, quat_exp(phi_h))), fm) + g
-        p[act] += v[act] * dt + 0.5 * dt * dt * acc
-        v[act] += acc * dt
-        q[act] = quat_normalize(quat_mul(qa, quat_exp(phi_1)))
-        row = np.concatenate([p[act], v[act], q[act]], axis=1)
-        inner = s < length[act]
-        pred[r[inner]] = row[inner]
-        end_pred[act[~inner]] = row[~inner]
+    pred, end_pred = propagate_between_nodes(
+        np.ascontiguousarray(nodes, dtype=np.int64),
+        np.ascontiguousarray(states, dtype=np.float64),
+        np.ascontiguousarray(t, dtype=np.int64),
+        np.ascontiguousarray(imu, dtype=np.float64),
+        float(gravity_mps2),
+    )
     # mismatch at the next node, spread back over the interval
     dp = states[1:, Nominal.POSITION] - end_pred[:, Nominal.POSITION]
     dv = states[1:, Nominal.VELOCITY] - end_pred[:, Nominal.VELOCITY]
