@@ -295,6 +295,8 @@ def nominal_step(
     dt: float,
     gravity: float,
     wk: FloatArray,
+    rh: FloatArray,
+    r1: FloatArray,
 ) -> None:
     """The package's one midpoint mechanisation: position, velocity and ``q_nb`` of the nominal core
     ``x`` (``X_POS`` ... ``X_BG``: the filter's ``fstate`` or one ``(16,)`` state) over ``dt`` between the
@@ -303,7 +305,9 @@ def nominal_step(
     Leaves in ``wk`` what the Jacobian of :func:`_propagate` reads: the bias-corrected rates ``a0``
     (0:3), ``a1`` (3:6), their mean ``wm`` (6:9), the mean specific force ``f`` (9:12), the half- and
     full-step rotation vectors ``ph`` (12:15), ``p1`` (15:18), the mid-step specific force in the
-    navigation frame ``fn`` (18:21) and the mid-step attitude ``R(q ⊗ exp(ph))`` (:func:`_m3` 0).
+    navigation frame ``fn`` (18:21), and in ``rh`` and ``r1`` (3, 3) the mid-step attitude
+    ``R(q ⊗ exp(ph))`` and the new one ``R(q_new)`` (views of ``wk``, :func:`_m3` 0 and 1, that the
+    caller makes once).
     """
     a0 = wk[0:3]
     a1 = wk[3:6]
@@ -331,8 +335,8 @@ def nominal_step(
     ew, ex, ey, ez = qexp(p1[0], p1[1], p1[2])
     nw, nx, ny, nz = qmul(qw, qx, qy, qz, ew, ex, ey, ez)
     nw, nx, ny, nz = qnormalize(nw, nx, ny, nz)
-    rh = _m3(wk, 0)
     rotmat(mw, mx, my, mz, rh)
+    rotmat(nw, nx, ny, nz, r1)
     fn = wk[18:21]
     for i in range(3):
         fn[i] = rh[i, 0] * f[0] + rh[i, 1] * f[1] + rh[i, 2] * f[2]
@@ -362,14 +366,17 @@ def propagate_between_nodes(
     """
     pred = np.empty((t_ns.shape[0], 10))
     end = np.empty((max(nodes.shape[0] - 1, 0), 10))
-    wk = np.empty(36)
+    wk = np.empty(54)
+    rh = _m3(wk, 0)
+    r1 = _m3(wk, 1)
     x = np.empty(NOMINAL_DIM)
     for j in range(nodes.shape[0] - 1):
         x[:] = states[j]
         a, b = nodes[j], nodes[j + 1]
         for r in range(a + 1, b + 1):
             dt = (t_ns[r] - t_ns[r - 1]) * 1e-9
-            nominal_step(x, imu[r - 1, 0:3], imu[r, 0:3], imu[r - 1, 3:6], imu[r, 3:6], dt, gravity, wk)
+            u0, u1 = imu[r - 1], imu[r]
+            nominal_step(x, u0[0:3], u1[0:3], u0[3:6], u1[3:6], dt, gravity, wk, rh, r1)
             if r < b:
                 pred[r] = x[:10]
         end[j] = x[:10]
@@ -395,16 +402,15 @@ def _propagate(
 
     ``wk`` (:func:`work_buffer`) holds every temporary, so a step allocates nothing.
     """
-    nominal_step(fstate, w0, w1, f0, f1, dt, fparams[FPARAM_GRAVITY], wk)
+    rh = _m3(wk, 0)
+    r1 = _m3(wk, 1)
+    nominal_step(fstate, w0, w1, f0, f1, dt, fparams[FPARAM_GRAVITY], wk, rh, r1)
     a0 = wk[0:3]
     a1 = wk[3:6]
     wm = wk[6:9]
     ph = wk[12:15]
     p1 = wk[15:18]
     fn = wk[18:21]
-    rh = _m3(wk, 0)
-    r1 = _m3(wk, 1)
-    rotmat(fstate[X_QUAT], fstate[X_QUAT + 1], fstate[X_QUAT + 2], fstate[X_QUAT + 3], r1)
     c12 = dt * dt / 12.0
     c48 = dt * dt / 48.0
 
