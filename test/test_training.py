@@ -176,6 +176,34 @@ def test_training_is_deterministic_by_seed(sim_data: WindowSet) -> None:
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
+def test_mode_oversampling_repeats_the_windows_of_those_modes_in_every_epoch(sim_data: WindowSet) -> None:
+    """``mode_oversample`` repeats the windows of a mode in every epoch's index; a model trained with
+    stairs repeated 4x differs from one trained without, training stays deterministic, and bad
+    settings are refused (by TrainConfig, and by ``train`` for a mode the data does not have)."""
+    from deep_speed_ins.speed.training import _epoch_index
+
+    modes = np.array(["walking", "stairs", "standing", "stairs"])
+    index = _epoch_index(modes, TrainConfig(mode_oversample={"stairs": 3}))
+    assert index is not None
+    assert sorted(index.tolist()) == [0, 1, 1, 1, 2, 3, 3, 3]
+    assert _epoch_index(modes, TrainConfig()) is None
+    assert _epoch_index(modes, TrainConfig(mode_oversample={"escalator": 4})) is None
+    for bad in ({"stairs": 0}, {"stairs": 1.5}, {"stairs": True}):
+        with pytest.raises(ConfigError, match="mode_oversample"):
+            TrainConfig(mode_oversample=bad)  # type: ignore[arg-type]
+
+    small = sim_data.subset(np.arange(0, len(sim_data), 4))
+    n_stairs = int(np.count_nonzero(small.mode == "stairs"))
+    assert n_stairs > 10
+    cfg = TrainConfig(hyperparameters=SMALL, epochs=1, batch_size=64, progress=False)
+    over = replace(cfg, mode_oversample={"stairs": 4})
+    a = train_model(small, None, cfg).model.state_dict()
+    b = train_model(small, None, over).model.state_dict()
+    c = train_model(small, None, over).model.state_dict()
+    assert not all(torch.equal(a[k], b[k]) for k in a)
+    assert all(torch.equal(b[k], c[k]) for k in b)
+
+
 def test_cross_validation_and_export(sim_data: WindowSet, tmp_path: Path) -> None:
     small = sim_data.subset(np.arange(0, len(sim_data), 2))
     cfg = TrainConfig(hyperparameters=SMALL, epochs=2, batch_size=64, patience=2, progress=False)
@@ -244,3 +272,5 @@ def test_train_command_end_to_end(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     assert main(["train", str(tmp_path / "empty"), "--out", str(out)]) == 2
     assert main(["train", str(tmp_path / "data"), "--out", str(out), "--cv", "bogus"]) == 2
+    assert main(["train", str(tmp_path / "data"), "--out", str(out), "--oversample", "stairs=0"]) == 2
+    assert main(["train", str(tmp_path / "data"), "--out", str(out), "--oversample", "stair=4"]) == 2

@@ -80,6 +80,13 @@ def register(subparsers: Subparsers) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
     p.add_argument(
+        "--oversample",
+        type=_oversample,
+        default={},
+        metavar="MODE=K,...",
+        help="repeat the training windows of these motion modes K times per epoch, e.g. stairs=4,escalator=2",
+    )
+    p.add_argument(
         "--cache", type=Path, default=None, help="npz cache of the loaded windows (outside the repo)"
     )
     p.set_defaults(func=run)
@@ -91,6 +98,17 @@ def _protocols(text: str) -> list[str]:
         if item not in ("lso", "random"):
             raise ConfigError(f"unknown protocol {item!r} (use lso, random or none)")
     return items
+
+
+def _oversample(text: str) -> dict[str, int]:
+    """``stairs=4,escalator=2`` -> ``{"stairs": 4, "escalator": 2}`` (argparse type)."""
+    out: dict[str, int] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        mode, sep, times = item.partition("=")
+        if not sep or not mode.strip() or not times.strip().isdigit() or int(times) < 1:
+            raise argparse.ArgumentTypeError(f"expected MODE=K with K a whole number >= 1, got {item!r}")
+        out[mode.strip()] = int(times)
+    return out
 
 
 def _load(args: argparse.Namespace, windowing: Any) -> Any:
@@ -171,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         augment=not args.no_augment,
         velocity_weight=args.velocity_weight,
+        mode_oversample=args.oversample,
         num_threads=args.threads,
         progress=not args.no_progress,
     )
@@ -184,6 +203,11 @@ def run(args: argparse.Namespace) -> int:
     )
     data = _load(args, windowing)
     log(f"{len(data)} windows from {len(data.sequence_names())} sequences")
+    unknown = sorted(set(args.oversample) - set(data.mode.tolist()))
+    if unknown:
+        known = ", ".join(sorted(set(data.mode.tolist())))
+        missing = ", ".join(unknown)
+        raise ConfigError(f"--oversample: no training windows of mode {missing} (the data has: {known})")
     modes, counts = np.unique(data.mode, return_counts=True)
     description = {
         "sequences": data.sequence_names(),

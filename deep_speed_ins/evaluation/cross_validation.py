@@ -65,6 +65,8 @@ def fold_key(
 ) -> str:
     """Cache key (16 hex digits) of a fold model: its sequences and the training settings."""
     cfg = {k: v for k, v in asdict(train_config).items() if k != "progress"}
+    if not cfg.get("mode_oversample"):
+        cfg.pop("mode_oversample", None)  # a setting added later: its default keeps the earlier keys
     blob = json.dumps(
         {
             "train": sorted(train_sequences),

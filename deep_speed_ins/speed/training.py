@@ -72,7 +72,11 @@ F64 = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training hyperparameters (see the module docstring for the protocol)."""
+    """Training hyperparameters (see the module docstring for the protocol).
+
+    ``mode_oversample``: motion modes whose training windows each epoch repeats that many times (e.g.
+    ``{"stairs": 4}``), for the modes the data holds few of; empty: every window once.
+    """
 
     architecture: str = "default"
     hyperparameters: dict[str, Any] = field(default_factory=dict)
@@ -88,6 +92,7 @@ class TrainConfig:
     scale_std: float = 0.02
     component_weight: float = 0.5
     velocity_weight: float = 1.0
+    mode_oversample: dict[str, int] = field(default_factory=dict)
     num_threads: int = 1
     max_train_windows: int | None = None
     progress: bool = True
@@ -112,6 +117,16 @@ class TrainConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"TrainConfig.{name} must be finite and >= 0, got {value}")
+        for mode, times in self.mode_oversample.items():
+            if (
+                not isinstance(mode, str)
+                or isinstance(times, bool)
+                or not isinstance(times, int)
+                or times < 1
+            ):
+                raise ConfigError(
+                    f"mode_oversample needs mode names and whole numbers >= 1, got {mode!r}: {times!r}"
+                )
         if self.max_train_windows is not None and self.max_train_windows < 1:
             raise ConfigError(f"max_train_windows must be >= 1 or None, got {self.max_train_windows}")
 
@@ -257,18 +272,31 @@ def _subsample(n: int, config: TrainConfig, rng: np.random.Generator) -> NDArray
     return None
 
 
+def _epoch_index(modes: NDArray[Any], config: TrainConfig) -> NDArray[np.int64] | None:
+    """The windows of one epoch with those of the modes in ``config.mode_oversample`` repeated that
+    many times (``modes`` (n,): each training window's motion mode); None when nothing is repeated."""
+    times = np.ones(modes.shape[0], dtype=np.int64)
+    for mode, k in config.mode_oversample.items():
+        times[modes == mode] = k
+    if bool(np.all(times == 1)):
+        return None
+    return np.repeat(np.arange(modes.shape[0], dtype=np.int64), times)
+
+
 @dataclass
 class _Fit:
     """What the epoch loop of :func:`_fit` needs of one architecture.
 
     ``batch_loss(idx)``: the loss of the training windows ``idx`` (augmented here); ``validate()``:
-    the validation metric to minimise and its log text, None without validation data.
+    the validation metric to minimise and its log text, None without validation data; ``epoch_index``:
+    the windows of one epoch, some repeated (:attr:`TrainConfig.mode_oversample`), or None: each once.
     """
 
     model: nn.Module
     n_train: int
     batch_loss: Callable[[NDArray[np.int64]], torch.Tensor]
     validate: Callable[[], tuple[float, str]] | None
+    epoch_index: NDArray[np.int64] | None = None
 
 
 @dataclass
@@ -296,7 +324,8 @@ def _fit(
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
-    steps_per_epoch = math.ceil(fit.n_train / config.batch_size)
+    per_epoch = fit.n_train if fit.epoch_index is None else int(fit.epoch_index.shape[0])
+    steps_per_epoch = math.ceil(per_epoch / config.batch_size)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=config.learning_rate, total_steps=max(n_epochs * steps_per_epoch, 1), pct_start=0.15
     )
@@ -306,7 +335,10 @@ def _fit(
     bar = tqdm(range(n_epochs), desc=desc, disable=not config.progress, file=sys.stderr, leave=False)
     for epoch in bar:
         model.train()
-        order = rng.permutation(fit.n_train)
+        if fit.epoch_index is None:
+            order = rng.permutation(fit.n_train)
+        else:
+            order = fit.epoch_index[rng.permutation(per_epoch)]
         total = 0.0
         for i in range(0, order.size, config.batch_size):
             idx = order[i : i + config.batch_size]
@@ -390,7 +422,10 @@ def train_model(
         return rmse, f" val_rmse {rmse:.4f}"
 
     has_val = val is not None and len(val) > 0
-    fit = _Fit(model, int(x_all.shape[0]), batch_loss, validate if has_val else None)
+    modes = train.mode if keep is None else train.mode[keep]
+    fit = _Fit(
+        model, int(x_all.shape[0]), batch_loss, validate if has_val else None, _epoch_index(modes, config)
+    )
     fitted = _fit(fit, config, rng, n_epochs=n_epochs, desc=desc, log=log)
     scale = 1.0
     if val is not None and has_val and config.architecture == "default":
@@ -464,7 +499,8 @@ def _train_velocity(
         v_rmse = velocity_rmse(p, val_g)
         return 0.5 * (s_rmse + v_rmse), f" val speed_rmse {s_rmse:.4f} velocity_rmse {v_rmse:.4f}"
 
-    fit = _Fit(model, int(x_g.shape[0]), batch_loss, None if val_can is None else validate)
+    epoch_index = _epoch_index(train.mode[keep], config)
+    fit = _Fit(model, int(x_g.shape[0]), batch_loss, None if val_can is None else validate, epoch_index)
     fitted = _fit(fit, config, rng, n_epochs=n_epochs, desc=desc, log=log)
     scale, vscales = 1.0, (1.0, 1.0)
     if val is not None and val_can is not None:
