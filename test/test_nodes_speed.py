@@ -357,6 +357,26 @@ def test_sigint_and_sigterm_exit_zero_within_two_seconds(speed_run: SpeedRun, fa
     )
 
 
+def _feed_one_node(
+    tester: RosTester, rec: SimRecording, ends: np.ndarray, collectors: list[Collector]
+) -> None:
+    """Prime the speed node on ``imu``, then publish the recording hop by hop, each time waiting until
+    every collector holds the outputs of the windows that ended (flow control)."""
+    pub = tester.publisher(Imu, "imu")
+    assert wait_matched(pub)
+    nan3 = [math.nan] * 3
+    prime(
+        tester,
+        {"/speed_node: IMU input": ["imu"]},
+        lambda: pub.publish(imu_msg(int(ends[0]), nan3, nan3)),
+    )
+    for start, stop in chunks(rec.imu_t_ns, HOP_NS):
+        for i in range(start, stop):
+            pub.publish(imu_msg(int(rec.imu_t_ns[i]), rec.gyro_rad_s[i], rec.accel_mps2[i]))
+        due = int(np.count_nonzero(ends <= rec.imu_t_ns[stop - 1]))
+        flow(partial(at_least, collectors, due), HOP_NS)
+
+
 @pytest.mark.dds
 def test_trained_model_tracks_the_simulated_speed(tmp_path: Path) -> None:
     """With the shipped model: speed error within 3x its own cross-validated RMSE (at least 0.2 m/s)."""
@@ -376,19 +396,7 @@ def test_trained_model_tracks_the_simulated_speed(tmp_path: Path) -> None:
         speeds = tester.collect(TwistWithCovarianceStamped, "speed", depth=500)
         wait_until(lambda: tester.node.count_publishers("speed") > 0 or not node.running, 60.0)
         assert node.running, node.log()
-        pub = tester.publisher(Imu, "imu")
-        assert wait_matched(pub)
-        nan3 = [math.nan] * 3
-        prime(
-            tester,
-            {"/speed_node: IMU input": ["imu"]},
-            lambda: pub.publish(imu_msg(int(ends[0]), nan3, nan3)),
-        )
-        for start, stop in chunks(rec.imu_t_ns, HOP_NS):
-            for i in range(start, stop):
-                pub.publish(imu_msg(int(rec.imu_t_ns[i]), rec.gyro_rad_s[i], rec.accel_mps2[i]))
-            due = int(np.count_nonzero(ends <= rec.imu_t_ns[stop - 1]))
-            flow(partial(at_least, [speeds], due), HOP_NS)
+        _feed_one_node(tester, rec, ends, [speeds])
         got = {stamp_to_ns(m.header.stamp): m.twist.twist.linear.x for m in speeds.items}
     finally:
         tester.close()
@@ -425,19 +433,7 @@ def test_a_model_with_the_velocity_head_also_publishes_the_window_velocity(tmp_p
         velocities = tester.collect(TwistWithCovarianceStamped, "velocity", depth=500)
         wait_until(lambda: tester.node.count_publishers("velocity") > 0 or not node.running, 60.0)
         assert node.running, node.log()
-        pub = tester.publisher(Imu, "imu")
-        assert wait_matched(pub)
-        nan3 = [math.nan] * 3
-        prime(
-            tester,
-            {"/speed_node: IMU input": ["imu"]},
-            lambda: pub.publish(imu_msg(int(ends[0]), nan3, nan3)),
-        )
-        for start, stop in chunks(rec.imu_t_ns, HOP_NS):
-            for i in range(start, stop):
-                pub.publish(imu_msg(int(rec.imu_t_ns[i]), rec.gyro_rad_s[i], rec.accel_mps2[i]))
-            due = int(np.count_nonzero(ends <= rec.imu_t_ns[stop - 1]))
-            flow(partial(at_least, [speeds, velocities], due), HOP_NS)
+        _feed_one_node(tester, rec, ends, [speeds, velocities])
         got = {stamp_to_ns(m.header.stamp): m for m in velocities.items}
         n_speeds = len(speeds.items)
     finally:
