@@ -35,7 +35,7 @@ typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
 pytest: $(STAMP)
-	$(NS) $(PY) -m pytest -q test
+	$(NS) $(PY) -m pytest -q --durations=25 test
 
 test: lint typecheck pytest
 
@@ -52,7 +52,8 @@ results: $(STAMP)
 FAULTS_DIR := build/faults
 faults: $(STAMP)
 	@mkdir -p $(FAULTS_DIR) && rm -f $(FAULTS_DIR)/faults.jsonl $(FAULTS_DIR)/junit.xml
-	$(NS) env DEEP_SPEED_INS_FAULT_REPORT=$(CURDIR)/$(FAULTS_DIR)/faults.jsonl $(PY) -m pytest -q -m faults \
+	$(NS) env DEEP_SPEED_INS_FAULT_REPORT=$(CURDIR)/$(FAULTS_DIR)/faults.jsonl DEEP_SPEED_INS_LOAD_S=60 \
+	  $(PY) -m pytest -q -m faults \
 	  --junitxml=$(FAULTS_DIR)/junit.xml test; status=$$?; \
 	$(PY) scripts/render_faults.py $(FAULTS_DIR)/faults.jsonl --junit $(FAULTS_DIR)/junit.xml \
 	  --out docs/FAULTS.md --command "make faults" || status=1; exit $$status

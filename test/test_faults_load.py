@@ -1,8 +1,8 @@
 """Fault suite, live load: both nodes as processes, fed a simulated walk by a publisher process.
 
-(a) 100 Hz for 60 s with inference running: every IMU message is received (zero drops), one speed per
+(a) 100 Hz for LOAD_S with inference running: every IMU message is received (zero drops), one speed per
     0.5 s hop after the first 2 s window, the odometry is finite.
-(b) 1 kHz for 60 s: every message is accounted for, ``published == received + imu_missing`` exactly in
+(b) 1 kHz for LOAD_S: every message is accounted for, ``published == received + imu_missing`` exactly in
     each node (also in a third node with a one-message queue, which must overflow), resident memory of
     each node grows by less than 20 MB from the end of a 10 s warm-up to the end, every node is still
     up, the outputs are finite.
@@ -19,8 +19,9 @@ The feeder (this file run as a script, ``python test/test_faults_load.py --rate-
 test_faults_signals.py) paces with absolute deadlines (``t0 + k / rate``), never ``sleep(period)``,
 so a busy 2-core machine delays messages but does not slow the stream down.
 
-These two tests take about 70 s each. Run inside the loopback-only namespace:
-``scripts/loopback_ns.sh .venv/bin/python -m pytest -q test/test_faults_load.py``.
+``LOAD_S`` is 30 s in the default suite (``make test``; the two tests take about 40 s each) and 60 s in
+``make faults``, which sets ``DEEP_SPEED_INS_LOAD_S=60`` for the table of docs/FAULTS.md. Run inside the
+loopback-only namespace: ``scripts/loopback_ns.sh .venv/bin/python -m pytest -q test/test_faults_load.py``.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -53,6 +55,10 @@ WINDOW_NS = 2_000_000_000
 DIAGNOSTICS = {"diagnostics_period_s": 0.25, "no_input_timeout_s": 5.0}
 WARM_UP_S = 10.0
 RSS_GROWTH_LIMIT_MB = 20.0
+# Seconds of data in each load test (the RSS check covers LOAD_S - WARM_UP_S of them).
+LOAD_S = float(os.environ.get("DEEP_SPEED_INS_LOAD_S", "30"))
+if not LOAD_S > WARM_UP_S:
+    raise ValueError(f"DEEP_SPEED_INS_LOAD_S must exceed the {WARM_UP_S:g} s warm-up, got {LOAD_S:g}")
 
 
 # ------------------------------------------------------------------------------------------ the feeder
@@ -404,8 +410,8 @@ def _summary(run: LoadRun) -> dict[str, dict[str, Any]]:
 
 @pytest.mark.dds
 @pytest.mark.faults
-def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_record: Any) -> None:
-    duration_s = 60.0
+def test_100_hz_load_with_inference_drops_nothing(tmp_path: Path, fault_record: Any) -> None:
+    duration_s = LOAD_S
     # One run, no repeat: the bursty losses late in a full suite (ekf_node missing thousands of
     # messages with its queue never full and no DDS loss) were rclpy's MultiThreadedExecutor starving
     # the intake; the nodes spin a SingleThreadedExecutor now (nodes/node_main.py).
@@ -432,7 +438,7 @@ def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_reco
     assert run.exits == {"speed_node": 0, "ekf_node": 0}, run.logs
     fault_record(
         "live load",
-        "100 Hz IMU for 60 s into both nodes with inference running",
+        f"100 Hz IMU for {duration_s:g} s into both nodes with inference running",
         published * len(run.statuses),
         "every message received by both nodes (imu_missing 0), one speed per 0.5 s hop, odometry finite",
     )
@@ -440,8 +446,8 @@ def test_100_hz_for_60_s_with_inference_drops_nothing(tmp_path: Path, fault_reco
 
 @pytest.mark.dds
 @pytest.mark.faults
-def test_1_khz_for_60_s_counts_every_drop_and_memory_stays_flat(tmp_path: Path, fault_record: Any) -> None:
-    duration_s = 60.0
+def test_1_khz_load_counts_every_drop_and_memory_stays_flat(tmp_path: Path, fault_record: Any) -> None:
+    duration_s = LOAD_S
     # One run, no repeat (see the 100 Hz test: the node that stopped receiving for its last ~30 s was
     # the MultiThreadedExecutor's starvation).
     run = _load_run(tmp_path / "run", 1000.0, duration_s, small_queue_node=True)
@@ -466,10 +472,10 @@ def test_1_khz_for_60_s_counts_every_drop_and_memory_stays_flat(tmp_path: Path, 
     dropped = {key: int(s.number("imu_missing")) for key, s in run.statuses.items()}
     fault_record(
         "live load",
-        "1 kHz IMU for 60 s (10x the model rate) into both nodes",
+        f"1 kHz IMU for {duration_s:g} s (10x the model rate) into both nodes",
         published * 2,
-        "both nodes stay up, RSS growth < 20 MB after a 10 s warm-up, outputs finite, every drop counted: "
-        "published == received + imu_missing exactly",
+        f"both nodes stay up, RSS growth < {RSS_GROWTH_LIMIT_MB:g} MB after a {WARM_UP_S:g} s warm-up, "
+        "outputs finite, every drop counted: published == received + imu_missing exactly",
     )
     print(f"drops counted (imu_missing): {dropped}")
     assert dropped["ekf_small_queue"] > 0, summary  # a one-message queue at 1 kHz overflows
