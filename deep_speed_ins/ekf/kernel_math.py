@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.layout import (
@@ -46,12 +46,27 @@ IntArray = NDArray[np.int64]
 _Fn = TypeVar("_Fn", bound=Callable[..., Any])
 
 _SMALL_ANGLE_RAD = 1e-8
+_unliteral: Callable[[Any], Any] = types.unliteral
 _JR_SERIES_RAD = 1e-3
 
 
 def jit(fn: _Fn) -> _Fn:
-    """``numba.njit(cache=True)`` keeping the Python signature for mypy."""
-    return cast(_Fn, njit(cache=True)(fn))
+    """``numba.njit(cache=True)`` keeping the Python signature for mypy.
+
+    A call from another kernel is typed with its arguments unliteraled: a constant argument such as
+    ``KIND_CONSTANT`` would otherwise make numba compile a second copy of the callee (for
+    ``Literal[int]`` beside the ``int64`` a Python caller passes). Without fast-math the machine code
+    of both copies computes the same; the copies cost 17 of the 56 s of a fresh install's first compile.
+    """
+    dispatcher = njit(cache=True)(fn)
+    typed_call = dispatcher.get_call_template
+
+    def get_call_template(args: tuple[Any, ...], kws: dict[str, Any]) -> Any:
+        plain = tuple(_unliteral(a) for a in args)
+        return typed_call(plain, {k: _unliteral(v) for k, v in kws.items()})
+
+    setattr(dispatcher, "get_call_template", get_call_template)  # noqa: B010 (an instance override)
+    return cast(_Fn, dispatcher)
 
 
 @jit
