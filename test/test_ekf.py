@@ -863,3 +863,39 @@ def test_gate_recovery_pulls_a_corrupted_velocity_back() -> None:
 def test_gate_recovery_count_is_validated(bad: object) -> None:
     with pytest.raises(ConfigError, match="gate_recovery_count"):
         EkfConfig(gate_recovery_count=bad)  # type: ignore[arg-type]
+
+
+def test_a_constant_argument_does_not_compile_a_second_copy_of_the_callee() -> None:
+    """``kernel_math.jit``'s dispatchers type calls from other kernels with unliteraled arguments, so a
+    kernel passing a constant (``KIND_CONSTANT``, a component count) to another shares the compiled
+    copy a Python caller uses instead of compiling a ``Literal``-typed second one (that doubled a fresh
+    install's first compile). Built here without numba's cache, so both versions always compile."""
+    from numba import njit
+    from numba.core import types
+    from numba.core.registry import CPUDispatcher
+
+    from deep_speed_ins.ekf import kernels
+
+    def scale(x: float, k: int) -> float:
+        return x * k
+
+    plain_callee: Any = njit(scale)  # numba's default typing
+    callee = kernel_math.unliteraled(njit(scale))
+
+    def calls(callee: Any) -> Any:
+        return njit(lambda x: callee(x, 3) + callee(x, 4))
+
+    assert calls(plain_callee)(2.0) == calls(callee)(2.0) == 14.0
+    assert callee(2.0, 5) == 10.0
+    assert any(
+        isinstance(a, types.Literal) for sig in plain_callee.signatures for a in sig
+    )  # numba's default
+    assert [str(sig) for sig in callee.signatures] == ["(float64, int64)"]
+    every = [
+        d
+        for module in (kernel_math, kernels, update_kernels)
+        for d in vars(module).values()
+        if isinstance(d, CPUDispatcher)
+    ]
+    assert len(every) >= 40
+    assert all("get_call_template" in vars(d) for d in every)  # every kernel is built by jit

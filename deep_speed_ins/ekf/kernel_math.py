@@ -39,6 +39,7 @@ __all__ = [
     "scaled_into",
     "skew_into",
     "skew_mul",
+    "unliteraled",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -51,14 +52,16 @@ _JR_SERIES_RAD = 1e-3
 
 
 def jit(fn: _Fn) -> _Fn:
-    """``numba.njit(cache=True)`` keeping the Python signature for mypy.
+    """``numba.njit(cache=True)`` keeping the Python signature for mypy, with :func:`unliteraled`."""
+    return cast(_Fn, unliteraled(njit(cache=True)(fn)))
 
-    A call from another kernel is typed with its arguments unliteraled: a constant argument such as
-    ``KIND_CONSTANT`` would otherwise make numba compile a second copy of the callee (for
-    ``Literal[int]`` beside the ``int64`` a Python caller passes). Without fast-math the machine code
-    of both copies computes the same; the copies cost 17 of the 56 s of a fresh install's first compile.
-    """
-    dispatcher = njit(cache=True)(fn)
+
+def unliteraled(dispatcher: Any) -> Any:
+    """``dispatcher`` (a numba ``CPUDispatcher``), its calls from other kernels typed with their
+    arguments unliteraled: a constant argument such as ``KIND_CONSTANT`` would otherwise make numba
+    compile a second copy of the callee (for ``Literal[int]`` beside the ``int64`` a Python caller
+    passes). Without fast-math the machine code of both copies computes the same; the copies cost 20
+    of the 56 s of a fresh install's first compile."""
     typed_call = dispatcher.get_call_template
 
     def get_call_template(args: tuple[Any, ...], kws: dict[str, Any]) -> Any:
@@ -66,7 +69,7 @@ def jit(fn: _Fn) -> _Fn:
         return typed_call(plain, {k: _unliteral(v) for k, v in kws.items()})
 
     setattr(dispatcher, "get_call_template", get_call_template)  # noqa: B010 (an instance override)
-    return cast(_Fn, dispatcher)
+    return dispatcher
 
 
 @jit
