@@ -10,7 +10,7 @@
 * ``speed_update_us``: one ``on_speed`` arriving 0.1 s late (rollback, update, 10 samples replayed);
   ``speed_update_on_time_us``: one arriving on time;
 * ``velocity_update_on_time_us``: one ``on_velocity`` (speed mode ``velocity``, the 3-D window-velocity
-  update) arriving on time;
+  update) arriving on time, after one untimed call (every timing but ``first_use_s`` is of loaded kernels);
 * ``zupt_us``: one ZUPT kernel call on a state with every clone;
 * ``ekf_us_per_sample``: the whole filter at 100 Hz through the per-sample API, with a speed every
   0.5 s arriving 0.1 s late (what the ROS node does); ``ekf_batch_us_per_sample``: the same with the
@@ -169,10 +169,14 @@ def run() -> dict[str, float]:
 
     # window-velocity updates on time (speed mode velocity)
     vel_cfg = dataclasses.replace(walk_cfg, speed_mode=SpeedMode.VELOCITY)
+    cov = np.diag([0.02, 0.02, 0.01])
+    first = speeds[0][1]
+    f = _start(vel_cfg, data)  # the first call loads (or compiles) the kernels: first_use_s's business
+    f.on_imu_batch(*(x[: int(np.searchsorted(t, first.t_end_ns, side="right"))] for x in (t, g, a)))
+    f.on_velocity(VelocityMeasurement(first.t_start_ns, first.t_end_ns, np.array([1.0, 0.0, 0.0]), cov))
     f = _start(vel_cfg, data)
     vel_s = 0.0
     i = 0
-    cov = np.diag([0.02, 0.02, 0.01])
     for _, m in speeds:
         j = int(np.searchsorted(t, m.t_end_ns, side="right"))
         f.on_imu_batch(t[i:j], g[i:j], a[i:j])
@@ -186,6 +190,7 @@ def run() -> dict[str, float]:
     # one ZUPT on a state with every clone
     reps = 2000
     buffers = f.kernel_buffers()
+    zupt_update(*buffers, cfg.zupt_sigma_mps**2, KIND_ZUPT, False)  # loaded before it is timed
     t0 = time.perf_counter()
     for _ in range(reps):
         zupt_update(*buffers, cfg.zupt_sigma_mps**2, KIND_ZUPT, False)
