@@ -29,10 +29,14 @@ from deep_speed_ins.speed.model_file import default_model_path
 # torch's CPU kernels (the model) round differently on AVX-512 and AVX2 machines, so the same code writes
 # different bytes there. First: the CI machine of the earlier releases; second: an AMD EPYC (AVX2),
 # 2026-12-22, where the code before the velocity update wrote exactly the same bytes as the code after.
+# Third, cnn only: an AMD EPYC of family 26 (AVX-512 with BF16/VNNI), 2026-12-25: numpy rounds as on the
+# first machine (the constant pins hold) but torch's kernels do not; the last landed release (f60ccfc)
+# writes these same bytes there, so the difference is the CPU's, not the code's.
 DEMO_PINS = {
     "cnn": (
         "a8f63a45f78a84a7148c83c8cd8b89efef890742b81b02a2434f423f40fb5063",
         "9fec2dfbff70c103399779540919a3e99375cc848ae71c7467aa103cb91eec79",
+        "7ce8e376884b3a52b3d08d2a2eecc2f6ef166f2c7797c32e690463e8a1064b6b",
     ),
     "constant": (
         "57301229fe065070d5f53853d61358a5a9338ffb63b24e6243b4bc4e26d299f9",
@@ -44,6 +48,7 @@ ADVIO_PINS = {
     "cnn": (
         "9335bdb76d7bd9c7bb5342fb137a59f74d12805930dbce2e3b670cc716522f3f",
         "e64bddb162f6154d3996c628d792a8566b2bc9d7bb404fb21bf985fd53193832",
+        "371aa7fe37c1ad09fe441b83e3f64c6c9a7a2d4a6ed5e9d839873dbdd0f23a0f",
     ),
     "constant": ("7a3f39455ccf8c3cf799896088595283a18421c2c2f38c260099a8730b6c2256",),
 }
