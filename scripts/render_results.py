@@ -366,8 +366,12 @@ def _method_notes(cfg: dict[str, Any]) -> list[str]:
         "  dead-reckoning pass with yaw 0 is rotated about the",
         f"  vertical onto the ground truth over the first {cfg['align_distance_m']:g} m of travel (least",
         (
-            "  squares); all runs then start with that yaw (initial yaw sigma "
-            f"{cfg['initial_yaw_sigma_rad']:g} rad, so the fixes can correct it)."
+            "  squares); all runs then start with that yaw: initial yaw sigma "
+            f"{cfg['initial_yaw_sigma_rad']:g} rad in the path experiments (a scalar speed does not say"
+            " in which direction of the body the phone moves, so the alignment can be tens of degrees off"
+            " the body's heading, and the fixes must be free to correct it), "
+            f"{cfg.get('dead_reckoning_yaw_sigma_rad', cfg['initial_yaw_sigma_rad']):g} rad in dead"
+            " reckoning."
         ),
         (
             "* **Path experiment** (`fix_point.reconstruct_path`): forward EKF with ZUPTs, fixes every "

@@ -159,6 +159,28 @@ def test_true_speeds_beat_no_speed_in_the_fix_point_experiment(walk: tuple[SimRe
     assert dr.ate_m < 6.0
 
 
+def test_the_fixes_correct_a_start_yaw_that_is_tens_of_degrees_off(
+    walk: tuple[SimRecording, Recording],
+) -> None:
+    """The start-yaw alignment of a speed-only dead-reckoning pass can be tens of degrees off the body's
+    heading (median 49 deg on the shared recordings): the path experiment's loose yaw prior lets the
+    fixes correct it, where the former 0.1 rad held the smoother near the wrong heading. Measured on this
+    walk, 69 deg off: 4.3 cm path RMSE (4.3 cm from the aligned yaw), 9.4 cm with the 0.1 rad prior."""
+    sim, rec = walk
+    cfg = EvalConfig()
+    speeds = _true_speeds(sim, rec)
+    _, init = dead_reckoning(rec, initial_state(rec, cfg), speeds, cfg, 2.0)
+    wrong = dataclasses.replace(init, yaw_rad=init.yaw_rad + 1.2)  # 69 deg off
+    right = path_experiment(rec, init, "cnn", speeds, config=cfg, window_s=2.0)
+    loose = path_experiment(rec, wrong, "cnn", speeds, config=cfg, window_s=2.0)
+    tight = path_experiment(
+        rec, wrong, "cnn", speeds, config=dataclasses.replace(cfg, initial_yaw_sigma_rad=0.1), window_s=2.0
+    )
+    print("path from the right yaw", right.rmse_m, "69 deg off, loose", loose.rmse_m, "tight", tight.rmse_m)
+    assert loose.rmse_m < 1.2 * right.rmse_m + 0.01
+    assert tight.rmse_m > 1.7 * loose.rmse_m
+
+
 def test_true_velocities_beat_true_speeds_in_dead_reckoning_and_the_fix_point_path(
     walk: tuple[SimRecording, Recording],
 ) -> None:

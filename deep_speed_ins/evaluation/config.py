@@ -49,7 +49,10 @@ class EvalConfig:
     counts as standing when the ground truth moves less than ``still_speed_mps`` over it;
     ``align_distance_m``: metres of travel used for the initial yaw; ``max_path_s``: cut the path and
     dead-reckoning experiments after this many seconds (None: whole sequence);
-    ``initial_yaw_sigma_rad``: initial yaw standard deviation of the path experiments;
+    ``initial_yaw_sigma_rad``: initial yaw standard deviation of the path experiments (loose: the
+    start-yaw alignment, a speed-only dead-reckoning pass over the first metres, is 49 deg off the yaw
+    the fixes give by median over the shared recordings, so the fixes must be free to correct it);
+    ``dead_reckoning_yaw_sigma_rad``: the same for the dead-reckoning runs, which have no fixes;
     ``oracle_sigma_mps``: standard deviation given to the filter with each oracle speed (total,
     horizontal and vertical alike; mode ``oracle``);
     ``ground_truth``: ``arkit`` or ``pose`` (ADVIO); ground truth within ``jump_margin_s`` of a step
@@ -62,7 +65,8 @@ class EvalConfig:
     init_still_s: float = 1.0
     align_distance_m: float = 10.0
     max_path_s: float | None = None
-    initial_yaw_sigma_rad: float = 0.1
+    initial_yaw_sigma_rad: float = 1.0
+    dead_reckoning_yaw_sigma_rad: float = 0.1
     constant_speed_mps: float = CONSTANT_PSEUDO_SPEED_MPS
     oracle_sigma_mps: float = ORACLE_SIGMA_MPS
     ground_truth: str = "arkit"

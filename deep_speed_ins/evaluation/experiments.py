@@ -49,7 +49,14 @@ the
 full ground-truth velocity). The dead-reckoning numbers therefore use the ground truth of the first
 ``align_distance_m`` metres for the heading, and nothing after it. The filter is the node's
 (:class:`~deep_speed_ins.ekf.filter.EkfConfig` defaults, chi-square gating included) with the window and hop
-of the model and ``initial_yaw_sigma_rad``.
+of the model and the initial yaw sigma: ``dead_reckoning_yaw_sigma_rad`` (0.1 rad) in dead reckoning,
+``initial_yaw_sigma_rad`` (1 rad) in the path experiments. The alignment is a poor body yaw: a scalar
+speed does not say in which direction of the body the phone moves, so the dead-reckoning track's first
+metres can run at a large angle to the body's heading, and the alignment rotates the body by that
+angle too. Measured over the 22 shared recordings (oracle speeds), the yaw the fix-point smoother
+settles on (under a 1 rad prior) differs from the alignment's by 49 deg by median and 63 deg RMS;
+with a 0.1 rad prior the smoother was held near a wrong heading (swing-01: oracle path 4.41 m at 0.1
+rad against 0.56 m at 1 rad, from either start yaw).
 
 Loading and ground truth: :mod:`deep_speed_ins.evaluation.recordings`; the report and its pooled numbers:
 :mod:`deep_speed_ins.evaluation.report`; the driver over many sequences and models:
@@ -283,14 +290,15 @@ def _stream_config(config: EvalConfig, window_s: float) -> ImuStreamConfig:
     return replace(config.windowing(), window_s=window_s).stream_config()
 
 
-def _ekf_config(mode: str, config: EvalConfig, window_s: float) -> EkfConfig:
-    """The node's filter for path mode ``mode``, with the rate, window and clone interval of the grid
-    (:func:`~deep_speed_ins.pipeline.config.ekf_config_for_stream`, as the nodes and replay derive it)."""
+def _ekf_config(mode: str, config: EvalConfig, window_s: float, *, yaw_sigma_rad: float) -> EkfConfig:
+    """The node's filter for path mode ``mode`` with initial yaw sigma ``yaw_sigma_rad``, with the rate,
+    window and clone interval of the grid (:func:`~deep_speed_ins.pipeline.config.ekf_config_for_stream`,
+    as the nodes and replay derive it)."""
     base = EkfConfig(
         zupt_enabled=mode != "ins_only",
         gating_probability=1.0 if mode == "cnn_no_gate" else EkfConfig.gating_probability,
         constant_speed_mps=config.constant_speed_mps,
-        initial_yaw_sigma_rad=config.initial_yaw_sigma_rad,
+        initial_yaw_sigma_rad=yaw_sigma_rad,
     )
     return ekf_config_for_stream(
         _stream_config(config, window_s), base, speed_mode=_FILTER_MODE.get(mode, mode)
@@ -354,7 +362,7 @@ def dead_reckoning(
     (``dead_reckoning_velocity``).
     """
     mode = VELOCITY_PATH_MODE if velocity else ("cnn" if gate else "cnn_no_gate")
-    cfg = _ekf_config(mode, config, window_s)
+    cfg = _ekf_config(mode, config, window_s, yaw_sigma_rad=config.dead_reckoning_yaw_sigma_rad)
     stream = _stream_config(config, window_s)
     v = np.array(init.velocity_mps)
     t1, p1, _ = _forward(rec, init, speeds, np.array([0.0, 0.0, v[2]]), stream=stream, cfg=cfg)
@@ -415,7 +423,7 @@ def path_experiment(
     fix_ok = truth_valid_mask(rec, t[fix_idx], config)
     fix_t = t[fix_idx][fix_ok]
     fix_p = truth_at(rec, fix_t)
-    cfg = _ekf_config(mode, config, window_s)
+    cfg = _ekf_config(mode, config, window_s, yaw_sigma_rad=config.initial_yaw_sigma_rad)
     takes_speeds = _FILTER_MODE.get(mode, mode) in (SpeedMode.CNN.value, SpeedMode.VELOCITY.value)
     use = [m for m in speeds if t[0] < m.t_end_ns <= t[-1]] if takes_speeds else []
     try:
