@@ -28,6 +28,8 @@ PAPER: dict[str, Any] = {
     "path_rmse_m": PAPER_PATH_RMSE_M,
 }
 TARGET_RATIO = 0.6
+TARGET_ORACLE_RATIO = 0.5
+TARGET_CNN_WINS = 18  # of the 22 shared sequences
 TARGET_DR_PCT = 5.0
 TARGET_VELOCITY_DR_PCT = 5.0  # issue "Beyond the paper: a learned direction of motion"
 TARGET_VELOCITY_PATH_RATIO = 0.5
@@ -64,6 +66,10 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
     path = pooled["path_rmse_m"]
     ratio = pooled.get("path_rmse_ratio_cnn_constant")
     ratio_oracle = pooled.get("path_rmse_ratio_oracle_constant")
+    med = pooled["path_rmse_m_median"]
+    med_ratio = _over(med.get("cnn"), med.get("constant"))
+    med_ratio_oracle = _over(med.get("oracle"), med.get("constant"))
+    cnn_beats = sum(1 for q in seqs if _lt(q["path_rmse_m"]["cnn"], q["path_rmse_m"]["constant"] or math.nan))
     dr_med = pooled.get("dead_reckoning_final_error_pct_median")
     dr_oracle = pooled.get("dead_reckoning_oracle_final_error_pct_median")
     oracle_sigma = cfg.get("oracle_sigma_mps")
@@ -220,8 +226,18 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
         "| target | measured | met? |",
         "|---|---|---|",
         (
-            f"| path RMSE with the CNN <= {TARGET_RATIO} x the constant pseudo-speed's (paper: 0.71) | "
-            f"{_f(ratio, '.2f')} | {_yes(_lt(ratio, TARGET_RATIO))} |"
+            f"| path RMSE with the CNN <= {TARGET_RATIO} x the constant pseudo-speed's (paper: 0.71), "
+            f"pooled and by median | {_f(ratio, '.2f')} pooled, {_f(med_ratio, '.2f')} by median | "
+            f"{_yes(_lt(ratio, TARGET_RATIO) and _lt(med_ratio, TARGET_RATIO))} |"
+        ),
+        (
+            f"| path RMSE with the oracle <= {TARGET_ORACLE_RATIO} x the constant's, pooled and by median | "
+            f"{_f(ratio_oracle, '.2f')} pooled, {_f(med_ratio_oracle, '.2f')} by median | "
+            f"{_yes(_lt(ratio_oracle, TARGET_ORACLE_RATIO) and _lt(med_ratio_oracle, TARGET_ORACLE_RATIO))} |"
+        ),
+        (
+            f"| the CNN path beats the constant's on >= {TARGET_CNN_WINS} of {len(seqs)} sequences | "
+            f"{cnn_beats} | {_yes(cnn_beats >= TARGET_CNN_WINS)} |"
         ),
         (
             f"| dead reckoning final error <= {TARGET_DR_PCT:g} % of distance (median over sequences) | "
@@ -400,6 +416,25 @@ def _method_notes(cfg: dict[str, Any]) -> list[str]:
     ]
 
 
+def _over(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or not b else a / b
+
+
+def _largest_share(report: dict[str, Any], mode: str) -> tuple[float, dict[str, Any] | None]:
+    """The sequence with the largest share of mode ``mode``'s pooled squared path error (weighted by
+    its duration, as the pooling is), and that share."""
+    parts = [
+        (q, (q["path_rmse_m"].get(mode) or 0.0) ** 2 * q["duration_s"])
+        for q in report["sequences"]
+        if q["path_rmse_m"].get(mode) is not None and math.isfinite(q["path_rmse_m"][mode])
+    ]
+    total = sum(w for _, w in parts)
+    if not parts or total <= 0.0:
+        return math.nan, None
+    top, w = max(parts, key=lambda qw: qw[1])
+    return w / total, top
+
+
 def _discussion(report: dict[str, Any]) -> list[str]:
     pooled = report["pooled"]
     path = pooled["path_rmse_m"]
@@ -427,15 +462,20 @@ def _discussion(report: dict[str, Any]) -> list[str]:
             "here they are pooled"
         ),
         "  over every sequence (escalators, stairs, an elevator, standing and looking around, outdoor",
-        "  walks), with ARKit as the reference for both fixes and errors. The network's speeds are good",
-        "  (see above), yet the filter does worse with them than with the weak constant pseudo-speed.",
+        "  walks), with ARKit as the reference for both fixes and errors.",
     ]
-    worst = max(report["sequences"], key=lambda q: q["path_rmse_m"]["cnn"] or 0.0)
+    for mode, label in (("cnn", "CNN"), ("constant", "constant")):
+        share, top = _largest_share(report, mode)
+        if top is not None:
+            out.append(
+                f"  The largest share of the pooled {label} number is {top['name']}'s "
+                f"({_f(top['path_rmse_m'][mode], '.2f')} m, {_f(100 * share, '.0f')} % of the pooled "
+                "squared error)."
+            )
     out.append(
-        f"  The pooled CNN number is dominated by {worst['name']} "
-        f"({_f(worst['path_rmse_m']['cnn'], '.2f')} m); "
-        f"the median over sequences is {_f(pooled['path_rmse_m_median']['cnn'], '.2f')} m against "
-        f"{_f(pooled['path_rmse_m_median']['constant'], '.2f')} m for the constant pseudo-speed."
+        f"  By median over sequences: CNN {_f(pooled['path_rmse_m_median']['cnn'], '.2f')} m against "
+        f"{_f(pooled['path_rmse_m_median']['constant'], '.2f')} m for the constant pseudo-speed; a pooled "
+        "number that one sequence decides (a smoother run caught in another basin) is no evidence either way."
     )
     ng = path.get("cnn_no_gate")
     if ng is not None and path.get("cnn") is not None:
@@ -524,6 +564,9 @@ def render_velocity(report: dict[str, Any]) -> str:
     dr_v = pooled.get("dead_reckoning_velocity_final_error_pct_median")
     dr_c = pooled.get("dead_reckoning_final_error_pct_median")
     ratio_v = pooled.get("path_rmse_ratio_velocity_constant")
+    med_v = pooled.get("path_rmse_m_median", {})
+    med_ratio_v = _over(med_v.get("velocity"), med_v.get("constant"))
+    v_path_met = _lt(ratio_v, TARGET_VELOCITY_PATH_RATIO) and _lt(med_ratio_v, TARGET_VELOCITY_PATH_RATIO)
     wins = sum(
         1
         for s in seqs
@@ -582,8 +625,9 @@ def render_velocity(report: dict[str, Any]) -> str:
             f"(median) | {_f(dr_v, '.1f')} % | {_yes(_lt(dr_v, TARGET_VELOCITY_DR_PCT))} |"
         ),
         (
-            f"| fix-point path RMSE <= {TARGET_VELOCITY_PATH_RATIO:g} x the constant's (pooled) | "
-            f"{_f(ratio_v, '.2f')} | {_yes(_lt(ratio_v, TARGET_VELOCITY_PATH_RATIO))} |"
+            f"| fix-point path RMSE <= {TARGET_VELOCITY_PATH_RATIO:g} x the constant's (pooled and by "
+            f"median) | {_f(ratio_v, '.2f')} pooled, {_f(med_ratio_v, '.2f')} by median | "
+            f"{_yes(v_path_met)} |"
         ),
         "",
         (
