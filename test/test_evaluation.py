@@ -181,6 +181,31 @@ def test_the_fixes_correct_a_start_yaw_that_is_tens_of_degrees_off(
     assert tight.rmse_m > 1.7 * loose.rmse_m
 
 
+def test_a_start_yaw_half_a_turn_off_is_solved_again_from_the_solutions_yaw(
+    walk: tuple[SimRecording, Recording], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """From a start yaw 149 deg off, both forward passes (with and without the speeds) start the
+    smoother in another basin; the restart from the first solution's start yaw finds the right one.
+    Measured on this walk with the true speeds: 4.4 cm with the restart, 3.07 m without."""
+    import functools
+
+    from deep_speed_ins.evaluation import fix_point
+
+    sim, rec = walk
+    cfg = EvalConfig()
+    speeds = _true_speeds(sim, rec)
+    _, init = dead_reckoning(rec, initial_state(rec, cfg), speeds, cfg, 2.0)
+    wrong = dataclasses.replace(init, yaw_rad=init.yaw_rad + 2.6)
+    restarted = path_experiment(rec, wrong, "cnn", speeds, config=cfg, window_s=2.0)
+    monkeypatch.setattr(
+        fix_point, "reconstruct_path", functools.partial(fix_point.reconstruct_path, restart_yaw_rad=None)
+    )
+    once = path_experiment(rec, wrong, "cnn", speeds, config=cfg, window_s=2.0)
+    print("149 deg off: with the restart", restarted.rmse_m, "without", once.rmse_m)
+    assert restarted.rmse_m < 0.1
+    assert once.rmse_m > 1.0
+
+
 def test_true_velocities_beat_true_speeds_in_dead_reckoning_and_the_fix_point_path(
     walk: tuple[SimRecording, Recording],
 ) -> None:

@@ -120,7 +120,9 @@ class SmoothedTrajectory:
     (n, 4); covariance (n, 15, 15) of the error ``[dp, dv, dtheta, dba, dbg]`` (method ``batch``: the
     nodes' marginal covariances interpolated linearly between nodes; ``rts``: the smoothed core
     covariance); filtered_position_m, filtered_velocity_mps (n, 3) and filtered_orientation_wxyz
-    (n, 4) from the forward pass.
+    (n, 4) from the forward pass; cost: method ``batch``, the final cost (the factor graph's error, with
+    the robust loss) of the solution kept, comparable between runs over the same forward pass; ``rts``:
+    NaN.
     """
 
     t_ns: IntArray
@@ -133,9 +135,12 @@ class SmoothedTrajectory:
     filtered_position_m: FloatArray
     filtered_velocity_mps: FloatArray
     filtered_orientation_wxyz: FloatArray
+    cost: float = math.nan
 
 
-def _trajectory(t_ns: IntArray, xs: FloatArray, cov: FloatArray, x_post: FloatArray) -> SmoothedTrajectory:
+def _trajectory(
+    t_ns: IntArray, xs: FloatArray, cov: FloatArray, x_post: FloatArray, cost: float = math.nan
+) -> SmoothedTrajectory:
     """Smoothed states ``xs`` (n, 16) and error covariances ``cov`` (n, 15, 15) with the forward pass's
     posteriors ``x_post`` (n, 16) as a :class:`SmoothedTrajectory`."""
     return SmoothedTrajectory(
@@ -149,6 +154,7 @@ def _trajectory(t_ns: IntArray, xs: FloatArray, cov: FloatArray, x_post: FloatAr
         filtered_position_m=x_post[:, Nominal.POSITION].copy(),
         filtered_velocity_mps=x_post[:, Nominal.VELOCITY].copy(),
         filtered_orientation_wxyz=x_post[:, Nominal.ORIENTATION].copy(),
+        cost=cost,
     )
 
 
@@ -226,5 +232,5 @@ def smooth(
     if method == "rts":
         return rts_smooth(fw.record)
     starts = [*other_starts, fw.record.x_post]
-    xs, cov = batch_smooth(fw, config, robust_k, starts)
-    return _trajectory(fw.record.t_ns, xs, cov, fw.record.x_post)
+    xs, cov, cost = batch_smooth(fw, config, robust_k, starts)
+    return _trajectory(fw.record.t_ns, xs, cov, fw.record.x_post, cost)

@@ -491,9 +491,10 @@ def interpolate_between_nodes(
 
 def batch_smooth(
     fw: ForwardPass, cfg: EkfConfig, robust_k: float | None, starts: Sequence[FloatArray]
-) -> tuple[FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, float]:
     """The batch smoother over ``fw``, optimised from each of ``starts`` (forward posteriors (n, 16));
-    the solution of lowest cost is kept."""
+    the solution of lowest cost is kept: its states (n, 16), covariances (n, 15, 15) and cost (the
+    graph's error)."""
     gtsam = _gtsam()
     rec = fw.record
     t = rec.t_ns
@@ -506,6 +507,7 @@ def batch_smooth(
     dims = [(key(j), dim) for j in range(nodes.shape[0]) for key, dim in ((X, 6), (V, 3), (B, 6))]
     results = [_optimize(graph, _initial_values(x, nodes), dims) for x in starts]
     result = min(results, key=graph.error)
+    cost = float(graph.error(result))
     states = _node_states(result, nodes.shape[0])
     xs = interpolate_between_nodes(nodes, states, t, fw.imu, cfg.gravity_mps2)
     node_cov = _node_covariances(graph, result, states)
@@ -515,4 +517,4 @@ def batch_smooth(
         a, b = int(nodes[j]), int(nodes[j + 1])
         tau = ((t[a + 1 : b] - t[a]) / float(t[b] - t[a]))[:, None, None]
         cov[a + 1 : b] = (1.0 - tau) * node_cov[j] + tau * node_cov[j + 1]
-    return xs, cov
+    return xs, cov, cost

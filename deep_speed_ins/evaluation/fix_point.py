@@ -1,7 +1,17 @@
 """The fix-point experiment of Cortés et al. (MLSP 2018) on one IMU pass: window speeds and position
 fixes, the filter's forward pass through the odometry pipeline (:func:`~deep_speed_ins.evaluation.forward.
 forward_pass`), then the smoother of :mod:`deep_speed_ins.ekf.smoother` (the model and its choices are
-documented there)."""
+documented there).
+
+Restart from the solution's start yaw. Levenberg-Marquardt starts from forward passes, and every
+forward pass starts from the given yaw; when that yaw is far off (the evaluation's start alignment is
+49 deg off the fixes' yaw by median on the shared recordings), both starts can lie in another basin.
+So when the solution's start yaw differs from the given one by more than :data:`RESTART_YAW_RAD`, the
+forward passes are run again from the solution's start yaw and the smoother is solved again from them,
+over the same factor graph (the first forward pass's: same measurements, same prior); the solution of
+lower cost is kept. Measured on swing-01 (constant pseudo-speed, the leave-sequences-out start yaw):
+cost 694.7 -> 377.2, path RMSE 3.21 -> 1.04 m.
+"""
 
 from __future__ import annotations
 
@@ -10,15 +20,28 @@ from dataclasses import replace
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.ekf.smoother import HUBER_K, SmoothedTrajectory, check_options, smooth
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.evaluation.forward import forward_pass
+from deep_speed_ins.geometry import quat_mul, quat_to_rotmat
 
-__all__ = ["reconstruct_path"]
+__all__ = ["RESTART_YAW_RAD", "reconstruct_path"]
+
+_Initial = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], ArrayLike | None]
+
+RESTART_YAW_RAD = 0.1
+"""Solve again from the solution's start yaw when it moved more than this from the given start yaw."""
+
+
+def _yaw_between_rad(q_a: ArrayLike, q_b: ArrayLike) -> float:
+    """The rotation about the navigation frame's vertical that takes orientation ``q_b`` nearest to
+    ``q_a`` (both ``q_nb`` wxyz)."""
+    m = quat_to_rotmat(q_a) @ quat_to_rotmat(q_b).T
+    return float(np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1]))
 
 
 def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
@@ -38,6 +61,7 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
     initial_covariance: ArrayLike | None = None,
     method: Literal["batch", "rts"] = "batch",
     robust_k: float | None = HUBER_K,
+    restart_yaw_rad: float | None = RESTART_YAW_RAD,
 ) -> SmoothedTrajectory:
     """Forward pass (IMU, speeds, position fixes) plus smoothing: the fix-point experiment.
 
@@ -59,6 +83,8 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
             (``config.initial_yaw_rad``, origin at the start): the fixes must then be in that frame.
         method, robust_k: the smoother (:func:`~deep_speed_ins.ekf.smoother.smooth`); method ``batch``
             also runs the filter without speeds, as a second start (the smoother's module docstring).
+        restart_yaw_rad: method ``batch`` with ``initial_orientation_wxyz``: the restart threshold (module
+            docstring); None: no restart.
 
     Returns:
         The smoothed trajectory, one row per used IMU sample (with ``initial_orientation_wxyz`` the
@@ -102,13 +128,31 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
     fw = forward_pass(t, g, a, speeds, ft, fp, cfg, fix_cov, initial)
     if len(fw.record) == 0:
         raise ConfigError("reconstruct_path: the filter never initialised (no still interval?)")
-    other_starts = []
-    if method == "batch" and cfg.speed_mode != SpeedMode.NONE:
-        # Another start first: the filter without speeds. With tight speeds the filter can end up far
-        # from the optimum (its one-shot linearisations, known overconfidence), in another basin
-        # (real advio-20, ground-truth speeds: 1.2 m path RMSE from it, 0.28 m from this start).
-        plain = forward_pass(t, g, a, [], ft, fp, replace(cfg, speed_mode=SpeedMode.NONE), fix_cov, initial)
-        if np.array_equal(plain.record.t_ns, fw.record.t_ns):
-            other_starts.append(plain.record.x_post)
-        del plain
-    return smooth(fw, cfg, method=method, robust_k=robust_k, other_starts=other_starts)
+    if method == "rts":
+        return smooth(fw, cfg, method=method, robust_k=robust_k)
+    plain_cfg = replace(cfg, speed_mode=SpeedMode.NONE)
+
+    def plain_start(start: _Initial | None) -> list[NDArray[np.float64]]:
+        # The filter without speeds, a second start: with tight speeds the filter can end up far from
+        # the optimum (its one-shot linearisations, known overconfidence), in another basin (real
+        # advio-20, ground-truth speeds: 1.2 m path RMSE from it, 0.28 m from this start).
+        if cfg.speed_mode == SpeedMode.NONE:
+            return []
+        plain = forward_pass(t, g, a, [], ft, fp, plain_cfg, fix_cov, start)
+        return [plain.record.x_post] if np.array_equal(plain.record.t_ns, fw.record.t_ns) else []
+
+    traj = smooth(fw, cfg, method=method, robust_k=robust_k, other_starts=plain_start(initial))
+    if initial is None or restart_yaw_rad is None:
+        return traj
+    dyaw = _yaw_between_rad(traj.orientation_wxyz[0], initial[2])
+    if abs(dyaw) <= restart_yaw_rad:
+        return traj
+    q_z = np.array([np.cos(0.5 * dyaw), 0.0, 0.0, np.sin(0.5 * dyaw)])
+    turned: _Initial = (initial[0], initial[1], quat_mul(q_z, initial[2]), initial[3])
+    fw2 = forward_pass(t, g, a, speeds, ft, fp, cfg, fix_cov, turned)
+    if not np.array_equal(fw2.record.t_ns, fw.record.t_ns):
+        return traj
+    again = smooth(
+        fw, cfg, method=method, robust_k=robust_k, other_starts=[*plain_start(turned), fw2.record.x_post]
+    )
+    return again if again.cost < traj.cost else traj
