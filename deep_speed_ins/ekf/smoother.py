@@ -42,6 +42,8 @@ Solving. Levenberg-Marquardt (:func:`_optimize`, QR elimination) from two starts
 cost: the filter run without speeds, and the filter itself. With tight speeds the filter can end up
 in another basin (real advio-20 with ground-truth speeds, without the robust loss: 1.22 m path RMSE
 from the filter's states, 0.28 m from the first start; on the simulator both starts always agreed).
+Both starts begin at the same initial yaw; the fix-point experiment solves again from the solution's
+start yaw when it is far from the given one (:mod:`deep_speed_ins.evaluation.fix_point`).
 Relinearising is what matters: one Gauss-Newton step from the filter's states, which is what a
 linear smoother about the filter's estimates (such as an RTS over the clone-augmented state) can do
 at best, gave 0.19 / 0.48 / 0.38 / 0.23 m on the simulated walk / walk_turns / stairs / swing (exact
