@@ -207,6 +207,7 @@ def smooth(
     method: Literal["batch", "rts"] = "batch",
     robust_k: float | None = HUBER_K,
     other_starts: Sequence[FloatArray] = (),
+    filter_start: bool = True,
 ) -> SmoothedTrajectory:
     """Smooth the forward pass ``fw`` of the filter ``config`` (module docstring).
 
@@ -221,6 +222,8 @@ def smooth(
         other_starts: method ``batch``: further starting trajectories (n, 16) for Levenberg-Marquardt,
             tried before the filter's own states (the one with the lower cost is kept), e.g. the
             filter run without speeds (:func:`deep_speed_ins.evaluation.fix_point.reconstruct_path`).
+        filter_start: method ``batch``: whether the filter's own states are a start too (False for a
+            second solve over the same pass whose first solve already started there).
 
     Returns:
         The smoothed trajectory, one row per record step.
@@ -233,6 +236,8 @@ def smooth(
         raise ConfigError("smooth: the forward pass is empty (was the filter initialised?)")
     if method == "rts":
         return rts_smooth(fw.record)
-    starts = [*other_starts, fw.record.x_post]
+    starts = [*other_starts, fw.record.x_post] if filter_start else list(other_starts)
+    if not starts:
+        raise ConfigError("smooth: no start for the batch smoother (filter_start=False, no other_starts)")
     xs, cov, cost = batch_smooth(fw, config, robust_k, starts)
     return _trajectory(fw.record.t_ns, xs, cov, fw.record.x_post, cost)

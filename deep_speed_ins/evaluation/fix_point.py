@@ -152,7 +152,13 @@ def reconstruct_path(  # noqa: PLR0917 - data arrays, then the configuration
     fw2 = forward_pass(t, g, a, speeds, ft, fp, cfg, fix_cov, turned)
     if not np.array_equal(fw2.record.t_ns, fw.record.t_ns):
         return traj
+    # The same graph from the new starts only: the first solve already started from the filter's states.
     again = smooth(
-        fw, cfg, method=method, robust_k=robust_k, other_starts=[*plain_start(turned), fw2.record.x_post]
+        fw,
+        cfg,
+        method=method,
+        robust_k=robust_k,
+        other_starts=[*plain_start(turned), fw2.record.x_post],
+        filter_start=False,
     )
     return again if again.cost < traj.cost else traj
