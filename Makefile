@@ -8,6 +8,11 @@ PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.deep_speed_ins-installed
 REQS    := requirements/ros.txt requirements/base.txt requirements/dev.txt
 NS      := scripts/loopback_ns.sh
+# The filter's kernels compiled ahead of time (deep_speed_ins/ekf/compiled.py): rebuilt when a kernel
+# source changes; where it cannot be built (no C compiler) the kernels run JIT-compiled, with a warning.
+KERNELS := $(VENV)/.deep_speed_ins-kernels
+KERNEL_SRCS := $(addprefix deep_speed_ins/ekf/,kernel_math.py layout.py kernels.py update_kernels.py \
+               odometry_covariance_kernel.py compiled.py build_kernels.py)
 PIP_FLAGS ?= -q --disable-pip-version-check
 
 .PHONY: help venv test lint typecheck pytest demo bench results faults clean
@@ -25,7 +30,11 @@ $(STAMP): $(REQS) setup.py
 	$(PY) -m pip install $(PIP_FLAGS) --no-deps --no-build-isolation -e .
 	@touch $@
 
-venv: $(STAMP)
+$(KERNELS): $(STAMP) $(KERNEL_SRCS)
+	@$(PY) -m deep_speed_ins.ekf.build_kernels || echo "warning: the filter's kernels stay JIT-compiled (numba at run time)"
+	@touch $@
+
+venv: $(STAMP) $(KERNELS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check deep_speed_ins test scripts launch setup.py
@@ -34,23 +43,23 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 
-pytest: $(STAMP)
+pytest: $(STAMP) $(KERNELS)
 	$(NS) $(PY) -m pytest -q --durations=25 test
 
 test: lint typecheck pytest
 
-demo: $(STAMP)
+demo: $(STAMP) $(KERNELS)
 	$(NS) $(PY) -m deep_speed_ins.cli demo --out demo-out
 
-bench: $(STAMP)
+bench: $(STAMP) $(KERNELS)
 	$(NS) $(PY) -m deep_speed_ins.cli bench --out bench-out/bench.json
 
-results: $(STAMP)
+results: $(STAMP) $(KERNELS)
 	PYTHON=$(PY) scripts/make_results.sh
 
 # The table is rendered even when tests fail (they show as FAILED); the target then fails too.
 FAULTS_DIR := build/faults
-faults: $(STAMP)
+faults: $(STAMP) $(KERNELS)
 	@mkdir -p $(FAULTS_DIR) && rm -f $(FAULTS_DIR)/faults.jsonl $(FAULTS_DIR)/junit.xml
 	$(NS) env DEEP_SPEED_INS_FAULT_REPORT=$(CURDIR)/$(FAULTS_DIR)/faults.jsonl DEEP_SPEED_INS_LOAD_S=60 \
 	  $(PY) -m pytest -q -m faults \

@@ -28,11 +28,11 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.ekf.compiled import zupt_update
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.filter import InsEkf
 from deep_speed_ins.ekf.layout import KIND_ZUPT
 from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
-from deep_speed_ins.ekf.update_kernels import zupt_update
 from deep_speed_ins.sim.simulator import ImuNoiseConfig, SimConfig, simulate
 
 __all__ = ["run"]

@@ -9,16 +9,21 @@ the loopback-only network namespace (``make bench`` arranges it; refused elsewhe
    time - window end (plus inference): p50 / p99 / max over the ``LATENCY_S`` after the warm-up, and the
    warm-up second (the filter's first second after it initialised) separately (``*_first_s_*``). Per
    stage, from the nodes' own diagnostics (stamp-based, each report over the last 512 messages; the
-   median of the reports' p50, the largest p99 and max): ``ekf_input_age_*`` (stamp -> ekf_node has
-   the message), ``ekf_odom_publish_*`` (stamp -> odometry published), ``ekf_processing_*`` (message
-   arrival -> published), ``speed_input_age_*``, ``speed_publish_*`` (window end -> speed published).
+   median of the reports' p50, the largest p99 and max; only reports received once their 512-message
+   window lies inside the measured ``LATENCY_S``, so none reaches back into the start-up):
+   ``ekf_input_age_*`` (stamp -> ekf_node has the message), ``ekf_odom_publish_*`` (stamp -> odometry
+   published), ``ekf_processing_*`` (message arrival -> published), ``speed_input_age_*``,
+   ``speed_publish_*`` (window end -> speed published).
 2. **Intake limit**: the same walk resampled to each rate of ``RATES_HZ`` for ``RATE_S`` each, in real
    time; a rate passes when both nodes' diagnostics count every message sent. The highest passing
    rate is ``max_imu_rate_hz_no_drop`` (0 if none); at the first failing rate
    (``intake_failing_rate_hz``) the fraction of the messages each node took in is reported.
 3. **Memory**: resident set size of each node process (``/proc/<pid>/status``) after the latency run
    at 100 Hz (``*_rss_mb_after_100hz``) and at the end, after the highest intake step
-   (``*_rss_mb``: DDS history and buffers grow with the rate).
+   (``*_rss_mb``: DDS history and buffers grow with the rate), and at the end its parts:
+   ``*_rss_anon_mb`` (the process's own heap, not shared), ``*_rss_file_mb`` (pages of shared
+   libraries and mapped files, shared with every process that maps the same files and reclaimable)
+   and ``*_rss_shmem_mb`` (shared memory: Fast DDS's shared-memory transport segments).
 
 Uses the shipped model when present, else a freshly initialised default network of the same
 architecture (timing depends on the architecture, not on the weight values).
@@ -58,15 +63,17 @@ LATENCY_S = 60.0
 RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0, 2000.0, 2400.0, 2800.0, 3200.0, 4000.0)
 RATE_S = 30.0
 _DIAG_PERIOD_S = 0.25
+_STATS_WINDOW = 512  # messages each diagnostics latency report covers (nodes.diagnostics.LatencyStats)
 
 
 def _model(tmp: Path) -> Path:
     return bench_model_path(tmp)[0]
 
 
-def _rss_mb(pid: int) -> float:
+def _rss_mb(pid: int, field: str = "VmRSS") -> float:
+    """``field`` of ``/proc/<pid>/status`` in MB (``VmRSS``, or its parts ``RssAnon``, ``RssFile``)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return int(line.split()[1]) / 1024.0
     return math.nan
 
@@ -104,7 +111,7 @@ class _Probe:
         self.speed_latency_ms: list[tuple[int, float]] = []
         self.messages_in: dict[str, int] = {}
         self.stage_reports: dict[str, list[dict[str, float]]] = {}
-        self.record_stages = False
+        self.record_stages_from_ns: int | None = None  # reports received from then on are kept
         self.node.create_subscription(Odometry, "odom", self._on_odom, 1000)
         self.node.create_subscription(TwistWithCovarianceStamped, "speed", self._on_speed, 100)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 100)
@@ -134,7 +141,8 @@ class _Probe:
             with self.lock:
                 if status.name.endswith(": IMU input"):
                     self.messages_in[status.name] = int(values["messages_in"])
-                if self.record_stages:
+                start = self.record_stages_from_ns
+                if start is not None and time.time_ns() >= start:
                     numbers = {}
                     for key, value in values.items():
                         try:
@@ -221,14 +229,17 @@ def run() -> dict[str, float]:
                 time.sleep(0.05)
             # The filter initialises after its first still second; then WARMUP_S more before measuring.
             _publish_real_time(probe, 100.0, 2.0 + WARMUP_S, walk)
+            measured_from_ns = time.time_ns()
             with probe.lock:
                 probe.stage_reports.clear()
-                probe.record_stages = True
-            measured_from_ns = time.time_ns()
+                # a report covers the last _STATS_WINDOW messages: keep those whose window is measured
+                probe.record_stages_from_ns = measured_from_ns + round(
+                    (_STATS_WINDOW / 100.0 + 2 * _DIAG_PERIOD_S) * NS_PER_S
+                )
             _publish_real_time(probe, 100.0, LATENCY_S, walk)
             time.sleep(1.0)
             with probe.lock:
-                probe.record_stages = False
+                probe.record_stages_from_ns = None
                 odom_all = np.array(probe.odom_latency_ms).reshape(-1, 2)
                 speed_all = np.array(probe.speed_latency_ms).reshape(-1, 2)
                 reports = {k: list(v) for k, v in probe.stage_reports.items()}
@@ -258,6 +269,11 @@ def run() -> dict[str, float]:
                         ) / sent
                     break
             rss = {"speed": _rss_mb(speed.pid), "ekf": _rss_mb(ekf.pid)}
+            parts = {
+                f"{key}_node_rss_{part}_mb": _rss_mb(proc.pid, field)
+                for key, proc in (("speed", speed), ("ekf", ekf))
+                for part, field in (("anon", "RssAnon"), ("file", "RssFile"), ("shmem", "RssShmem"))
+            }
         finally:
             probe.close()
             for proc in (speed, ekf):
@@ -279,6 +295,7 @@ def run() -> dict[str, float]:
         "speed_node_rss_mb": rss["speed"],
         "ekf_node_rss_mb_after_100hz": rss_100hz["ekf"],
         "speed_node_rss_mb_after_100hz": rss_100hz["speed"],
+        **parts,
     }
     for key, (status, prefix) in _STAGES.items():
         rows = reports.get(status, [])

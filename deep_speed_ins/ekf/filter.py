@@ -45,8 +45,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.ekf import layout
+from deep_speed_ins.ekf.compiled import (
+    add_clone,
+    fix_update,
+    imu_one,
+    imu_run,
+    nullspace_init,
+    speed_update,
+    velocity_update,
+    zupt_update,
+)
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode, as_float_array
-from deep_speed_ins.ekf.kernels import add_clone, imu_one, imu_run
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.odometry_covariance import estimate_from_state
 from deep_speed_ins.ekf.records import (
@@ -58,13 +67,6 @@ from deep_speed_ins.ekf.records import (
 )
 from deep_speed_ins.ekf.rollback import FixEvent, Measurement, RollbackLog, Snapshot, TimeQueue
 from deep_speed_ins.ekf.still_init import StillInitializer, explicit_start
-from deep_speed_ins.ekf.update_kernels import (
-    fix_update,
-    nullspace_init,
-    speed_update,
-    velocity_update,
-    zupt_update,
-)
 from deep_speed_ins.errors import ConfigError
 
 __all__ = ["InsEkf"]

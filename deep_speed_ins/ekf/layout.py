@@ -24,7 +24,8 @@ Two kinds of names:
 
 numba caches each kernel keyed on its own source file; the values here are compiled into the kernels.
 After changing one, delete the kernel modules' numba cache files (``__pycache__/*.nbi``, ``*.nbc``) or
-touch the kernel modules.
+touch the kernel modules. The ahead-of-time build (:mod:`deep_speed_ins.ekf.compiled`) notices the
+change itself (this file is in its source digest) and is rebuilt by ``make``.
 """
 
 from __future__ import annotations

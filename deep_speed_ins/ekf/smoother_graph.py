@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.ekf.compiled import propagate_between_nodes
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
-from deep_speed_ins.ekf.kernels import propagate_between_nodes
 from deep_speed_ins.ekf.layout import Nominal
 from deep_speed_ins.ekf.records import ForwardPass, SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError

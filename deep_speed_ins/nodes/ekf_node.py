@@ -42,6 +42,7 @@ from nav_msgs.msg import Odometry
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
+from deep_speed_ins.ekf import compiled
 from deep_speed_ins.ekf.config import SpeedMode
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.nodes.conversions import (
@@ -153,7 +154,8 @@ class EkfNode(Node):
         self._log.info(
             f"{self._input.describe()}; speed_mode {self._mode.value}{speeds}; odom "
             f"{params.node.odom_frame_id} -> {params.node.base_frame_id} on "
-            f"{self.resolve_topic_name('odom')} at {rate}, tf {'on' if self._tf is not None else 'off'}"
+            f"{self.resolve_topic_name('odom')} at {rate}, tf {'on' if self._tf is not None else 'off'}; "
+            f"filter kernels {compiled.BACKEND} ({compiled.BACKEND_REASON})"
         )
 
     # ------------------------------------------------------------------------------------------ filter
@@ -219,6 +221,7 @@ class EkfNode(Node):
         non_finite_resets = counters["non_finite_resets"]
         values: dict[str, object] = {
             "speed_mode": self._mode.value,
+            "filter_kernels": compiled.BACKEND,
             "initialized": initialized,
             "fallback_active": fallback,
             "fallback_entries": counters["fallback_activations"],

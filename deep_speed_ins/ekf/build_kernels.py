@@ -1,0 +1,86 @@
+"""``python -m deep_speed_ins.ekf.build_kernels``: compile the filter's kernels ahead of time.
+
+Writes the extension module :data:`~deep_speed_ins.ekf.compiled.AOT_MODULE` beside the kernel sources
+(numba's ``pycc``, for the CPU family, not this CPU's extensions, so the build runs wherever the
+package is installed), with the entry points and signatures of
+:data:`~deep_speed_ins.ekf.compiled.ENTRY_POINTS` and the digest of the sources
+(:func:`~deep_speed_ins.ekf.compiled.source_digest`), which :mod:`deep_speed_ins.ekf.compiled` checks
+before it uses the build. Needs numba and a C compiler (``cc``); ``make`` runs it after installing.
+Exits 0 after writing the module, 1 with one line on stderr when it cannot (the kernels then run
+JIT-compiled, as before).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+__all__ = ["build", "main"]
+
+_DIGEST = 0  # set by build() before compiling: numba freezes the global into kernels_digest
+
+
+def kernels_digest() -> int:
+    """The source digest the build was made from (exported as ``kernels_digest``)."""
+    return _DIGEST
+
+
+def build(out_dir: Path | None = None) -> Path:
+    """Compile :data:`~deep_speed_ins.ekf.compiled.ENTRY_POINTS` into the extension module in
+    ``out_dir`` (default: the package directory); returns its path."""
+    global _DIGEST  # noqa: PLW0603  (the constant numba compiles into kernels_digest)
+    from deep_speed_ins.ekf import compiled  # noqa: PLC0415
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pycc's pending-deprecation notice
+        pycc: Any = importlib.import_module("numba.pycc")  # numba is not annotated
+
+    target = Path(out_dir) if out_dir is not None else Path(__file__).resolve().parent
+    name = compiled.AOT_MODULE.rsplit(".", 1)[1]
+    _DIGEST = compiled.source_digest()
+    cc = pycc.CC(name)
+    cc.output_dir = str(target)
+    cc.verbose = False
+    for entry, (module, signature) in compiled.ENTRY_POINTS.items():
+        dispatcher = getattr(importlib.import_module(f"deep_speed_ins.ekf.{module}"), entry)
+        cc.export(entry, signature)(dispatcher.py_func)
+    cc.export("kernels_digest", "i8()")(kernels_digest)
+    for old in target.glob(f"{name}.*"):
+        old.unlink()
+    with tempfile.TemporaryDirectory(prefix="deep_speed_ins_kernels_") as tmp:
+        cc.output_dir = tmp
+        cc.compile()
+        built = next(Path(tmp).glob(f"{name}.*"))
+        final = target / built.name
+        built.replace(final)
+    return final
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m deep_speed_ins.ekf.build_kernels", description=__doc__.split("\n", 1)[0]
+    )
+    parser.add_argument("--out-dir", type=Path, default=None, help="where to write (default: the package)")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    try:
+        path = build(args.out_dir)
+    except Exception as err:  # a missing compiler or numba: say so in one line, keep the JIT kernels
+        print(
+            f"build_kernels: cannot compile the filter's kernels ahead of time "
+            f"({type(err).__name__}: {' '.join(str(err).split())[:300]}); they stay JIT-compiled",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"build_kernels: wrote {path} in {time.perf_counter() - start:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
