@@ -93,6 +93,7 @@ class SpeedMeasurement:
     vertical_mps: float | None = None
     vertical_variance_mps2: float | None = None
     velocity: VelocityMeasurement | None = field(default=None, compare=False)
+    _invalid: str | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_start_ns", int(self.t_start_ns))
@@ -103,9 +104,14 @@ class SpeedMeasurement:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, float(value))
+        object.__setattr__(self, "_invalid", self._check())  # the fields are immutable floats
 
     def invalid_reason(self) -> str | None:
-        """``non_finite``, ``invalid`` (a negative value or a variance not above 0), or None if valid."""
+        """``non_finite``, ``invalid`` (a negative value or a variance not above 0), or None if valid
+        (decided once, at construction: the chain asks up to four times per speed)."""
+        return self._invalid
+
+    def _check(self) -> str | None:
         values = [self.speed_mps, self.variance_mps2]
         parts = (
             self.horizontal_mps,
