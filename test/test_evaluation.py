@@ -13,7 +13,7 @@ import pytest
 
 from deep_speed_ins.data.loaders import mode_intervals
 from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
-from deep_speed_ins.errors import DataError
+from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import EXTRA_PATH_MODES, PATH_MODES, EvalConfig
 from deep_speed_ins.evaluation.experiments import (
     dead_reckoning,
@@ -566,3 +566,29 @@ def test_evaluation_takes_its_cnn_speeds_from_the_speed_chain() -> None:
     # windows before the scaled part: the same speeds, bit for bit
     n_before = int(np.count_nonzero(labelled < scaled_from))
     np.testing.assert_array_equal(arrays_bad["speed_pred"][:n_before], arrays_clean["speed_pred"][:n_before])
+
+
+def test_the_cnn_variance_scale_reaches_the_filter_and_not_the_speed_metrics() -> None:
+    """EvalConfig.cnn_variance_scale (evaluate --cnn-variance-scale): the filter and the smoother get the
+    CNN speeds with their variances multiplied (dead reckoning and paths change), the speed metrics keep
+    the model's variances (coverage unchanged), and the other modes' speeds are not touched."""
+    from deep_speed_ins.evaluation.experiments import scale_speed_variances
+    from deep_speed_ins.speed.inference import SpeedEstimator
+
+    m = SpeedMeasurement(0, 2 * _NS, 1.0, 0.04, 0.9, 0.03, 0.2, None)
+    (s,) = scale_speed_variances([m], 4.0)
+    assert (s.speed_mps, s.variance_mps2, s.horizontal_variance_mps2) == (1.0, 0.04 * 4.0, 0.03 * 4.0)
+    assert (s.vertical_mps, s.vertical_variance_mps2) == (0.2, None)
+    assert scale_speed_variances([m], 1.0) == [m]
+
+    sim = _sim("walk_turns", 40.0, seed=8)
+    model = SpeedEstimator.load(default_model_path())
+    rec = _recording(sim, EvalConfig())
+    base, _ = evaluate_recording(rec, model, EvalConfig(), mean_baseline_mps=1.0)
+    wide, _ = evaluate_recording(rec, model, EvalConfig(cnn_variance_scale=4.0), mean_baseline_mps=1.0)
+    assert wide["speed"] == base["speed"]
+    assert wide["dead_reckoning"]["final_error_m"] != base["dead_reckoning"]["final_error_m"]
+    assert wide["path_rmse_m"]["cnn"] != base["path_rmse_m"]["cnn"]
+    assert wide["dead_reckoning_oracle"] == base["dead_reckoning_oracle"]
+    with pytest.raises(ConfigError, match="cnn_variance_scale"):
+        EvalConfig(cnn_variance_scale=0.0)

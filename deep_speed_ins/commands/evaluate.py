@@ -64,6 +64,15 @@ def register(subparsers: Subparsers) -> None:
         metavar="MPS",
         help="sigma (m/s) given to the filter with each ground-truth window speed (mode oracle)",
     )
+    p.add_argument(
+        "--cnn-variance-scale",
+        type=positive_float,
+        default=1.0,
+        metavar="S",
+        help="multiply the CNN speeds' variances by S where they enter the filter and the smoother (the "
+        "path and dead-reckoning experiments; the speed metrics keep the model's): a study of how much "
+        "the filter should trust them",
+    )
     p.add_argument("--imu-topic", default=None, help="bags: sensor_msgs/Imu topic (default: the only one)")
     p.add_argument("--pose-topic", default=TOPIC_GROUND_TRUTH, help="bags: ground-truth Odometry topic")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -87,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         ground_truth=args.ground_truth,
         max_path_s=args.max_path_s,
         oracle_sigma_mps=args.oracle_sigma,
+        cnn_variance_scale=args.cnn_variance_scale,
     )
     if args.folds < 2:
         raise ConfigError(f"--folds must be >= 2, got {args.folds}")

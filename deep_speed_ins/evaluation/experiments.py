@@ -191,6 +191,26 @@ def _cnn_measurements(rec: Recording, model: Any, config: EvalConfig) -> list[Sp
     return pipeline.predict(windows)
 
 
+def scale_speed_variances(speeds: Sequence[SpeedMeasurement], scale: float) -> list[SpeedMeasurement]:
+    """``speeds`` with their variances (total, horizontal, vertical) multiplied by ``scale``
+    (:attr:`EvalConfig.cnn_variance_scale`); the same objects when ``scale`` is 1."""
+    if scale == 1.0:
+        return list(speeds)
+
+    def times(value: float | None) -> float | None:
+        return None if value is None else value * scale
+
+    return [
+        replace(
+            m,
+            variance_mps2=m.variance_mps2 * scale,
+            horizontal_variance_mps2=times(m.horizontal_variance_mps2),
+            vertical_variance_mps2=times(m.vertical_variance_mps2),
+        )
+        for m in speeds
+    ]
+
+
 def oracle_measurements(
     t_end_ns: I64,
     window_ns: int,
@@ -497,6 +517,7 @@ def evaluate_recording(
     speed = speed_metrics(p_lab, v_lab, y_lab, modes_lab, mean_baseline_mps)
     speed["windows_without_speed"] = int(np.count_nonzero(~have))
     init0 = initial_state(rec, config)
+    speeds = scale_speed_variances(speeds, config.cnn_variance_scale)  # the filter's view of them
     given = {"oracle": oracle_speeds(rec, config, window_s), **(path_speeds or {})}
     if log and not given["oracle"]:
         log(f"{rec.name}: no window has valid ground truth at both ends: mode oracle runs without speeds")
