@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shutil
 import sys
 import tempfile
 import time
@@ -45,20 +46,19 @@ def build(out_dir: Path | None = None) -> Path:
     name = compiled.AOT_MODULE.rsplit(".", 1)[1]
     _DIGEST = compiled.source_digest()
     cc = pycc.CC(name)
-    cc.output_dir = str(target)
     cc.verbose = False
     for entry, (module, signature) in compiled.ENTRY_POINTS.items():
         dispatcher = getattr(importlib.import_module(f"deep_speed_ins.ekf.{module}"), entry)
         cc.export(entry, signature)(dispatcher.py_func)
     cc.export("kernels_digest", "i8()")(kernels_digest)
-    for old in target.glob(f"{name}.*"):
-        old.unlink()
     with tempfile.TemporaryDirectory(prefix="deep_speed_ins_kernels_") as tmp:
         cc.output_dir = tmp
-        cc.compile()
+        cc.compile()  # a failed compile leaves the previous build in place
         built = next(Path(tmp).glob(f"{name}.*"))
+        for old in target.glob(f"{name}.*"):
+            old.unlink()
         final = target / built.name
-        built.replace(final)
+        shutil.move(built, final)  # the temporary directory may be on another file system
     return final
 
 
