@@ -9,18 +9,21 @@ raise ``ValueError``.
 from __future__ import annotations
 
 import math
+import statistics
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "CALIBRATION_LEVELS",
     "GAUSSIAN_COVERAGE_1SIGMA",
     "GAUSSIAN_COVERAGE_2SIGMA",
     "PathLength",
     "absolute_trajectory_error_m",
     "bias",
     "coverage",
+    "coverage_curve",
     "fit_variance_scale",
     "gaussian_nll",
     "mae",
@@ -82,6 +85,25 @@ def coverage(predicted: ArrayLike, target: ArrayLike, variance: ArrayLike, k_sig
     if not k_sigma > 0.0:
         raise ValueError(f"k_sigma must be > 0, got {k_sigma}")
     return float(np.mean(np.abs(p - t) <= k_sigma * np.sqrt(v)))
+
+
+CALIBRATION_LEVELS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.683, 0.7, 0.8, 0.9, 0.954, 0.99)
+"""Nominal levels of :func:`coverage_curve` (0.683 and 0.954: the 1- and 2-sigma intervals)."""
+
+
+def coverage_curve(
+    predicted: ArrayLike, target: ArrayLike, variance: ArrayLike, levels: Sequence[float] = CALIBRATION_LEVELS
+) -> list[float]:
+    """Calibration curve: for each nominal level ``q`` in ``levels`` (0 < q < 1), the share of errors
+    inside the central Gaussian interval of probability ``q``, ``|predicted - target| <= z_q sigma`` with
+    ``z_q`` the ``(1 + q) / 2`` quantile of the standard normal. A calibrated model gives ``q`` back."""
+    p, t = _pair(predicted, target)
+    v = _variance(variance, p.size)
+    if not all(0.0 < q < 1.0 for q in levels):
+        raise ValueError(f"levels must lie in (0, 1), got {tuple(levels)}")
+    ratio = np.abs(p - t) / np.sqrt(v)
+    normal = statistics.NormalDist()
+    return [float(np.mean(ratio <= normal.inv_cdf(0.5 * (1.0 + q)))) for q in levels]
 
 
 def gaussian_nll(predicted: ArrayLike, target: ArrayLike, variance: ArrayLike) -> float:

@@ -55,6 +55,32 @@ def _figure(plots: str, name: str, caption: str, available: set[str]) -> list[st
     return [f"![{caption}]({plots}/{name})", "", f"*{caption}*", ""]
 
 
+def _calibration_table(pooled: dict[str, Any]) -> list[str]:
+    """The pooled calibration curve (``pooled.calibration``) as a table: nominal level against the share
+    of errors inside the central Gaussian interval, pooled and per motion mode (>= 100 windows)."""
+    cal = pooled.get("calibration")
+    if not cal:
+        return []
+    names = list(cal["observed"])
+    lines = [
+        "## Calibration of the speed variances",
+        "",
+        (
+            "Share of the CNN's speed errors inside the central Gaussian interval of each nominal level "
+            "(its predicted variance; a calibrated model gives the level back; motion modes with at least "
+            "100 windows). Also in `calibration.png`; `train` writes the same for its out-of-fold "
+            "predictions."
+        ),
+        "",
+        "| nominal level | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for i, level in enumerate(cal["levels"]):
+        row = " | ".join(f"{100 * cal['observed'][name][i]:.1f} %" for name in names)
+        lines.append(f"| {100 * level:.1f} % | {row} |")
+    return [*lines, ""]
+
+
 def render(report: dict[str, Any], plots: str = "results", available: set[str] | None = None) -> str:
     """The Markdown page of ``report`` (figures referenced under ``plots``; only those in ``available``
     when given)."""
@@ -318,6 +344,7 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
             f"(quartiles {_quartiles(pcts)})."
         ),
         "",
+        *_calibration_table(pooled),
         "## Figures",
         "",
         (
@@ -329,6 +356,9 @@ def render(report: dict[str, Any], plots: str = "results", available: set[str] |
     ]
     lines += _figure(
         plots, "scatter_by_mode.png", "Predicted vs ground-truth window speed by motion mode", figs
+    )
+    lines += _figure(
+        plots, "calibration.png", "Speed variances: share of errors inside each nominal interval", figs
     )
     lines += _figure(
         plots,

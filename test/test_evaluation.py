@@ -368,7 +368,11 @@ def test_shipped_model_report_has_documented_keys_and_in_sample_flag(
     assert report["model"]["source"] == "file"
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
     per_sequence = [f"{kind}_{name}.png" for kind in ("speed", "paths") for name in ("sim-a", "advio-02")]
-    assert pngs == sorted(["scatter_by_mode.png", "error_histograms.png", *per_sequence])
+    assert pngs == sorted(["scatter_by_mode.png", "calibration.png", "error_histograms.png", *per_sequence])
+    calibration = report["pooled"]["calibration"]
+    assert len(calibration["observed"]["all"]) == len(calibration["levels"])
+    assert all(0.0 <= c <= 1.0 for c in calibration["observed"]["all"])
+    assert calibration["observed"]["all"] == sorted(calibration["observed"]["all"])  # nested intervals
     assert all((tmp_path / "plots" / p).stat().st_size < 200_000 for p in pngs)
     # the results page renders every pooled number of the report, and only figures that exist
     page = _render_module().render(report, "plots", set(pngs))

@@ -45,3 +45,32 @@ def test_non_finite_rows_are_left_out_and_counted() -> None:
     assert acc.non_finite == 2
     with pytest.raises(ValueError, match="shape"):
         acc.add(np.array([1, 2]), np.zeros((3, 3)))
+
+
+def test_the_coverage_curve_gives_the_nominal_level_back_for_calibrated_errors() -> None:
+    """Gaussian errors with their true variance: each level comes back within sampling error; variances
+    four times too small (too confident) fall below the diagonal, four times too large above it."""
+    from deep_speed_ins.metrics import CALIBRATION_LEVELS, coverage, coverage_curve
+
+    rng = np.random.default_rng(3)
+    n = 40_000
+    sigma = rng.uniform(0.05, 0.5, n)
+    target = rng.uniform(0.0, 2.0, n)
+    predicted = target + rng.normal(size=n) * sigma
+    curve = coverage_curve(predicted, target, sigma**2)
+    assert len(curve) == len(CALIBRATION_LEVELS)
+    np.testing.assert_allclose(curve, CALIBRATION_LEVELS, atol=0.01)
+    assert curve[CALIBRATION_LEVELS.index(0.683)] == pytest.approx(
+        coverage(predicted, target, sigma**2, 1.0), abs=1e-3
+    )
+    assert all(
+        c < q - 0.1
+        for c, q in zip(coverage_curve(predicted, target, sigma**2 / 4), CALIBRATION_LEVELS, strict=True)
+        if 0.3 < q < 0.99
+    )
+    assert all(
+        c > q
+        for c, q in zip(coverage_curve(predicted, target, 4 * sigma**2), CALIBRATION_LEVELS, strict=True)
+    )
+    with pytest.raises(ValueError, match="levels"):
+        coverage_curve(predicted, target, sigma**2, levels=(0.5, 1.0))

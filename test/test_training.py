@@ -233,9 +233,18 @@ def test_cross_validation_and_export(sim_data: WindowSet, tmp_path: Path) -> Non
         paper_config=replace(cfg, architecture="paper", hyperparameters={}, epochs=1),
         command="test",
     )
-    for name in ("metrics.json", "loss_curve.png", "scatter_lso.png", "scatter_random.png"):
+    for name in (
+        "metrics.json",
+        "loss_curve.png",
+        "scatter_lso.png",
+        "scatter_random.png",
+        "calibration_lso.png",
+        "calibration_random.png",
+    ):
         assert (tmp_path / "rep" / name).stat().st_size > 100
     metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    curve = metrics["cross_validation"]["lso"]["calibration"]["observed"]["all"]
+    assert len(curve) == len(metrics["cross_validation"]["lso"]["calibration"]["levels"])
     assert set(metrics["cross_validation"]) == {"lso", "random"}
     assert "lso" in metrics["paper_baseline"]
     assert results["final"]["epochs"] >= 1

@@ -1,6 +1,8 @@
 """Figures of the evaluation (matplotlib, Agg backend, small PNGs like the seed paper's).
 
 * ``scatter_by_mode.png``: predicted vs ground-truth window speed, coloured by motion mode (pooled);
+* ``calibration.png``: the speed variances' coverage against the nominal level, pooled and per mode
+  (:mod:`deep_speed_ins.speed.calibration_plot`);
 * ``error_histograms.png``: speed errors (model and constant baseline) and smoothed path errors of the
   three speed modes (pooled);
 * ``speed_<sequence>.png``: speed over time with the motion mode as the background, the model's
@@ -18,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from deep_speed_ins.speed.calibration_plot import calibration_by_mode, plot_calibration
 from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
@@ -110,6 +113,11 @@ def plot_pooled(out_dir: Path, arrays: list[dict[str, Any]]) -> list[Path]:
     fig.savefig(path, dpi=_DPI)
     plt.close(fig)
     written.append(path)
+    var = np.concatenate([a["speed_var"] for a in arrays])
+    curves = calibration_by_mode(pred, true, var, modes)
+    written.append(
+        plot_calibration(out_dir / "calibration.png", curves, "Speed variances: coverage by level", dpi=_DPI)
+    )
     return written
 
 

@@ -20,7 +20,8 @@ import numpy as np
 
 from deep_speed_ins import __version__
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet
-from deep_speed_ins.metrics import fit_variance_scale
+from deep_speed_ins.metrics import CALIBRATION_LEVELS, fit_variance_scale
+from deep_speed_ins.speed.calibration_plot import calibration_by_mode, plot_calibration
 from deep_speed_ins.speed.cross_validation import CvResult, cross_validate, summarize
 from deep_speed_ins.speed.model_file import save_model
 from deep_speed_ins.speed.predictions import labels_in_g, velocity_variance_scales
@@ -117,7 +118,9 @@ def run_training(
     ``config.epochs`` without LSO); its variance scale is fitted on the LSO out-of-fold predictions
     of the fold models (raw variances), i.e. on sequences those models never saw. Writes
     ``out_model``, ``report_dir/metrics.json``, ``loss_curve.png`` and ``scatter_<protocol>.png``.
-    ``oof_<protocol>.npz`` keeps the out-of-fold predictions. Returns the metrics dict.
+    ``oof_<protocol>.npz`` keeps the out-of-fold predictions, ``calibration_<protocol>.png`` plots their
+    coverage against the nominal level (pooled and per mode; the curves also in the metrics). Returns
+    the metrics dict.
     """
     report_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -136,6 +139,23 @@ def run_training(
             f"{config.architecture}, {protocol} CV, RMSE "
             f"{results['cross_validation'][protocol]['pooled']['speed']['rmse']:.3f} m/s",
         )
+        pred = cv.predictions
+        if pred.variance_mps2 is not None:  # the paper's network predicts no variance
+            curves = calibration_by_mode(
+                pred.speed_mps.astype(np.float64),
+                data.speed_mps.astype(np.float64),
+                pred.variance_mps2.astype(np.float64),
+                data.mode,
+            )
+            plot_calibration(
+                report_dir / f"calibration_{protocol}.png",
+                curves,
+                f"{config.architecture}, {protocol} CV: coverage by level",
+            )
+            results["cross_validation"][protocol]["calibration"] = {
+                "levels": list(CALIBRATION_LEVELS),
+                "observed": curves,
+            }
         (report_dir / "metrics.json").write_text(json.dumps(results, indent=1))
     pcfg = paper_config or replace(config, architecture="paper", hyperparameters={})
     for protocol in paper_baseline:
