@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from deep_speed_ins.speed.calibration_plot import calibration_by_mode, plot_calibration
+from deep_speed_ins.speed.calibration_plot import plot_calibration
 from deep_speed_ins.units import NS_PER_S
 
 if TYPE_CHECKING:
@@ -53,10 +53,13 @@ def _colour(mode: str) -> str:
     return MODE_COLOURS.get(mode, MODE_COLOURS["unknown"])
 
 
-def plot_pooled(out_dir: Path, arrays: list[dict[str, Any]]) -> list[Path]:
+def plot_pooled(
+    out_dir: Path, arrays: list[dict[str, Any]], calibration: dict[str, Any] | None = None
+) -> list[Path]:
     """The pooled scatter and histograms from
     :func:`deep_speed_ins.evaluation.experiments.evaluate_recording`'s
-    arrays; returns the files written."""
+    arrays, and the calibration plot of ``calibration`` (the report's pooled block, computed once
+    there); returns the files written."""
     plt = _pyplot()
     written: list[Path] = []
     if not arrays:
@@ -113,11 +116,9 @@ def plot_pooled(out_dir: Path, arrays: list[dict[str, Any]]) -> list[Path]:
     fig.savefig(path, dpi=_DPI)
     plt.close(fig)
     written.append(path)
-    var = np.concatenate([a["speed_var"] for a in arrays])
-    curves = calibration_by_mode(pred, true, var, modes)
-    written.append(
-        plot_calibration(out_dir / "calibration.png", curves, "Speed variances: coverage by level", dpi=_DPI)
-    )
+    if calibration is not None:  # the report's pooled block (report.pool_results)
+        title = "Speed variances: coverage by level"
+        written.append(plot_calibration(out_dir / "calibration.png", calibration, title, dpi=_DPI))
     return written
 
 

@@ -64,8 +64,8 @@ from deep_speed_ins.evaluation.config import (
     PATH_MODES,
     VELOCITY_PATH_MODE,
 )
-from deep_speed_ins.metrics import CALIBRATION_LEVELS, coverage, rmse
-from deep_speed_ins.speed.calibration_plot import calibration_by_mode
+from deep_speed_ins.metrics import coverage, rmse
+from deep_speed_ins.speed.calibration_plot import calibration_block
 from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS
 
 __all__ = ["REPORT_VERSION", "jsonable", "pool_results"]
@@ -101,10 +101,7 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
         out["speed_rmse_mean_mps"] = rmse(means, true)
         out["coverage_1sigma"] = coverage(pred, true, var, 1.0)
         out["coverage_2sigma"] = coverage(pred, true, var, 2.0)
-        out["calibration"] = {
-            "levels": list(CALIBRATION_LEVELS),
-            "observed": calibration_by_mode(pred, true, var, modes),
-        }
+        out["calibration"] = calibration_block(pred, true, var, modes)
         out["by_mode"] = {
             str(m): {
                 "rmse_mps": rmse(pred[modes == m], true[modes == m]),

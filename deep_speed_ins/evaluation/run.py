@@ -168,7 +168,7 @@ def run_evaluation(
     if plots_dir is not None:
         from deep_speed_ins.evaluation import plots  # noqa: PLC0415
 
-        plots.plot_pooled(plots_dir, state.arrays)
+        plots.plot_pooled(plots_dir, state.arrays, pooled.get("calibration"))
     report = {
         "report_version": REPORT_VERSION,
         "package_version": __version__,

@@ -20,8 +20,8 @@ import numpy as np
 
 from deep_speed_ins import __version__
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet
-from deep_speed_ins.metrics import CALIBRATION_LEVELS, fit_variance_scale
-from deep_speed_ins.speed.calibration_plot import calibration_by_mode, plot_calibration
+from deep_speed_ins.metrics import fit_variance_scale
+from deep_speed_ins.speed.calibration_plot import calibration_block, plot_calibration
 from deep_speed_ins.speed.cross_validation import CvResult, cross_validate, summarize
 from deep_speed_ins.speed.model_file import save_model
 from deep_speed_ins.speed.predictions import labels_in_g, velocity_variance_scales
@@ -141,7 +141,7 @@ def run_training(
         )
         pred = cv.predictions
         if pred.variance_mps2 is not None:  # the paper's network predicts no variance
-            curves = calibration_by_mode(
+            block = calibration_block(
                 pred.speed_mps.astype(np.float64),
                 data.speed_mps.astype(np.float64),
                 pred.variance_mps2.astype(np.float64),
@@ -149,13 +149,10 @@ def run_training(
             )
             plot_calibration(
                 report_dir / f"calibration_{protocol}.png",
-                curves,
+                block,
                 f"{config.architecture}, {protocol} CV: coverage by level",
             )
-            results["cross_validation"][protocol]["calibration"] = {
-                "levels": list(CALIBRATION_LEVELS),
-                "observed": curves,
-            }
+            results["cross_validation"][protocol]["calibration"] = block
         (report_dir / "metrics.json").write_text(json.dumps(results, indent=1))
     pcfg = paper_config or replace(config, architecture="paper", hyperparameters={})
     for protocol in paper_baseline:
