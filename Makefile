@@ -8,11 +8,12 @@ PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.deep_speed_ins-installed
 REQS    := requirements/ros.txt requirements/base.txt requirements/dev.txt
 NS      := scripts/loopback_ns.sh
-# The filter's kernels compiled ahead of time (deep_speed_ins/ekf/compiled.py): rebuilt when a kernel
-# source changes; where it cannot be built (no C compiler) the kernels run JIT-compiled, with a warning.
+# The filter's kernels compiled ahead of time (deep_speed_ins/ekf/compiled.py): after any change in ekf/
+# the build checks the digest of its sources (compiled.KERNEL_SOURCES) and compiles only when they
+# changed; where it cannot be built (no C compiler) the kernels run JIT-compiled, with a warning, and
+# the next make tries again.
 KERNELS := $(VENV)/.deep_speed_ins-kernels
-KERNEL_SRCS := $(addprefix deep_speed_ins/ekf/,kernel_math.py layout.py kernels.py update_kernels.py \
-               odometry_covariance_kernel.py compiled.py build_kernels.py)
+KERNEL_SRCS := $(wildcard deep_speed_ins/ekf/*.py)
 PIP_FLAGS ?= -q --disable-pip-version-check
 
 .PHONY: help venv test lint typecheck pytest demo bench results faults clean
@@ -31,8 +32,8 @@ $(STAMP): $(REQS) setup.py
 	@touch $@
 
 $(KERNELS): $(STAMP) $(KERNEL_SRCS)
-	@$(PY) -m deep_speed_ins.ekf.build_kernels || echo "warning: the filter's kernels stay JIT-compiled (numba at run time)"
-	@touch $@
+	@if $(PY) -m deep_speed_ins.ekf.build_kernels --if-stale; then touch $@; \
+	else echo "warning: the filter's kernels stay JIT-compiled (numba at run time)"; fi
 
 venv: $(STAMP) $(KERNELS)
 

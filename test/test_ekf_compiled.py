@@ -194,3 +194,80 @@ def test_every_entry_point_is_bound_from_the_chosen_build() -> None:
             assert not hasattr(fn, "py_func"), name  # an extension function, not a numba dispatcher
         else:
             assert hasattr(fn, "py_func"), name
+
+
+def test_the_kernel_sources_hold_every_module_the_build_compiles() -> None:
+    """KERNEL_SOURCES (what the digest covers) names every module of ENTRY_POINTS and every
+    ``deep_speed_ins.ekf`` module a kernel module imports (numba compiles the jitted functions and the
+    globals they read from there), transitively through kernel modules (those that use ``jit``): a
+    module left out would let a stale build pass the digest check."""
+    import ast
+
+    here = REPO_ROOT / "deep_speed_ins" / "ekf"
+    todo = [module for module, _ in compiled.ENTRY_POINTS.values()]
+    seen: set[str] = set()
+    while todo:
+        module = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        tree = ast.parse((here / f"{module}.py").read_text())
+        imported = [
+            (node.module, {alias.name for alias in node.names})
+            for node in tree.body  # top level only: not the TYPE_CHECKING imports
+            if isinstance(node, ast.ImportFrom) and node.module
+        ]
+        if module != "kernel_math" and not any("jit" in names for _, names in imported):
+            continue  # not a kernel module: what it imports is not compiled
+        todo += [m.rsplit(".", 1)[1] for m, _ in imported if m.startswith("deep_speed_ins.ekf.")]
+    assert {"kernels", "update_kernels", "kernel_math", "layout"} <= seen
+    assert {f"{m}.py" for m in seen} <= set(compiled.KERNEL_SOURCES)
+    assert {"compiled.py", "build_kernels.py"} <= set(compiled.KERNEL_SOURCES)
+
+
+def test_build_kernels_if_stale_compiles_nothing_when_the_build_is_current() -> None:
+    """``make``'s call: with a current build it returns 0 at once and leaves the build untouched."""
+    _require_build()
+    from deep_speed_ins.ekf import build_kernels
+
+    aot = importlib.import_module(compiled.AOT_MODULE)
+    path = aot.__file__
+    assert path is not None
+    before = os.stat(path).st_mtime_ns
+    out = subprocess.run(
+        [sys.executable, "-m", "deep_speed_ins.ekf.build_kernels", "--if-stale"],
+        cwd=REPO_ROOT,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stderr.strip() == "build_kernels: the ahead-of-time build is up to date"
+    assert os.stat(path).st_mtime_ns == before
+    assert build_kernels.up_to_date()
+
+
+def test_build_kernels_without_a_compiler_says_so_in_one_line_before_compiling(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """No C compiler: exit status 1 and one line naming it, and nothing compiled (build() not called)."""
+    import sysconfig
+
+    from deep_speed_ins.ekf import build_kernels
+
+    real = sysconfig.get_config_var
+    monkeypatch.setattr(
+        sysconfig, "get_config_var", lambda name: "no-such-cc -pthread" if name == "CC" else real(name)
+    )
+
+    def must_not_build(out_dir: object = None) -> object:
+        raise AssertionError("build() was called without a compiler")
+
+    monkeypatch.setattr(build_kernels, "build", must_not_build)
+    assert build_kernels.missing_compiler() == "no-such-cc"
+    assert build_kernels.main([]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "no C compiler: 'no-such-cc' is not on PATH" in err[0]

@@ -5,24 +5,28 @@ Writes the extension module :data:`~deep_speed_ins.ekf.compiled.AOT_MODULE` besi
 package is installed), with the entry points and signatures of
 :data:`~deep_speed_ins.ekf.compiled.ENTRY_POINTS` and the digest of the sources
 (:func:`~deep_speed_ins.ekf.compiled.source_digest`), which :mod:`deep_speed_ins.ekf.compiled` checks
-before it uses the build. Needs numba and a C compiler (``cc``); ``make`` runs it after installing.
-Exits 0 after writing the module, 1 with one line on stderr when it cannot (the kernels then run
-JIT-compiled, as before).
+before it uses the build. Needs numba and a C compiler (``cc``); ``make`` runs it after installing,
+with ``--if-stale``: nothing is compiled while the build in place was made from the current
+sources. Exits 0 after writing the module (or finding it up to date), 1 with one line on stderr when
+it cannot (the kernels then run JIT-compiled, as before); a missing compiler is found before anything
+is compiled.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import shutil
 import sys
+import sysconfig
 import tempfile
 import time
 import warnings
 from pathlib import Path
 from typing import Any
 
-__all__ = ["build", "main"]
+__all__ = ["build", "main", "missing_compiler", "up_to_date"]
 
 _DIGEST = 0  # set by build() before compiling: numba freezes the global into kernels_digest
 
@@ -62,13 +66,48 @@ def build(out_dir: Path | None = None) -> Path:
     return final
 
 
+def up_to_date() -> bool:
+    """Whether the package holds a build made from the current kernel sources (whatever
+    ``DEEP_SPEED_INS_KERNELS`` says)."""
+    from deep_speed_ins.ekf import compiled  # noqa: PLC0415
+
+    try:
+        aot = importlib.import_module(compiled.AOT_MODULE)
+    except ImportError:
+        return False
+    return int(aot.kernels_digest()) == compiled.source_digest()
+
+
+def missing_compiler() -> str | None:
+    """The C compiler Python's build configuration names (``CC``, ``cc`` when unset) when it is not on
+    ``PATH``, else None (pycc compiles with it)."""
+    cc = shlex.split(str(sysconfig.get_config_var("CC") or "cc")) or ["cc"]
+    return None if shutil.which(cc[0]) else cc[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m deep_speed_ins.ekf.build_kernels", description=__doc__.split("\n", 1)[0]
     )
     parser.add_argument("--out-dir", type=Path, default=None, help="where to write (default: the package)")
+    parser.add_argument(
+        "--if-stale",
+        action="store_true",
+        help="compile only when the package's build is missing or was made from other sources",
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
+    if args.if_stale and args.out_dir is None and up_to_date():
+        print("build_kernels: the ahead-of-time build is up to date", file=sys.stderr)
+        return 0
+    cc = missing_compiler()
+    if cc is not None:
+        print(
+            f"build_kernels: cannot compile the filter's kernels ahead of time (no C compiler: {cc!r} "
+            "is not on PATH); they stay JIT-compiled",
+            file=sys.stderr,
+        )
+        return 1
     try:
         path = build(args.out_dir)
     except Exception as err:  # a missing compiler or numba: say so in one line, keep the JIT kernels

@@ -82,9 +82,11 @@ KERNEL_SOURCES: Final = (
     "update_kernels.py",
     "odometry_covariance_kernel.py",
     "compiled.py",
+    "build_kernels.py",
 )
 """The files the kernels are compiled from (``layout``'s constants are compiled in; this file holds the
-signatures)."""
+signatures; ``build_kernels`` the compiler's settings). ``make`` rebuilds when any file of the package's
+``ekf/`` changes and the build finds these unchanged (``build_kernels --if-stale``)."""
 
 
 def source_digest() -> int:
