@@ -583,7 +583,15 @@ def test_the_cnn_variance_scale_reaches_the_filter_and_not_the_speed_metrics() -
     (s,) = scale_speed_variances([m], 4.0)
     assert (s.speed_mps, s.variance_mps2, s.horizontal_variance_mps2) == (1.0, 0.04 * 4.0, 0.03 * 4.0)
     assert (s.vertical_mps, s.vertical_variance_mps2) == (0.2, None)
+    assert s.velocity is None
     assert scale_speed_variances([m], 1.0) == [m]
+    cov = np.array([[0.04, 0.01, 0.0], [0.01, 0.05, 0.0], [0.0, 0.0, 0.02]])
+    v = VelocityMeasurement(0, 2 * _NS, np.array([0.9, 0.1, 0.2]), cov)
+    (sv,) = scale_speed_variances([dataclasses.replace(m, velocity=v)], 4.0)
+    assert sv.velocity is not None
+    np.testing.assert_array_equal(sv.velocity.covariance_mps2, cov * 4.0)
+    np.testing.assert_array_equal(sv.velocity.velocity_body_mps, v.velocity_body_mps)
+    assert (sv.velocity.t_start_ns, sv.velocity.t_end_ns) == (0, 2 * _NS)
 
     sim = _sim("walk_turns", 40.0, seed=8)
     model = SpeedEstimator.load(default_model_path())

@@ -69,9 +69,9 @@ def register(subparsers: Subparsers) -> None:
         type=positive_float,
         default=1.0,
         metavar="S",
-        help="multiply the CNN speeds' variances by S where they enter the filter and the smoother (the "
-        "path and dead-reckoning experiments; the speed metrics keep the model's): a study of how much "
-        "the filter should trust them",
+        help="multiply the CNN speeds' variances (and a velocity model's window-velocity covariances) by S "
+        "where they enter the filter and the smoother (the path and dead-reckoning experiments; the speed "
+        "metrics keep the model's): a study of how much the filter should trust them",
     )
     p.add_argument("--imu-topic", default=None, help="bags: sensor_msgs/Imu topic (default: the only one)")
     p.add_argument("--pose-topic", default=TOPIC_GROUND_TRUTH, help="bags: ground-truth Odometry topic")

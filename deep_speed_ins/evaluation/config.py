@@ -55,9 +55,10 @@ class EvalConfig:
     ``dead_reckoning_yaw_sigma_rad``: the same for the dead-reckoning runs, which have no fixes;
     ``oracle_sigma_mps``: standard deviation given to the filter with each oracle speed (total,
     horizontal and vertical alike; mode ``oracle``); ``cnn_variance_scale``: the CNN speeds' variances
-    (total, horizontal, vertical) are multiplied by it where they enter the filter and the smoother
-    (dead reckoning, the start alignment and the path experiments; the speed metrics keep the model's
-    variances; a window velocity's covariance is left as it is): a study knob, 1 reproduces the nodes;
+    (total, horizontal, vertical) and the covariance of a window velocity (speed mode ``velocity``) are
+    multiplied by it where they enter the filter and the smoother (dead reckoning, the start alignment
+    and the path experiments; the speed metrics keep the model's variances): a study knob, 1
+    reproduces the nodes;
     ``ground_truth``: ``arkit`` or ``pose`` (ADVIO); ground truth within ``jump_margin_s`` of a step
     faster than ``max_step_speed_mps`` (or across a gap > ``max_truth_gap_s``) is not used.
     """

@@ -76,7 +76,7 @@ from numpy.typing import NDArray
 
 from deep_speed_ins.data.datasets import window_speed_labels
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
-from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import (
     EXTRA_PATH_MODES,
@@ -192,13 +192,17 @@ def _cnn_measurements(rec: Recording, model: Any, config: EvalConfig) -> list[Sp
 
 
 def scale_speed_variances(speeds: Sequence[SpeedMeasurement], scale: float) -> list[SpeedMeasurement]:
-    """``speeds`` with their variances (total, horizontal, vertical) multiplied by ``scale``
-    (:attr:`EvalConfig.cnn_variance_scale`); the same objects when ``scale`` is 1."""
+    """``speeds`` with their variances (total, horizontal, vertical) and the covariance of the window
+    velocity they carry multiplied by ``scale`` (:attr:`EvalConfig.cnn_variance_scale`); the same
+    objects when ``scale`` is 1."""
     if scale == 1.0:
         return list(speeds)
 
     def times(value: float | None) -> float | None:
         return None if value is None else value * scale
+
+    def velocity(v: VelocityMeasurement | None) -> VelocityMeasurement | None:
+        return None if v is None else replace(v, covariance_mps2=v.covariance_mps2 * scale)
 
     return [
         replace(
@@ -206,6 +210,7 @@ def scale_speed_variances(speeds: Sequence[SpeedMeasurement], scale: float) -> l
             variance_mps2=m.variance_mps2 * scale,
             horizontal_variance_mps2=times(m.horizontal_variance_mps2),
             vertical_variance_mps2=times(m.vertical_variance_mps2),
+            velocity=velocity(m.velocity),
         )
         for m in speeds
     ]
