@@ -48,7 +48,7 @@ from deep_speed_ins.benchmarks.bench_model import bench_model_path
 from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.units import NS_PER_S
 
-__all__ = ["LATENCY_S", "RATES_HZ", "RATE_S", "WARMUP_S", "run"]
+__all__ = ["FLOOR_S", "LATENCY_S", "RATES_HZ", "RATE_S", "WARMUP_S", "run"]
 
 _STAGES = {  # benchmark key prefix: (status name, diagnostics key prefix)
     "ekf_input_age": ("/ekf_node: IMU input", "input_age"),
@@ -60,6 +60,7 @@ _STAGES = {  # benchmark key prefix: (status name, diagnostics key prefix)
 
 WARMUP_S = 1.0
 LATENCY_S = 60.0
+FLOOR_S = 30.0
 RATES_HZ: tuple[float, ...] = (100.0, 200.0, 400.0, 800.0, 1600.0, 2000.0, 2400.0, 2800.0, 3200.0, 4000.0)
 RATE_S = 30.0
 _DIAG_PERIOD_S = 0.25
@@ -100,9 +101,11 @@ class _Probe:
         from rclpy.context import Context  # noqa: PLC0415
         from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
         from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415
+        from rclpy.utilities import try_shutdown  # noqa: PLC0415
         from sensor_msgs.msg import Imu  # noqa: PLC0415
 
         self._rclpy = rclpy
+        self._try_shutdown = try_shutdown
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("node_bench_probe", context=self.context)
@@ -169,9 +172,7 @@ class _Probe:
         self.executor.shutdown(timeout_sec=2.0)
         self._thread.join(timeout=5.0)
         self.node.destroy_node()  # type: ignore[no-untyped-call]
-        from rclpy.utilities import try_shutdown  # noqa: PLC0415
-
-        try_shutdown(context=self.context)
+        self._try_shutdown(context=self.context)
 
 
 def _wait(pred: Any, timeout_s: float) -> bool:
@@ -201,6 +202,31 @@ def _publish_real_time(probe: _Probe, rate_hz: float, duration_s: float, walk: A
     return n
 
 
+def _dds_floor(walk: Any, log: Path) -> dict[str, float]:
+    """``dds_floor_odom_latency_*``: the probe's odometry latency through
+    :mod:`~deep_speed_ins.benchmarks.dds_relay` (two hops, no filter), ``FLOOR_S`` at 100 Hz after a
+    ``WARMUP_S`` second, before the nodes start."""
+    relay = _start("deep_speed_ins.benchmarks.dds_relay", {}, log)
+    probe = _Probe()
+    try:
+        if not _wait(lambda: probe.imu_pub.get_subscription_count() >= 1, 60.0):
+            raise RuntimeError("dds_relay did not subscribe to imu within 60 s")
+        _publish_real_time(probe, 100.0, WARMUP_S + 1.0, walk)
+        measured_from_ns = time.time_ns()
+        _publish_real_time(probe, 100.0, FLOOR_S, walk)
+        time.sleep(0.5)
+        with probe.lock:
+            rows = np.array(probe.odom_latency_ms).reshape(-1, 2)
+    finally:
+        probe.close()
+        relay.terminate()
+        try:
+            relay.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            relay.kill()
+    return _percentiles("dds_floor_odom_latency", rows[rows[:, 0] >= measured_from_ns, 1])
+
+
 def run() -> dict[str, float]:
     """Measure through DDS; see the module docstring for every key."""
     if os.environ.get("DEEP_SPEED_INS_NETNS") != "1":
@@ -208,6 +234,7 @@ def run() -> dict[str, float]:
     walk = simulate("walk", 30.0, seed=0)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
+        floor = _dds_floor(walk, tmp / "relay.log")
         model = _model(tmp)
         diag = {"diagnostics_period_s": str(_DIAG_PERIOD_S)}
         speed = _start(
@@ -286,6 +313,8 @@ def run() -> dict[str, float]:
     out: dict[str, float] = {
         **_percentiles("odom_latency", odom),
         **_percentiles("odom_latency_first_s", odom_first),
+        **floor,
+        "dds_floor_measured_s": FLOOR_S,
         **_percentiles("speed_latency", speed_lat),
         "latency_measured_s": LATENCY_S,
         "max_imu_rate_hz_no_drop": best_rate,
