@@ -85,8 +85,8 @@ KERNEL_SOURCES: Final = (
     "build_kernels.py",
 )
 """The files the kernels are compiled from (``layout``'s constants are compiled in; this file holds the
-signatures; ``build_kernels`` the compiler's settings). ``make`` rebuilds when any file of the package's
-``ekf/`` changes and the build finds these unchanged (``build_kernels --if-stale``)."""
+signatures; ``build_kernels`` the compiler's settings). ``make`` runs ``build_kernels --if-stale`` after
+any change in the package's ``ekf/``; it compiles only when the digest of these files changed."""
 
 
 def source_digest() -> int:
