@@ -71,11 +71,7 @@ def up_to_date() -> bool:
     ``DEEP_SPEED_INS_KERNELS`` says)."""
     from deep_speed_ins.ekf import compiled  # noqa: PLC0415
 
-    try:
-        aot = importlib.import_module(compiled.AOT_MODULE)
-    except ImportError:
-        return False
-    return int(aot.kernels_digest()) == compiled.source_digest()
+    return compiled.current_build()[0] is not None
 
 
 def missing_compiler() -> str | None:

@@ -32,6 +32,7 @@ __all__ = [
     "ENTRY_POINTS",
     "KERNEL_SOURCES",
     "add_clone",
+    "current_build",
     "fix_update",
     "imu_one",
     "imu_run",
@@ -99,20 +100,24 @@ def source_digest() -> int:
     return int(h.hexdigest()[:15], 16)
 
 
+def current_build() -> tuple[object | None, str]:
+    """The ahead-of-time build when it was made from the current sources, else None; and why
+    (whatever ``DEEP_SPEED_INS_KERNELS`` says; ``build_kernels --if-stale`` asks this too)."""
+    try:
+        aot = importlib.import_module(AOT_MODULE)
+    except ImportError:
+        return None, "no ahead-of-time build (python -m deep_speed_ins.ekf.build_kernels)"
+    if int(aot.kernels_digest()) == source_digest():
+        return aot, "built from these sources"
+    return None, "the ahead-of-time build is stale: its sources changed since (rebuild with make)"
+
+
 def _choose() -> tuple[object, str, str]:
     """The module to take the kernels from, its backend name and why."""
     if os.environ.get("DEEP_SPEED_INS_KERNELS", "").strip().lower() == "jit":
-        reason = "DEEP_SPEED_INS_KERNELS=jit"
-    else:
-        try:
-            aot = importlib.import_module(AOT_MODULE)
-        except ImportError:
-            reason = "no ahead-of-time build (python -m deep_speed_ins.ekf.build_kernels)"
-        else:
-            if int(aot.kernels_digest()) == source_digest():
-                return aot, "aot", "built from these sources"
-            reason = "the ahead-of-time build is stale: its sources changed since (rebuild with make)"
-    return None, "jit", reason
+        return None, "jit", "DEEP_SPEED_INS_KERNELS=jit"
+    aot, reason = current_build()
+    return (aot, "aot", reason) if aot is not None else (None, "jit", reason)
 
 
 _AOT, BACKEND, BACKEND_REASON = _choose()
