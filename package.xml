@@ -23,6 +23,7 @@
   <exec_depend>python3-pytorch-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-safetensors-pip</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-numba-pip</exec_depend>
   <!-- gtsam==4.3.0 (PyPI, requirements/base.txt): the batch smoother of the evaluation tools only,
        never imported by the nodes. No rosdep key provides its Python bindings (ros-jazzy-gtsam is

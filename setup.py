@@ -27,6 +27,7 @@ setup(
         "PyYAML>=6",
         "rosbags>=0.10",
         "safetensors>=0.4",
+        "threadpoolctl>=3.1",
         "torch>=2.2",
         "numba>=0.60",
         "matplotlib>=3.7",

@@ -12,9 +12,10 @@ import pytest
 import torch
 
 from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.speed.architecture import DefaultSpeedNetConfig, Normalization
 from deep_speed_ins.speed.inference import SpeedEstimator
-from deep_speed_ins.speed.model_file import load_model, read_metadata, save_model, weights_sha256
-from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig, Normalization, PaperSpeedNet
+from deep_speed_ins.speed.model_file import load_weights, read_metadata, save_model, weights_sha256
+from deep_speed_ins.speed.network import DefaultSpeedNet, PaperSpeedNet, load_network
 
 HYPER = {"window_samples": 200, "width": 16, "depth": 3, "kernel": 5, "hidden": 16}
 NORM = Normalization(0.8, 5.7, 0.9, 0.6, 9.9, 1.8)
@@ -62,10 +63,10 @@ def test_round_trip_is_bit_exact(tmp_path: Path) -> None:
     assert first.metadata["variance_scale"] == 1.5
     # Saving the loaded weights again gives the same hash: the float16 storage is a fixed point.
     path2 = tmp_path / "again.safetensors"
-    loaded = load_model(path)
+    loaded, _ = load_network(path)
     save_model(
         path2,
-        loaded.model,
+        loaded,
         architecture="default",
         hyperparameters=HYPER,
         window_s=2.0,
@@ -100,7 +101,7 @@ def test_flipped_byte_is_refused(tmp_path: Path) -> None:
     blob[-11] ^= 0x01  # inside the last tensor's data
     path.write_bytes(bytes(blob))
     with pytest.raises(ModelFileError, match="hash mismatch") as err:
-        load_model(path)
+        load_weights(path)
     assert "\n" not in str(err.value)
 
 
@@ -134,7 +135,7 @@ def test_wrong_rate_window_and_shape_are_refused(tmp_path: Path) -> None:
     bad.write_bytes(struct.pack("<Q", len(new_header)) + new_header + blob[8 + n :])
     assert read_metadata(bad)["weights_sha256"] == meta["weights_sha256"]
     with pytest.raises(ModelFileError, match="shape mismatch"):
-        load_model(bad)
+        load_weights(bad)
 
 
 def test_pickle_and_garbage_are_refused_without_unpickling(tmp_path: Path) -> None:
@@ -147,16 +148,16 @@ def test_pickle_and_garbage_are_refused_without_unpickling(tmp_path: Path) -> No
     pkl = tmp_path / "model.pt"
     pkl.write_bytes(pickle.dumps({"state": Boom()}))
     with pytest.raises(ModelFileError, match="not a safetensors"):
-        load_model(pkl)
+        load_weights(pkl)
     torch.save({"w": torch.zeros(3)}, tmp_path / "torch.pt")
     with pytest.raises(ModelFileError, match="not a safetensors"):
-        load_model(tmp_path / "torch.pt")
+        load_weights(tmp_path / "torch.pt")
     assert not marker.exists()
     (tmp_path / "short").write_bytes(b"abc")
     with pytest.raises(ModelFileError):
-        load_model(tmp_path / "short")
+        load_weights(tmp_path / "short")
     with pytest.raises(ModelFileError, match="cannot read"):
-        load_model(tmp_path / "missing.safetensors")
+        load_weights(tmp_path / "missing.safetensors")
 
 
 def test_plain_safetensors_without_metadata_is_refused(tmp_path: Path) -> None:
@@ -164,17 +165,17 @@ def test_plain_safetensors_without_metadata_is_refused(tmp_path: Path) -> None:
 
     save_file({"w": torch.zeros(2)}, str(tmp_path / "plain.safetensors"))
     with pytest.raises(ModelFileError, match="without 'deep_speed_ins' metadata"):
-        load_model(tmp_path / "plain.safetensors")
+        load_weights(tmp_path / "plain.safetensors")
 
 
 def test_hash_definition_depends_on_names_dtypes_shapes_and_bytes() -> None:
-    base = {"a": torch.zeros(2, 3), "b": torch.ones(4)}
-    h = weights_sha256(base)
-    assert h == weights_sha256({"b": torch.ones(4), "a": torch.zeros(2, 3)})
-    assert h != weights_sha256({"a": torch.zeros(3, 2), "b": torch.ones(4)})
-    assert h != weights_sha256({"a": torch.zeros(2, 3).half(), "b": torch.ones(4)})
-    assert h != weights_sha256({"c": torch.zeros(2, 3), "b": torch.ones(4)})
-    assert h != weights_sha256({"a": torch.zeros(2, 3), "b": torch.tensor([1.0, 1.0, 1.0, 2.0])})
+    z, o = np.zeros((2, 3), np.float32), np.ones(4, np.float32)
+    h = weights_sha256({"a": z, "b": o})
+    assert h == weights_sha256({"b": o, "a": z})
+    assert h != weights_sha256({"a": z.reshape(3, 2), "b": o})
+    assert h != weights_sha256({"a": z.astype(np.float16), "b": o})
+    assert h != weights_sha256({"c": z, "b": o})
+    assert h != weights_sha256({"a": z, "b": np.array([1.0, 1.0, 1.0, 2.0], np.float32)})
 
 
 def test_paper_model_reports_cv_rmse_as_variance(tmp_path: Path) -> None:
@@ -243,8 +244,9 @@ def test_default_model_path_search(tmp_path: Path, monkeypatch: pytest.MonkeyPat
 def test_predictions_do_not_depend_on_how_windows_are_grouped() -> None:
     """A window's prediction is bit-identical alone, in any batch and at any position (live == offline).
 
-    Without the fixed network batch (``inference.BATCH_WINDOWS``) a window predicted alone and the same
-    window inside a batch of 40 differ in the last bits on the CPU kernels, which the filter amplifies.
+    The numpy forward pass multiplies per window (``speed.forward``); torch's CPU kernels, which it
+    replaced, gave a window predicted alone and inside a batch of 40 different last bits, which the
+    filter amplifies.
     """
     est = SpeedEstimator.load(
         Path(__file__).resolve().parent.parent / "models" / "speed_cnn_default.safetensors"

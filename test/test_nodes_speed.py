@@ -46,13 +46,14 @@ from deep_speed_ins.bags.messages import stamp_to_ns
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream, ImuWindow
 from deep_speed_ins.sim.simulator import SimRecording, simulate
+from deep_speed_ins.speed.architecture import DefaultSpeedNetConfig
 from deep_speed_ins.speed.inference import SpeedEstimator, SpeedPrediction
 from deep_speed_ins.speed.model_file import (
     DEFAULT_MODEL_FILENAME,
     DEFAULT_VELOCITY_MODEL_FILENAME,
     save_model,
 )
-from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig, PaperSpeedNet
+from deep_speed_ins.speed.network import DefaultSpeedNet, PaperSpeedNet
 
 SPEED_NODE = "deep_speed_ins.nodes.speed_node"
 HOP_NS = 500_000_000

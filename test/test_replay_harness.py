@@ -112,8 +112,9 @@ def tiny_model(path: Path, seed: int = 0) -> Path:
     """A small untrained default network saved as a model file at ``path``."""
     import torch
 
+    from deep_speed_ins.speed.architecture import DefaultSpeedNetConfig
     from deep_speed_ins.speed.model_file import save_model
-    from deep_speed_ins.speed.network import DefaultSpeedNet, DefaultSpeedNetConfig
+    from deep_speed_ins.speed.network import DefaultSpeedNet
 
     config = DefaultSpeedNetConfig(window_samples=200, width=8, depth=2, kernel=5, hidden=8)
     torch.manual_seed(seed)

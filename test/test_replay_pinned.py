@@ -5,7 +5,7 @@ that means to alter the filter's output re-pins them and says why in its commit.
 
 The digest covers every message's topic, receive stamp and serialized bytes (CDR), in bag order, so
 container metadata (file names, write times) does not enter it. The pins hold on the x86-64 CPU that
-runs this project's CI with the pinned torch and numba; another CPU family may round differently."""
+runs this project's CI with the pinned numpy and numba; another CPU family may round differently."""
 
 from __future__ import annotations
 
@@ -26,18 +26,14 @@ from deep_speed_ins.sim.simulator import simulate
 from deep_speed_ins.speed.model_file import default_model_path
 
 # One digest per CPU the pins were taken on: numpy's SIMD transcendental functions (the simulator) and
-# torch's CPU kernels (the model) round differently on AVX-512 and AVX2 machines, so the same code writes
-# different bytes there. First: the CI machine of the earlier releases; second: an AMD EPYC (AVX2),
-# 2026-12-22, where the code before the velocity update wrote exactly the same bytes as the code after.
-# Third, cnn only: an AMD EPYC of family 26 (AVX-512 with BF16/VNNI), 2026-12-25: numpy rounds as on the
-# first machine (the constant pins hold) but torch's kernels do not; the last landed release (f60ccfc)
-# writes these same bytes there, so the difference is the CPU's, not the code's.
+# its BLAS kernels (the model's forward pass) round differently on AVX-512 and AVX2 machines, so the
+# same code writes different bytes there. constant: first, the CI machine of the earlier releases and an
+# AMD EPYC of family 26 (AVX-512 with BF16/VNNI); second, an AMD EPYC (AVX2), 2026-12-22. cnn: the
+# family-26 EPYC, 2026-12-25, when inference moved from torch to numpy (speed.forward): the speeds differ
+# from torch's in the last bits, so the cnn pins were retaken (the constant pins, which run no network,
+# held); the earlier machines' cnn digests belonged to the torch inference and are gone with it.
 DEMO_PINS = {
-    "cnn": (
-        "a8f63a45f78a84a7148c83c8cd8b89efef890742b81b02a2434f423f40fb5063",
-        "9fec2dfbff70c103399779540919a3e99375cc848ae71c7467aa103cb91eec79",
-        "7ce8e376884b3a52b3d08d2a2eecc2f6ef166f2c7797c32e690463e8a1064b6b",
-    ),
+    "cnn": ("1d55e7801bde56ba134e70b1527eb15276af25da8ab0d73f60cf2a84a31d5070",),
     "constant": (
         "57301229fe065070d5f53853d61358a5a9338ffb63b24e6243b4bc4e26d299f9",
         "e7f78affbe11cacc774b2c8426161c669a13a14cf18130ac2c1364aae7dbdeff",
@@ -45,11 +41,7 @@ DEMO_PINS = {
 }
 ADVIO_SEQUENCE = "advio-05"
 ADVIO_PINS = {
-    "cnn": (
-        "9335bdb76d7bd9c7bb5342fb137a59f74d12805930dbce2e3b670cc716522f3f",
-        "e64bddb162f6154d3996c628d792a8566b2bc9d7bb404fb21bf985fd53193832",
-        "371aa7fe37c1ad09fe441b83e3f64c6c9a7a2d4a6ed5e9d839873dbdd0f23a0f",
-    ),
+    "cnn": ("a359788195050a7a060bf64e4e49e2c14f49a1dc8637d366bd4647980bf0a131",),
     "constant": ("7a3f39455ccf8c3cf799896088595283a18421c2c2f38c260099a8730b6c2256",),
 }
 

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.speed.architecture import DefaultSpeedNetConfig
 from deep_speed_ins.speed.network import (
     DefaultSpeedNet,
-    DefaultSpeedNetConfig,
     PaperSpeedNet,
     build_model,
     gaussian_nll,

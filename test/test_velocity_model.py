@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from numpy.typing import NDArray
 
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, concat_window_sets
 from deep_speed_ins.data.loaders import load_simulation
@@ -22,17 +23,18 @@ from deep_speed_ins.data.velocity_labels import (
 from deep_speed_ins.errors import DataError, ModelFileError
 from deep_speed_ins.geometry import quat_conj, quat_exp, quat_log, quat_mul, quat_to_rotmat
 from deep_speed_ins.sim.simulator import simulate
+from deep_speed_ins.speed.architecture import VelocityNetConfig
 from deep_speed_ins.speed.canonical import canonicalize, derotate, end_frame_rotations
+from deep_speed_ins.speed.forward import NetworkOutputs
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.model_file import (
     VELOCITY_HEAD,
     default_model_path,
     default_velocity_model_path,
-    load_model,
     read_metadata,
     save_model,
 )
-from deep_speed_ins.speed.network import SpeedOutput, VelocityNet, VelocityNetConfig
+from deep_speed_ins.speed.network import VelocityNet, load_network
 from deep_speed_ins.speed.predictions import predict
 from deep_speed_ins.speed.training import TrainConfig, random_rotations, train_model
 from deep_speed_ins.units import NS_PER_S
@@ -167,18 +169,23 @@ def test_orientation_interpolation_is_a_slerp() -> None:
 # ----------------------------------------------------------------------------------- equivariance
 
 
-class _EquivariantStub(VelocityNet):
+class _EquivariantStub:
     """A velocity network whose canonical part is exactly yaw-equivariant: the velocity in G is the
     mean horizontal specific force (times 0.1) and its vertical part the mean gyro z; variances
     depend on norms only."""
 
-    def forward_canonical(self, x_g: torch.Tensor) -> SpeedOutput:
-        m = x_g.mean(dim=1)
-        v = torch.stack([0.1 * m[:, 3], 0.1 * m[:, 4], m[:, 2]], dim=1)
-        h = m[:, 3:5].norm(dim=1)
-        lv = torch.stack([torch.log(0.01 + h), torch.log(0.02 + m[:, 2].abs())], dim=1)
-        zero = torch.zeros_like(h)
-        return SpeedOutput(h, zero, h, zero, zero, zero, velocity_g_mps=v, velocity_logvar=lv)
+    @property
+    def config(self) -> VelocityNetConfig:
+        return VelocityNetConfig()
+
+    def __call__(self, windows: NDArray[np.float32]) -> NetworkOutputs:
+        x_g = windows
+        m = x_g.mean(axis=1)
+        v = np.stack([0.1 * m[:, 3], 0.1 * m[:, 4], m[:, 2]], axis=1)
+        h = np.linalg.norm(m[:, 3:5], axis=1)
+        lv = np.stack([np.log(0.01 + h), np.log(0.02 + np.abs(m[:, 2]))], axis=1)
+        zero = np.zeros_like(h)
+        return NetworkOutputs(h, zero, h, zero, zero, zero, velocity_g_mps=v, velocity_logvar=lv)
 
 
 def _stub_estimator() -> SpeedEstimator:
@@ -189,7 +196,7 @@ def _stub_estimator() -> SpeedEstimator:
         "rate_hz": 100.0,
         "velocity_variance_scale": [1.3, 0.7],
     }
-    return SpeedEstimator(_EquivariantStub(VelocityNetConfig()), meta)
+    return SpeedEstimator(_EquivariantStub(), meta)
 
 
 def test_device_frame_mapping_is_exactly_equivariant_for_any_rotation() -> None:
@@ -278,10 +285,10 @@ def test_velocity_model_file_round_trip(tmp_path: Path) -> None:
     )
     assert meta["velocity_head"] == VELOCITY_HEAD
     assert "device frame at window end" in meta["velocity_head"]["frame"]
-    loaded = load_model(path)
-    assert isinstance(loaded.model, VelocityNet)
+    loaded, _ = load_network(path)
+    assert isinstance(loaded, VelocityNet)
     x = torch.randn(3, 200, 6)
-    a, b = model.eval()(x), loaded.model(x)
+    a, b = model.eval()(x), loaded(x)
     for field in ("speed_mps", "velocity_g_mps", "velocity_logvar", "rot_dev_g"):
         torch.testing.assert_close(getattr(a, field), getattr(b, field))
     est = SpeedEstimator.load(path)

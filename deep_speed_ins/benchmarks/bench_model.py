@@ -7,13 +7,15 @@ from pathlib import Path
 
 from deep_speed_ins.errors import ModelFileError
 from deep_speed_ins.speed.model_file import default_model_path, save_model
-from deep_speed_ins.speed.network import DefaultSpeedNet
 
 __all__ = ["bench_model_path", "save_untrained_model"]
 
 
 def save_untrained_model(tmp: Path) -> Path:
-    """Save a freshly initialised default network (2 s windows at 100 Hz) in ``tmp``; its path."""
+    """Save a freshly initialised default network (2 s windows at 100 Hz) in ``tmp``; its path (torch is
+    imported here only, so a benchmark that finds the shipped model measures a process without it)."""
+    from deep_speed_ins.speed.network import DefaultSpeedNet  # noqa: PLC0415
+
     net = DefaultSpeedNet()
     path = tmp / "untrained.safetensors"
     save_model(

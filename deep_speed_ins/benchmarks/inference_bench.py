@@ -1,8 +1,8 @@
-"""Speed-CNN inference latency and throughput on the CPU (one intra-op thread, as the node runs it).
+"""Speed-CNN inference latency and throughput on the CPU (one BLAS thread, as the node runs it).
 
 ``run()`` loads the shipped default model (or, where it is missing, saves a freshly initialised default
 network to a temporary model file: the timing depends on the architecture, not on the weight values)
-and times :meth:`SpeedEstimator.predict` end to end (input checks, tensor conversion, network, output
+and times :meth:`SpeedEstimator.predict` end to end (input checks, the numpy forward pass, output
 conversion) on batch-1 calls and on batches of ``BATCH`` windows. The shipped velocity model (both heads:
 speeds and the window velocity, its in-window de-rotation included) is timed the same way when it is
 there (``velocity_*`` keys).

@@ -4,7 +4,7 @@
 each to an mcap bag of ``/imu`` only, and replays each bag in a fresh Python process with
 ``speed_mode`` cnn (the shipped model, or where it is missing a freshly initialised default network:
 the timing depends on the architecture, not on the weights), default node settings (odometry at every
-100 Hz grid sample). In the child, a 10 s replay warms up numba and torch first; then the replay is
+100 Hz grid sample). In the child, a 10 s replay warms up numba and the model first; then the replay is
 timed with ``time.perf_counter``, best of :data:`REPEATS` runs (each into a fresh output bag, the
 previous one deleted; a shared machine's other load only ever slows a run down), and the peak
 resident memory is the process's ``VmHWM``. The two lengths show whether memory stays flat in the

@@ -537,7 +537,7 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
     cnn_v_bag = out / VELOCITY_BAG_NAME
     _remove_old_bag(cnn_v_bag)
     cnn_v: tuple[ReplaySummary, TrackErrors, OdometryArrays] | None = None
-    from deep_speed_ins.speed.model_file import default_velocity_model_path  # noqa: PLC0415 (torch)
+    from deep_speed_ins.speed.model_file import default_velocity_model_path  # noqa: PLC0415
 
     try:
         default_velocity_model_path()

@@ -188,7 +188,7 @@ def _cnn_speeds(
     """The model's speeds (``velocity``: the shipped velocity model's, each carrying its window velocity)
     on the windows the stream emitted."""
     from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction  # noqa: PLC0415
-    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415 (torch only for this source)
+    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415 (the model only for this source)
     from deep_speed_ins.speed.model_file import (  # noqa: PLC0415
         default_model_path,
         default_velocity_model_path,

@@ -201,7 +201,9 @@ class SpeedNodeConfig:
     model_path: str = field(
         default="", metadata=_doc("speed model file (.safetensors); empty: the shipped default model")
     )
-    num_threads: int = field(default=1, metadata=_doc("torch intra-op threads for inference", 1, 64))
+    num_threads: int = field(
+        default=1, metadata=_doc("BLAS threads for the network's matrix products", 1, 64)
+    )
     max_pending_windows: int = field(
         default=8,
         metadata=_doc(

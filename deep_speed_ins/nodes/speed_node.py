@@ -9,8 +9,8 @@ Topics (all remappable):
 
 Threads: the IMU callbacks (a SingleThreadedExecutor, with the diagnostics timer) only feed the stream
 core and queue complete windows, then wake the inference thread (a plain thread of this node), which runs
-the model on all queued windows as one batch and publishes; so IMU intake never waits for inference (torch
-releases the GIL while it computes). rclpy's MultiThreadedExecutor is not used: in rclpy 7.1 it re-yields
+the model on all queued windows as one batch and publishes; so IMU intake never waits for inference (numpy
+releases the GIL in its matrix products). rclpy's MultiThreadedExecutor is not used: in rclpy 7.1 it re-yields
 queued tasks while its spin thread holds the GIL and was measured starving the intake. When inference
 falls behind, at most ``max_pending_windows`` wait; older ones are dropped and counted.
 
@@ -84,8 +84,8 @@ class SpeedNode(Node):
             expected_rate_hz=stream_cfg.rate_hz,
         )
         self._model_path = model_path
-        # One inference now: the first call sets up torch's kernels (tens to hundreds of ms), which would
-        # otherwise delay the first speeds, long enough on a busy machine for ekf_node to time out.
+        # One inference now: the first call touches every weight page and BLAS's buffers, which would
+        # otherwise delay the first speeds on a busy machine.
         self._estimator.predict(np.zeros((1, self._estimator.window_samples, 6), dtype=np.float32))
         self._pipeline = SpeedPipeline(
             stream_cfg, self._estimator, device_to_body_rpy_rad=params.inputs.device_to_body_rpy_rad

@@ -40,7 +40,7 @@ many hops as that queue holds (a 30 Hz IMU among other topics put 130 s, 260 win
 4096-message chunk of a real ROS 1 bag, and 30 speeds were dropped): offline, no speed is ever dropped.
 
 Determinism: the same input and options give byte-identical outputs (no wall clock, no threads; one
-torch thread; batches fixed by the chunking).
+BLAS thread; a window's speed does not depend on the batch it is predicted in).
 
 Input: a rosbag2 bag (mcap or sqlite3) or a ROS 1 ``.bag`` file, whose messages
 :class:`~deep_speed_ins.bags.stream.BagStream` converts to ROS 2 CDR as they are read, so a ROS 1 bag gives
@@ -408,7 +408,7 @@ def replay_bag(
                 copied.append(name)
     truth_topic = _ground_truth_topic(opts.ground_truth_topic, types, unconverted, warnings)
     if cnn and predictor is None and speeds is None:
-        from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415  (torch only when needed)
+        from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415  (the model only when needed)
         from deep_speed_ins.speed.model_file import (  # noqa: PLC0415
             default_model_path,
             default_velocity_model_path,
@@ -438,7 +438,7 @@ def replay_bag(
         bar = _progress_bar(bag.message_count, progress)
         # The loop makes short-lived objects per message (byte views, index entries) and no reference
         # cycles of its own; left on, the cyclic collector keeps rescanning everything the process
-        # holds (torch, numba): about 13 % of a replay. It runs young generations once per chunk
+        # holds (numba, the modules): about 13 % of a replay. It runs young generations once per chunk
         # instead (so a stray cycle is still freed) and is restored afterwards.
         gc_was_enabled = gc.isenabled()
         gc.disable()

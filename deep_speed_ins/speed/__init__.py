@@ -1,1 +1,2 @@
-"""The speed model: network, model file, batched inference (torch, CPU) and training."""
+"""The speed model: network, model file, batched inference (numpy, CPU) and training
+(torch)."""

@@ -15,6 +15,10 @@ byte, then the tensor's raw little-endian bytes. Loading recomputes it and refus
 Loading never unpickles: the header is parsed by hand (8-byte little-endian length + JSON) before
 the safetensors library touches the bytes, so a pickle, a truncated file or any other non-safetensors
 file is refused with a one-line :class:`~deep_speed_ins.errors.ModelFileError`.
+
+This module imports no torch: :func:`load_weights` gives numpy arrays (what the inference of
+:mod:`deep_speed_ins.speed.forward` runs on), and :func:`save_model` only calls the ``state_dict()`` of
+the torch module it is given.
 """
 
 from __future__ import annotations
@@ -25,18 +29,25 @@ import math
 import os
 import struct
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-import torch
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
-from torch import nn
+import numpy as np
+from numpy.typing import NDArray
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
 
 from deep_speed_ins import __version__
 from deep_speed_ins.errors import ConfigError, ModelFileError
-from deep_speed_ins.speed.network import ARCHITECTURES, Normalization, build_model
+from deep_speed_ins.speed.architecture import (
+    ARCHITECTURES,
+    ArchitectureConfig,
+    Normalization,
+    architecture_config,
+    parameter_shapes,
+)
 
 __all__ = [
     "CHANNELS",
@@ -45,10 +56,10 @@ __all__ = [
     "FORMAT_VERSION",
     "METADATA_KEY",
     "VELOCITY_HEAD",
-    "LoadedModel",
+    "ModelWeights",
     "default_model_path",
     "default_velocity_model_path",
-    "load_model",
+    "load_weights",
     "read_metadata",
     "save_model",
     "weights_sha256",
@@ -81,38 +92,59 @@ CHANNELS = [
     {"name": "az", "unit": "m/s^2", "convention": "specific force incl. gravity, REP-145 (+g up when still)"},
 ]
 _MAX_HEADER_BYTES = 16 * 1024 * 1024
-_DTYPES = {"float16": torch.float16, "float32": torch.float32}
-_ST_DTYPE_NAMES = {torch.float16: "F16", torch.float32: "F32", torch.int64: "I64", torch.bfloat16: "BF16"}
+_DTYPES = {"float16": np.float16, "float32": np.float32}
+_ST_DTYPE_NAMES = {np.dtype(np.float16): "F16", np.dtype(np.float32): "F32", np.dtype(np.int64): "I64"}
 _REQUIRED_KEYS = ("format_version", "architecture", "window_s", "rate_hz", "window_samples", "weights_sha256")
 
 
+class _StateDictModule(Protocol):
+    """What :func:`save_model` needs of a network: a torch ``state_dict()`` (CPU or not)."""
+
+    def state_dict(self) -> Any: ...
+
+
 @dataclass(frozen=True)
-class LoadedModel:
-    """A verified model: the network (eval mode, float32, CPU) and its metadata dict."""
+class ModelWeights:
+    """A verified model file: its metadata, the built architecture ``config`` and the weights as
+    float32 numpy arrays (names and shapes those of :func:`~deep_speed_ins.speed.architecture.
+    parameter_shapes`)."""
 
-    model: nn.Module
     metadata: dict[str, Any]
+    config: ArchitectureConfig
+    arrays: dict[str, NDArray[np.float32]]
+
+    @property
+    def architecture(self) -> str:
+        return str(self.metadata["architecture"]["name"])
+
+    @property
+    def hyperparameters(self) -> dict[str, Any]:
+        return dict(self.metadata["architecture"].get("hyperparameters") or {})
+
+    @property
+    def normalization(self) -> Normalization | None:
+        norm = self.metadata.get("normalization")
+        return Normalization(**norm) if isinstance(norm, dict) else None
 
 
-def weights_sha256(tensors: dict[str, torch.Tensor]) -> str:
-    """SHA-256 (hex) of ``tensors`` as defined in the module docstring."""
+def weights_sha256(tensors: Mapping[str, NDArray[Any]]) -> str:
+    """SHA-256 (hex) of the arrays ``tensors`` as defined in the module docstring."""
     digest = hashlib.sha256()
     for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
+        t = np.ascontiguousarray(tensors[name])
         dtype_name = _ST_DTYPE_NAMES.get(t.dtype)
         if dtype_name is None:
             raise ModelFileError(f"tensor {name!r} has unsupported dtype {t.dtype}")
         digest.update(name.encode("utf-8") + b"\0")
         digest.update(dtype_name.encode("ascii") + b"\0")
         digest.update(json.dumps(list(t.shape)).encode("ascii") + b"\0")
-        # Raw bytes through a byte view (works for float16 too); x86/ARM are little-endian.
-        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        digest.update(t.astype(t.dtype.newbyteorder("<"), copy=False).tobytes())
     return digest.hexdigest()
 
 
 def save_model(
     path: str | os.PathLike[str],
-    model: nn.Module,
+    model: _StateDictModule,
     *,
     architecture: str,
     hyperparameters: dict[str, Any],
@@ -136,10 +168,12 @@ def save_model(
     if not math.isfinite(window_samples) or abs(window_samples - round(window_samples)) > 1e-9:
         raise ConfigError(f"window_s * rate_hz must be an integer, got {window_s} * {rate_hz}")
     dtype = _DTYPES[storage_dtype]
-    tensors = {
-        name: (t.detach().cpu().to(dtype) if t.is_floating_point() else t.detach().cpu()).contiguous()
-        for name, t in model.state_dict().items()
-    }
+    tensors: dict[str, NDArray[Any]] = {}
+    for name, t in model.state_dict().items():
+        arr = np.asarray(t.detach().cpu().numpy())
+        tensors[name] = np.ascontiguousarray(
+            arr.astype(dtype) if np.issubdtype(arr.dtype, np.floating) else arr
+        )
     metadata: dict[str, Any] = dict(extra_metadata or {})
     metadata.update(
         {
@@ -229,17 +263,17 @@ def _check_expected(metadata: dict[str, Any], path: Path, name: str, expected: f
         )
 
 
-def load_model(
+def load_weights(
     path: str | os.PathLike[str],
     *,
     expected_window_s: float | None = None,
     expected_rate_hz: float | None = None,
-) -> LoadedModel:
-    """Load, verify and build the network stored at ``path``.
+) -> ModelWeights:
+    """Load and verify the model file at ``path``; the weights come as float32 numpy arrays.
 
     Refuses (``ModelFileError``, one line) a missing or non-safetensors file, missing metadata, a hash
-    mismatch, non-finite weights, a window length or rate other than the expected ones, and weights whose
-    names or shapes do not fit the architecture.
+    mismatch, non-finite weights, a window length or rate other than the expected ones, an architecture
+    that cannot be built, and weights whose names or shapes do not fit the architecture.
     """
     p = Path(path)
     blob = _read_bytes(p)
@@ -256,7 +290,8 @@ def load_model(
     digest = weights_sha256(tensors)
     if digest != metadata["weights_sha256"]:
         raise ModelFileError(f"{p}: weights hash mismatch (file is corrupt or was modified)")
-    non_finite = sorted(k for k, t in tensors.items() if t.is_floating_point() and not t.isfinite().all())
+    floating = {k: t for k, t in tensors.items() if np.issubdtype(t.dtype, np.floating)}
+    non_finite = sorted(k for k, t in floating.items() if not np.all(np.isfinite(t)))
     if non_finite:
         raise ModelFileError(f"{p}: weights are not finite (NaN or Inf in {', '.join(non_finite)})")
     arch = metadata["architecture"]
@@ -265,28 +300,30 @@ def load_model(
     norm_dict = metadata.get("normalization")
     try:
         normalization = Normalization(**norm_dict) if isinstance(norm_dict, dict) else None
-        model = build_model(str(arch["name"]), dict(arch.get("hyperparameters") or {}), normalization)
+        config = architecture_config(
+            str(arch["name"]), dict(arch.get("hyperparameters") or {}), normalization
+        )
     except (ConfigError, TypeError) as err:
         raise ModelFileError(f"{p}: cannot build the stored architecture: {err}") from err
-    if int(getattr(model, "config").window_samples) != int(metadata["window_samples"]):  # noqa: B009
+    if int(config.window_samples) != int(metadata["window_samples"]):
         raise ModelFileError(f"{p}: architecture window_samples does not match the metadata")
-    state = {k: (v.float() if v.is_floating_point() else v) for k, v in tensors.items()}
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
+    expected = parameter_shapes(config)
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
     if missing or unexpected:
         raise ModelFileError(
             f"{p}: weights do not fit the architecture (missing {missing}, unexpected {unexpected})"
         )
-    for name, tensor in expected.items():
-        if tuple(state[name].shape) != tuple(tensor.shape):
+    for name, shape in expected.items():
+        if tuple(tensors[name].shape) != shape:
             raise ModelFileError(
-                f"{p}: shape mismatch for {name}: file {tuple(state[name].shape)}, "
-                f"architecture {tuple(tensor.shape)}"
+                f"{p}: shape mismatch for {name}: file {tuple(tensors[name].shape)}, architecture {shape}"
             )
-    model.load_state_dict(state, strict=True)
-    model.eval()
-    return LoadedModel(model=model, metadata=metadata)
+    if len(floating) != len(tensors):
+        odd = sorted(set(tensors) - set(floating))
+        raise ModelFileError(f"{p}: weights are not floating point ({', '.join(odd)})")
+    arrays = {k: np.ascontiguousarray(t, dtype=np.float32) for k, t in tensors.items()}
+    return ModelWeights(metadata=metadata, config=config, arrays=arrays)
 
 
 def _source_checkout_models() -> Path:

@@ -28,34 +28,39 @@ transpose to channels-first for ``Conv1d``), and return a :class:`SpeedOutput`.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+import os
 from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 from torch.nn import functional as nnf
 
-from deep_speed_ins.errors import ConfigError
+from deep_speed_ins.errors import ConfigError, ModelFileError
+from deep_speed_ins.speed.architecture import (
+    LOGVAR_MAX,
+    LOGVAR_MIN,
+    NUM_CHANNELS,
+    PAPER_POOL,
+    VELOCITY_OUTPUTS,
+    DefaultSpeedNetConfig,
+    Normalization,
+    PaperSpeedNetConfig,
+    VelocityNetConfig,
+    architecture_config,
+    paper_pooled_samples,
+)
 from deep_speed_ins.speed.canonical import canonicalize
+from deep_speed_ins.speed.model_file import load_weights
 
 __all__ = [
-    "ARCHITECTURES",
     "DefaultSpeedNet",
-    "DefaultSpeedNetConfig",
-    "Normalization",
     "PaperSpeedNet",
-    "PaperSpeedNetConfig",
     "SpeedOutput",
     "VelocityNet",
-    "VelocityNetConfig",
     "build_model",
     "gaussian_nll",
+    "load_network",
 ]
-
-ARCHITECTURES = ("default", "paper", "velocity")
-NUM_CHANNELS = 6
-LOGVAR_MIN = -12.0
-LOGVAR_MAX = 4.0
 
 
 class SpeedOutput(NamedTuple):
@@ -78,84 +83,6 @@ class SpeedOutput(NamedTuple):
     rot_dev_g: torch.Tensor | None = None
 
 
-@dataclass(frozen=True)
-class Normalization:
-    """Fixed input normalisation of the default network (stored in the model file).
-
-    ``gyro_scale_rad_s`` and ``accel_scale_mps2`` divide the vector channels (no offset, so the
-    scaling commutes with rotations of the device frame); the appended norm channels are standardised
-    with ``*_norm_mean`` / ``*_norm_std``.
-    """
-
-    gyro_scale_rad_s: float = 1.0
-    accel_scale_mps2: float = 9.81
-    gyro_norm_mean_rad_s: float = 0.5
-    gyro_norm_std_rad_s: float = 0.5
-    accel_norm_mean_mps2: float = 9.81
-    accel_norm_std_mps2: float = 2.0
-
-    def __post_init__(self) -> None:
-        for name, value in asdict(self).items():
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(f"Normalization.{name} must be a finite number, got {value!r}")
-            if ("scale" in name or "std" in name) and value <= 0.0:
-                raise ConfigError(f"Normalization.{name} must be > 0, got {value}")
-
-    def as_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in asdict(self).items()}
-
-
-@dataclass(frozen=True)
-class PaperSpeedNetConfig:
-    """Hyperparameters of the published network (only the window length is free)."""
-
-    window_samples: int = 200
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.window_samples, int) or self.window_samples < 16:
-            raise ConfigError(f"window_samples must be an int >= 16, got {self.window_samples!r}")
-
-
-@dataclass(frozen=True)
-class DefaultSpeedNetConfig:
-    """Hyperparameters of the default network.
-
-    ``width``: channels of every conv block; ``depth``: number of stride-2 conv blocks;
-    ``kernel``: odd conv kernel size; ``hidden``: width of the hidden Linear layer.
-    """
-
-    window_samples: int = 200
-    width: int = 48
-    depth: int = 4
-    kernel: int = 5
-    hidden: int = 64
-    normalization: Normalization = Normalization()
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.window_samples, int) or self.window_samples < 16:
-            raise ConfigError(f"window_samples must be an int >= 16, got {self.window_samples!r}")
-        if not 4 <= self.width <= 512:
-            raise ConfigError(f"width must be in [4, 512], got {self.width}")
-        if not 1 <= self.depth <= 6 or self.window_samples // 2**self.depth < 2:
-            raise ConfigError(f"depth must be in [1, 6] and leave >= 2 samples, got {self.depth}")
-        if self.kernel < 1 or self.kernel % 2 == 0:
-            raise ConfigError(f"kernel must be a positive odd int, got {self.kernel}")
-        if not 4 <= self.hidden <= 1024:
-            raise ConfigError(f"hidden must be in [4, 1024], got {self.hidden}")
-        if not isinstance(self.normalization, Normalization):
-            raise ConfigError("normalization must be a Normalization")
-
-    def hyperparameters(self) -> dict[str, Any]:
-        """JSON-ready hyperparameters (normalisation is stored separately in the model file)."""
-        return {
-            "window_samples": self.window_samples,
-            "width": self.width,
-            "depth": self.depth,
-            "kernel": self.kernel,
-            "hidden": self.hidden,
-        }
-
-
 def _check_input(x: torch.Tensor, window_samples: int) -> None:
     if x.dim() != 3 or x.shape[1] != window_samples or x.shape[2] != NUM_CHANNELS:
         raise ValueError(
@@ -173,9 +100,8 @@ class PaperSpeedNet(nn.Module):
         self.conv1 = nn.Conv1d(6, 60, kernel_size=3, groups=6)
         self.conv2 = nn.Conv1d(60, 120, kernel_size=3, groups=6)
         self.conv3 = nn.Conv1d(120, 240, kernel_size=3)
-        self.pool = nn.MaxPool1d(10, stride=6)
-        pooled = (n - 6 - 10) // 6 + 1
-        self.flat_features = 240 * pooled
+        self.pool = nn.MaxPool1d(PAPER_POOL[0], stride=PAPER_POOL[1])
+        self.flat_features = 240 * paper_pooled_samples(n)
         self.fc1 = nn.Linear(self.flat_features, 400)
         self.fc2 = nn.Linear(400, 100)
         self.fc3 = nn.Linear(100, 1)
@@ -252,42 +178,6 @@ class DefaultSpeedNet(_ConvTrunk):
         return SpeedOutput(means[:, 0], logvars[:, 0], means[:, 1], logvars[:, 1], means[:, 2], logvars[:, 2])
 
 
-@dataclass(frozen=True)
-class VelocityNetConfig:
-    """Hyperparameters of the velocity network (the ``default`` trunk; ``rate_hz`` is the sample rate
-    the in-window de-rotation integrates the gyro with)."""
-
-    window_samples: int = 200
-    rate_hz: float = 100.0
-    width: int = 48
-    depth: int = 4
-    kernel: int = 5
-    hidden: int = 64
-    normalization: Normalization = Normalization()
-
-    def __post_init__(self) -> None:
-        DefaultSpeedNetConfig(
-            self.window_samples, self.width, self.depth, self.kernel, self.hidden, self.normalization
-        )
-        if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ConfigError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
-
-    def hyperparameters(self) -> dict[str, Any]:
-        """JSON-ready hyperparameters (normalisation is stored separately in the model file)."""
-        return {
-            "window_samples": self.window_samples,
-            "rate_hz": float(self.rate_hz),
-            "width": self.width,
-            "depth": self.depth,
-            "kernel": self.kernel,
-            "hidden": self.hidden,
-        }
-
-
-VELOCITY_OUTPUTS = 11
-"""Six speed outputs (as ``default``), the velocity in G (3) and its two log-variances."""
-
-
 class VelocityNet(_ConvTrunk):
     """Speed and mean-velocity CNN on canonicalised windows (see the module docstring).
 
@@ -339,18 +229,25 @@ def build_model(
 
     Raises :class:`ConfigError` for an unknown architecture or invalid/unknown hyperparameters.
     """
+    config = architecture_config(architecture, hyperparameters, normalization)
+    if isinstance(config, PaperSpeedNetConfig):
+        return PaperSpeedNet(config)
+    if isinstance(config, VelocityNetConfig):
+        return VelocityNet(config)
+    return DefaultSpeedNet(config)
+
+
+def load_network(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any]]:
+    """The torch network stored at ``path`` (verified by :func:`~deep_speed_ins.speed.model_file.
+    load_weights`; eval mode, float32) and its metadata: for training on from a model file and for
+    checking the numpy forward pass against torch. Inference runs :mod:`deep_speed_ins.speed.forward`."""
+    weights = load_weights(path)
     try:
-        if architecture == "paper":
-            return PaperSpeedNet(PaperSpeedNetConfig(**hyperparameters))
-        if architecture == "default":
-            cfg = DefaultSpeedNetConfig(**hyperparameters, normalization=normalization or Normalization())
-            return DefaultSpeedNet(cfg)
-        if architecture == "velocity":
-            vcfg = VelocityNetConfig(**hyperparameters, normalization=normalization or Normalization())
-            return VelocityNet(vcfg)
-    except TypeError as err:
-        raise ConfigError(f"invalid hyperparameters for {architecture!r}: {err}") from err
-    raise ConfigError(f"unknown architecture {architecture!r}; expected one of {ARCHITECTURES}")
+        model = build_model(weights.architecture, weights.hyperparameters, weights.normalization)
+    except ConfigError as err:
+        raise ModelFileError(f"{path}: cannot build the stored architecture: {err}") from err
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.arrays.items()}, strict=True)
+    return model.eval(), weights.metadata
 
 
 def gaussian_nll(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

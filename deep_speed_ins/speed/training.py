@@ -45,15 +45,14 @@ from deep_speed_ins.data.datasets import WindowSet
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.geometry import quat_normalize, quat_to_rotmat
 from deep_speed_ins.metrics import fit_variance_scale
-from deep_speed_ins.speed.canonical import canonicalize
-from deep_speed_ins.speed.network import (
+from deep_speed_ins.speed.architecture import (
     ARCHITECTURES,
     DefaultSpeedNetConfig,
     Normalization,
-    VelocityNet,
     VelocityNetConfig,
-    build_model,
 )
+from deep_speed_ins.speed.canonical import canonicalize
+from deep_speed_ins.speed.network import VelocityNet, build_model
 from deep_speed_ins.speed.predictions import labels_in_g, predict, velocity_rmse, velocity_variance_scales
 
 __all__ = [

@@ -72,7 +72,7 @@ def _retensored(blob: bytes, change: Callable[[dict[str, Any]], None]) -> bytes:
     tensors: dict[str, torch.Tensor] = dict(st_load(blob))
     change(tensors)
     inner = json.loads(header["__metadata__"][METADATA_KEY])
-    inner["weights_sha256"] = weights_sha256(tensors)
+    inner["weights_sha256"] = weights_sha256({k: t.numpy() for k, t in tensors.items()})
     return bytes(st_save(tensors, metadata={METADATA_KEY: json.dumps(inner, sort_keys=True)}))
 
 
