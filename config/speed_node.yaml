@@ -2,5 +2,5 @@
 speed_node:
   ros__parameters:
     model_path: ""            # empty: the shipped models/speed_cnn_default.safetensors
-    num_threads: 1            # torch intra-op threads
+    num_threads: 1            # BLAS threads of the network's matrix products
     max_pending_windows: 8    # inference backlog kept; older windows are dropped and counted
