@@ -138,6 +138,25 @@ def test_wrong_rate_window_and_shape_are_refused(tmp_path: Path) -> None:
         load_weights(bad)
 
 
+def test_integer_weights_are_refused_even_when_signed(tmp_path: Path) -> None:
+    """A tensor of the right name and shape but an integer dtype, with a matching hash, is refused."""
+    from safetensors.numpy import load as st_load
+    from safetensors.numpy import save as st_save
+
+    path = tmp_path / "m.safetensors"
+    _save_default(path)
+    blob = path.read_bytes()
+    (n,) = struct.unpack("<Q", blob[:8])
+    header = json.loads(blob[8 : 8 + n])
+    tensors = dict(st_load(blob))
+    tensors["fc1.bias"] = np.zeros(tensors["fc1.bias"].shape, dtype=np.int64)
+    inner = json.loads(header["__metadata__"]["deep_speed_ins"])
+    inner["weights_sha256"] = weights_sha256(tensors)
+    path.write_bytes(st_save(tensors, metadata={"deep_speed_ins": json.dumps(inner)}))
+    with pytest.raises(ModelFileError, match=r"not floating point \(fc1.bias\)"):
+        load_weights(path)
+
+
 def test_pickle_and_garbage_are_refused_without_unpickling(tmp_path: Path) -> None:
     marker = tmp_path / "unpickled"
 
