@@ -70,7 +70,6 @@ class SpeedEstimator:
             raise ValueError(f"num_threads must be an int >= 1, got {num_threads!r}")
         self._network = network
         self._metadata = metadata
-        self._num_threads = num_threads
         self._architecture = str(metadata["architecture"]["name"])
         self._window_samples = int(metadata["window_samples"])
         self._window_s = float(metadata["window_s"])
