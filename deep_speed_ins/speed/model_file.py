@@ -113,19 +113,6 @@ class ModelWeights:
     config: ArchitectureConfig
     arrays: dict[str, NDArray[np.float32]]
 
-    @property
-    def architecture(self) -> str:
-        return str(self.metadata["architecture"]["name"])
-
-    @property
-    def hyperparameters(self) -> dict[str, Any]:
-        return dict(self.metadata["architecture"].get("hyperparameters") or {})
-
-    @property
-    def normalization(self) -> Normalization | None:
-        norm = self.metadata.get("normalization")
-        return Normalization(**norm) if isinstance(norm, dict) else None
-
 
 def weights_sha256(tensors: Mapping[str, NDArray[Any]]) -> str:
     """SHA-256 (hex) of the arrays ``tensors`` as defined in the module docstring."""

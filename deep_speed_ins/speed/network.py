@@ -35,13 +35,13 @@ import torch
 from torch import nn
 from torch.nn import functional as nnf
 
-from deep_speed_ins.errors import ConfigError, ModelFileError
 from deep_speed_ins.speed.architecture import (
     LOGVAR_MAX,
     LOGVAR_MIN,
     NUM_CHANNELS,
     PAPER_POOL,
     VELOCITY_OUTPUTS,
+    ArchitectureConfig,
     DefaultSpeedNetConfig,
     Normalization,
     PaperSpeedNetConfig,
@@ -60,6 +60,7 @@ __all__ = [
     "build_model",
     "gaussian_nll",
     "load_network",
+    "network_for",
 ]
 
 
@@ -229,7 +230,11 @@ def build_model(
 
     Raises :class:`ConfigError` for an unknown architecture or invalid/unknown hyperparameters.
     """
-    config = architecture_config(architecture, hyperparameters, normalization)
+    return network_for(architecture_config(architecture, hyperparameters, normalization))
+
+
+def network_for(config: ArchitectureConfig) -> nn.Module:
+    """A freshly initialised torch network of ``config``'s architecture."""
     if isinstance(config, PaperSpeedNetConfig):
         return PaperSpeedNet(config)
     if isinstance(config, VelocityNetConfig):
@@ -242,10 +247,7 @@ def load_network(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any
     load_weights`; eval mode, float32) and its metadata: for training on from a model file and for
     checking the numpy forward pass against torch. Inference runs :mod:`deep_speed_ins.speed.forward`."""
     weights = load_weights(path)
-    try:
-        model = build_model(weights.architecture, weights.hyperparameters, weights.normalization)
-    except ConfigError as err:
-        raise ModelFileError(f"{path}: cannot build the stored architecture: {err}") from err
+    model = network_for(weights.config)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.arrays.items()}, strict=True)
     return model.eval(), weights.metadata
 
