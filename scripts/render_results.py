@@ -593,6 +593,7 @@ def render_velocity(report: dict[str, Any]) -> str:
     cv = model.get("source") == "cross_validated"
     dr_v = pooled.get("dead_reckoning_velocity_final_error_pct_median")
     dr_c = pooled.get("dead_reckoning_final_error_pct_median")
+    dr_ov = pooled.get("dead_reckoning_oracle_velocity_final_error_pct_median")
     ratio_v = pooled.get("path_rmse_ratio_velocity_constant")
     med_v = pooled.get("path_rmse_m_median", {})
     med_ratio_v = _over(med_v.get("velocity"), med_v.get("constant"))
@@ -619,28 +620,38 @@ def render_velocity(report: dict[str, Any]) -> str:
             "smoother's velocity factor. Same sequences, fixes and initial states as above."
         ),
         "",
-        "| | none | constant | CNN speed | CNN velocity |",
-        "|---|---|---|---|---|",
+        "| | none | constant | CNN speed | CNN velocity | oracle velocity |",
+        "|---|---|---|---|---|---|",
         (
             f"| path RMSE, fixes every {_f(report['config']['fix_interval_s'], 'g')} s, pooled (m) | "
             f"{_f(path['none'], '.2f')} | {_f(path['constant'], '.2f')} | {_f(path['cnn'], '.2f')} | "
-            f"{_f(path.get('velocity'), '.2f')} |"
+            f"{_f(path.get('velocity'), '.2f')} | {_f(path.get('oracle_velocity'), '.2f')} |"
         ),
         (
             "| path RMSE, median over sequences (m) | "
             f"{_f(pooled['path_rmse_m_median']['none'], '.2f')} | "
             f"{_f(pooled['path_rmse_m_median']['constant'], '.2f')} | "
             f"{_f(pooled['path_rmse_m_median']['cnn'], '.2f')} | "
-            f"{_f(pooled['path_rmse_m_median'].get('velocity'), '.2f')} |"
+            f"{_f(pooled['path_rmse_m_median'].get('velocity'), '.2f')} | "
+            f"{_f(pooled['path_rmse_m_median'].get('oracle_velocity'), '.2f')} |"
         ),
         (
             f"| dead reckoning final error, median (% of distance) | | | {_f(dr_c, '.1f')} | "
-            f"{_f(dr_v, '.1f')} |"
+            f"{_f(dr_v, '.1f')} | {_f(dr_ov, '.1f')} |"
         ),
         (
             "| dead reckoning ATE, median (m) | | | "
             f"{_f(pooled.get('dead_reckoning_ate_m_median'), '.1f')} | "
-            f"{_f(pooled.get('dead_reckoning_velocity_ate_m_median'), '.1f')} |"
+            f"{_f(pooled.get('dead_reckoning_velocity_ate_m_median'), '.1f')} | "
+            f"{_f(pooled.get('dead_reckoning_oracle_velocity_ate_m_median'), '.1f')} |"
+        ),
+        "",
+        (
+            "The oracle velocity is the filter's mode `velocity` fed the ground-truth window velocities "
+            "(the velocity model's training labels, sigma "
+            f"{_f(report['config'].get('oracle_sigma_mps'), 'g')} m/s per axis): the bound any velocity "
+            "model can give this filter. Its path is "
+            f"{_f(pooled.get('path_rmse_ratio_oracle_velocity_constant'), '.2f')} x the constant's (pooled)."
         ),
         "",
         (
@@ -661,19 +672,21 @@ def render_velocity(report: dict[str, Any]) -> str:
         ),
         "",
         (
-            "| sequence | dist m | path constant | path CNN speed | path velocity | DR speed % | "
-            "DR velocity % | ATE velocity m | velocities gated % |"
+            "| sequence | dist m | path constant | path CNN speed | path velocity | path oracle velocity | "
+            "DR speed % | DR velocity % | DR oracle velocity % | ATE velocity m | velocities gated % |"
         ),
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in seqs:
         pr, dr = s["path_rmse_m"], s["dead_reckoning"]
         dv = s.get("dead_reckoning_velocity", {})
+        dov = s.get("dead_reckoning_oracle_velocity", {})
         lines.append(
             f"| {s['name']} | {_f(s['distance_m'], '.0f')} | {_f(pr['constant'], '.2f')} | "
             f"{_f(pr['cnn'], '.2f')} | {_f(pr.get('velocity'), '.2f')} | "
-            f"{_f(dr['final_error_pct'], '.1f')} | "
-            f"{_f(dv.get('final_error_pct'), '.1f')} | {_f(dv.get('ate_m'), '.1f')} | "
+            f"{_f(pr.get('oracle_velocity'), '.2f')} | {_f(dr['final_error_pct'], '.1f')} | "
+            f"{_f(dv.get('final_error_pct'), '.1f')} | {_f(dov.get('final_error_pct'), '.1f')} | "
+            f"{_f(dv.get('ate_m'), '.1f')} | "
             f"{_gated_pct(dv) if dv else 'n/a'} |"
         )
     lines.append("")

@@ -19,6 +19,7 @@ from deep_speed_ins.evaluation.experiments import (
     dead_reckoning,
     evaluate_recording,
     oracle_speeds,
+    oracle_velocities,
     path_experiment,
 )
 from deep_speed_ins.evaluation.recordings import Recording, initial_state, recording_from_arrays
@@ -45,8 +46,13 @@ def _sim(scenario: str, duration_s: float, seed: int) -> SimRecording:
     )
 
 
-def write_advio_fixture(folder: Path, rec: SimRecording) -> Path:
-    """A simulated recording as an ADVIO sequence folder (y-up ground truth, separate IMU files)."""
+def write_advio_fixture(folder: Path, rec: SimRecording, *, orientation: bool = False) -> Path:
+    """A simulated recording as an ADVIO sequence folder (y-up ground truth, separate IMU files).
+
+    ``orientation``: the ground-truth files carry the simulator's body attitude (``q_nb``, navigation
+    frame ENU while the positions are y-up, as ADVIO's ARKit attitude lives in another world than its
+    positions), so the loaders fit a mounting and a world rotation and give velocity labels; else
+    identity quaternions (no velocity labels)."""
     (folder / "iphone").mkdir(parents=True)
     (folder / "ground-truth").mkdir()
     t_s = rec.imu_t_ns / _NS
@@ -61,7 +67,8 @@ def write_advio_fixture(folder: Path, rec: SimRecording) -> Path:
     )
     p = rec.position_m
     y_up = np.column_stack([p[:, 0], p[:, 2], -p[:, 1]])  # ENU (x, y, z) -> y up (x, z, -y)
-    gt = np.column_stack([rec.truth_t_ns / _NS, y_up, np.tile([1.0, 0.0, 0.0, 0.0], (p.shape[0], 1))])
+    q = rec.orientation_wxyz if orientation else np.tile([1.0, 0.0, 0.0, 0.0], (p.shape[0], 1))
+    gt = np.column_stack([rec.truth_t_ns / _NS, y_up, q])
     sel = slice(None, None, 2)  # ARKit at 50 Hz here
     np.savetxt(folder / "iphone" / "arkit.csv", gt[sel], delimiter=",", fmt="%.9f")
     np.savetxt(folder / "ground-truth" / "pose.csv", gt, delimiter=",", fmt="%.9f")
@@ -276,6 +283,38 @@ def test_oracle_speeds_are_exactly_the_labels() -> None:
         np.testing.assert_allclose(values, exact, rtol=0.0, atol=1e-12)
 
 
+def test_oracle_velocities_are_exactly_the_velocity_labels() -> None:
+    """Mode oracle_velocity: every labelled window with a finite velocity label, the label itself
+    (float32 -> float64 exactly), covariance sigma^2 I, the window's speed labels beside it; none for a
+    recording without velocity labels."""
+    sim = _sim("walk_turns", 30.0, seed=5)
+    rec = _recording(sim, EvalConfig())
+    assert rec.labelled.velocity_mps is None
+    assert oracle_velocities(rec, EvalConfig(), 2.0) == []
+    ends = rec.labelled.t_end_ns
+    labels = sim.window_velocity_body_mps(ends, 2.0).astype(np.float32)
+    labels[3] = np.nan  # a window the label fit did not cover
+    rec = dataclasses.replace(rec, labelled=dataclasses.replace(rec.labelled, velocity_mps=labels))
+    cfg = EvalConfig(oracle_sigma_mps=0.2)
+    oracle = oracle_velocities(rec, cfg, 2.0)
+    keep = np.ones(ends.size, dtype=bool)
+    keep[3] = False
+    assert ends.size > 40
+    np.testing.assert_array_equal([m.t_end_ns for m in oracle], ends[keep])
+    assert all(m.velocity is not None and m.velocity.t_start_ns == m.t_start_ns for m in oracle)
+    v = np.array([m.velocity.velocity_body_mps for m in oracle if m.velocity is not None])
+    np.testing.assert_array_equal(v, labels[keep].astype(np.float64))
+    for m in oracle:
+        assert m.velocity is not None
+        np.testing.assert_array_equal(m.velocity.covariance_mps2, np.eye(3) * 0.2**2)
+        assert m.variance_mps2 == 0.2**2
+    np.testing.assert_array_equal(
+        [m.speed_mps for m in oracle], rec.labelled.speed_mps[keep].astype(np.float64)
+    )
+    # against the simulator's exact window velocities (the labels' float32 rounding only)
+    np.testing.assert_allclose(v, sim.window_velocity_body_mps(ends[keep], 2.0), rtol=0.0, atol=1e-6)
+
+
 def test_oracle_skips_tracking_losses_and_refuses_a_recording_without_ground_truth() -> None:
     sim = _sim("walk_turns", 30.0, seed=5)
     jump_ns = SIM_START_NS + 15 * _NS
@@ -408,6 +447,59 @@ def test_velocity_model_report_has_the_velocity_rows_and_renders_them(fixture_ro
     assert f"{pooled['path_rmse_m']['velocity']:.2f}" in page
     assert f"{pooled['dead_reckoning_velocity_final_error_pct_median']:.1f} %" in page
     assert "| sim-a |" in page
+
+
+def test_a_folder_with_velocity_labels_reports_the_oracle_velocity(tmp_path: Path) -> None:
+    """An ADVIO-format folder whose ground truth carries an attitude (the simulator's, in another world
+    than the positions, as in ADVIO): the loaders fit the mounting and the world rotation and give
+    velocity labels close to the simulator's exact window velocities; the evaluation adds mode
+    oracle_velocity (path, dead reckoning, pooled numbers, the results page), which beats the constant
+    pseudo-speed's path on this walk."""
+    from deep_speed_ins.evaluation.recordings import load_recording
+
+    sim = _sim("walk_turns", 40.0, seed=21)
+    folder = write_advio_fixture(tmp_path / "sim-v", sim, orientation=True)
+    cfg = EvalConfig(ground_truth="arkit", max_path_s=30.0)
+    rec = load_recording(folder, cfg)
+    labels = rec.labelled.velocity_mps
+    assert labels is not None
+    ok = np.isfinite(labels).all(axis=1)
+    assert ok.sum() > 0.9 * ok.size
+    exact = sim.window_velocity_body_mps(rec.labelled.t_end_ns[ok], 2.0)
+    err = np.linalg.norm(labels[ok] - exact, axis=1)
+    print("label error vs the simulator: median", np.median(err), "max", err.max())
+    assert np.median(err) < 0.02
+    report = run_evaluation([folder], config=cfg)
+    json.dumps(report, allow_nan=False)
+    seq = report["sequences"][0]
+    assert seq["n_oracle_velocities"] == int(ok.sum())
+    dov = seq["dead_reckoning_oracle_velocity"]
+    assert dov["speeds_in"] > 0
+    assert dov["speeds_applied"] + dov["speeds_rejected_gate"] <= dov["speeds_in"]
+    assert math.isfinite(dov["final_error_pct"])
+    path = seq["path_rmse_m"]
+    print(
+        "path oracle velocity",
+        path["oracle_velocity"],
+        "oracle",
+        path["oracle"],
+        "constant",
+        path["constant"],
+    )
+    assert path["oracle_velocity"] < 0.5 * path["constant"]
+    pooled = report["pooled"]
+    for key in (
+        "path_rmse_ratio_oracle_velocity_constant",
+        "dead_reckoning_oracle_velocity_final_error_pct_median",
+        "dead_reckoning_oracle_velocity_ate_m_median",
+    ):
+        assert math.isfinite(pooled[key]), key
+    assert pooled["path_rmse_ratio_oracle_velocity_constant"] == pytest.approx(
+        path["oracle_velocity"] / path["constant"], rel=1e-6
+    )
+    page = _render_module().render_velocity(report)
+    assert f"{pooled['path_rmse_m']['oracle_velocity']:.2f}" in page
+    assert f"{pooled['dead_reckoning_oracle_velocity_final_error_pct_median']:.1f} |" in page
 
 
 def _render_module() -> Any:

@@ -141,7 +141,13 @@ def run(args: argparse.Namespace) -> int:
         f"path RMSE none/constant/cnn/oracle {fmt(path['none'], '.2f')}/{fmt(path['constant'], '.2f')}/"
         f"{fmt(path['cnn'], '.2f')}/{fmt(path['oracle'], '.2f')} m, dead reckoning median "
         f"{fmt(pooled['dead_reckoning_final_error_pct_median'], '.1f')} % "
-        f"(oracle {fmt(pooled['dead_reckoning_oracle_final_error_pct_median'], '.1f')} %)"
+        f"(oracle {fmt(pooled['dead_reckoning_oracle_final_error_pct_median'], '.1f')} %"
+        + (
+            f", oracle velocity {fmt(pooled[oracle_velocity_key], '.1f')} %"
+            if (oracle_velocity_key := "dead_reckoning_oracle_velocity_final_error_pct_median") in pooled
+            else ""
+        )
+        + ")"
     )
     for mode, names in pooled.get("path_failures", {}).items():
         log(f"warning: path {mode} diverged on {len(names)} sequence(s), not pooled: {', '.join(names)}")

@@ -12,6 +12,7 @@ from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS
 __all__ = [
     "EXTRA_PATH_MODES",
     "ORACLE_SIGMA_MPS",
+    "ORACLE_VELOCITY_PATH_MODE",
     "PATH_MODES",
     "VELOCITY_PATH_MODE",
     "EvalConfig",
@@ -27,6 +28,12 @@ model can give this filter."""
 VELOCITY_PATH_MODE = "velocity"
 """The filter's speed mode ``velocity`` fed the model's window velocities (a learned direction of
 motion); run only when the model has the velocity head, so its keys are absent otherwise."""
+ORACLE_VELOCITY_PATH_MODE = "oracle_velocity"
+"""The filter's speed mode ``velocity`` fed the ground-truth window velocities in the device frame at
+the window end (:func:`oracle_velocities`: the velocity model's training labels, sigma
+``oracle_sigma_mps`` per axis), the bound any velocity model can give this filter; run only for
+recordings with velocity labels (ADVIO and Aalto folders with ARKit ground truth), so its keys are
+absent otherwise."""
 
 
 def _positive(name: str, value: object) -> None:

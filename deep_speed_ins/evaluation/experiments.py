@@ -32,6 +32,10 @@ For every sequence (ADVIO or Aalto folder, or a bag with a ground-truth pose top
   construction, yaw aligned only at the start, see below; no best-fit rotation over the whole track,
   which would hide drift).
   ``dead_reckoning_oracle``: the same with the oracle speeds (its own start-yaw alignment).
+  ``oracle_velocity`` (path and ``dead_reckoning_oracle_velocity``; recordings with velocity labels
+  only): the filter's mode ``velocity`` fed the ground-truth window velocities in the device frame at
+  the window end (:func:`oracle_velocities`, the velocity model's training labels, sigma
+  ``oracle_sigma_mps`` per axis): the bound any velocity model can give this filter.
 
 Initial state. The ground-truth orientations of ADVIO/Aalto are not in the IMU frame (see
 :mod:`deep_speed_ins.data.datasets`), so they are never used: roll and pitch come from the mean
@@ -80,6 +84,7 @@ from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.evaluation.config import (
     EXTRA_PATH_MODES,
+    ORACLE_VELOCITY_PATH_MODE,
     PATH_MODES,
     VELOCITY_PATH_MODE,
     EvalConfig,
@@ -113,11 +118,17 @@ __all__ = [
     "evaluate_recording",
     "oracle_measurements",
     "oracle_speeds",
+    "oracle_velocities",
     "path_experiment",
     "speed_metrics",
 ]
 
-_FILTER_MODE = {"ins_only": "none", "cnn_no_gate": "cnn", "oracle": "cnn"}
+_FILTER_MODE = {
+    "ins_only": "none",
+    "cnn_no_gate": "cnn",
+    "oracle": "cnn",
+    ORACLE_VELOCITY_PATH_MODE: "velocity",
+}
 """The filter's :class:`~deep_speed_ins.ekf.filter.SpeedMode` of each path mode not named like one."""
 
 F32 = NDArray[np.float32]
@@ -267,6 +278,38 @@ def oracle_speeds(rec: Recording, config: EvalConfig, window_s: float) -> list[S
     return oracle_measurements(
         ends[ok], window_ns, speed, horizontal, vertical, sigma_mps=config.oracle_sigma_mps
     )
+
+
+def oracle_velocities(rec: Recording, config: EvalConfig, window_s: float) -> list[SpeedMeasurement]:
+    """The ground-truth window velocities of the labelled windows (``rec.labelled``): exactly the
+    velocity model's training labels (the mean velocity over the window in the device frame at its end,
+    :mod:`deep_speed_ins.data.velocity_labels`), each with covariance ``config.oracle_sigma_mps**2 I``,
+    carried by a :class:`SpeedMeasurement` with the window's speed labels (the same sigma). Windows
+    without a velocity label or whose ground truth is invalid at either end (:func:`truth_valid_mask`)
+    get none; empty when the recording has no velocity labels (bags, ``--ground-truth pose``)."""
+    lab = rec.labelled
+    if lab.velocity_mps is None or len(lab) == 0:
+        return []
+    window_ns = round(window_s * NS_PER_S)
+    ends = lab.t_end_ns
+    ok = (
+        np.isfinite(lab.velocity_mps).all(axis=1)
+        & truth_valid_mask(rec, ends, config)
+        & truth_valid_mask(rec, ends - window_ns, config)
+    )
+    cov = np.eye(3) * float(config.oracle_sigma_mps) ** 2
+    speeds = oracle_measurements(
+        ends[ok],
+        window_ns,
+        lab.speed_mps[ok].astype(np.float64),
+        lab.horizontal_mps[ok].astype(np.float64),
+        lab.vertical_mps[ok].astype(np.float64),
+        sigma_mps=config.oracle_sigma_mps,
+    )
+    return [
+        replace(m, velocity=VelocityMeasurement(m.t_start_ns, m.t_end_ns, v, cov))
+        for m, v in zip(speeds, lab.velocity_mps[ok].astype(np.float64), strict=True)
+    ]
 
 
 # ---------------------------------------------------------------------------------------- filters
@@ -436,10 +479,11 @@ def path_experiment(
     window_s: float,
 ) -> PathResult:
     """The fix-point experiment for one speed ``mode`` (:data:`PATH_MODES`, :data:`EXTRA_PATH_MODES`);
-    ``speeds`` are used by the modes the filter runs as ``cnn`` (``cnn``, ``cnn_no_gate``, ``oracle``)."""
+    ``speeds`` are used by the modes the filter runs as ``cnn`` (``cnn``, ``cnn_no_gate``, ``oracle``) or
+    ``velocity`` (``velocity``, ``oracle_velocity``)."""
     from deep_speed_ins.evaluation.fix_point import reconstruct_path  # noqa: PLC0415
 
-    known = (*PATH_MODES, *EXTRA_PATH_MODES, VELOCITY_PATH_MODE)
+    known = (*PATH_MODES, *EXTRA_PATH_MODES, VELOCITY_PATH_MODE, ORACLE_VELOCITY_PATH_MODE)
     if mode not in known:
         raise ConfigError(f"mode must be one of {known}, got {mode!r}")
     t = rec.imu_t_ns[init.start : init.stop]
@@ -523,7 +567,11 @@ def evaluate_recording(
     speed["windows_without_speed"] = int(np.count_nonzero(~have))
     init0 = initial_state(rec, config)
     speeds = scale_speed_variances(speeds, config.cnn_variance_scale)  # the filter's view of them
-    given = {"oracle": oracle_speeds(rec, config, window_s), **(path_speeds or {})}
+    given = {
+        "oracle": oracle_speeds(rec, config, window_s),
+        ORACLE_VELOCITY_PATH_MODE: oracle_velocities(rec, config, window_s),
+        **(path_speeds or {}),
+    }
     if log and not given["oracle"]:
         log(f"{rec.name}: no window has valid ground truth at both ends: mode oracle runs without speeds")
     dr_speeds = given.get("cnn", speeds)
@@ -534,7 +582,18 @@ def evaluate_recording(
     dr_vel = (
         dead_reckoning(rec, init0, dr_speeds, config, window_s, velocity=True)[0] if has_velocity else None
     )
-    modes = (*PATH_MODES, *EXTRA_PATH_MODES, *((VELOCITY_PATH_MODE,) if has_velocity else ()))
+    has_oracle_velocity = bool(given[ORACLE_VELOCITY_PATH_MODE])
+    dr_orv = (
+        dead_reckoning(rec, init0, given[ORACLE_VELOCITY_PATH_MODE], config, window_s, velocity=True)[0]
+        if has_oracle_velocity
+        else None
+    )
+    modes = (
+        *PATH_MODES,
+        *EXTRA_PATH_MODES,
+        *((VELOCITY_PATH_MODE,) if has_velocity else ()),
+        *((ORACLE_VELOCITY_PATH_MODE,) if has_oracle_velocity else ()),
+    )
     paths: dict[str, PathResult] = {}
     for mode in modes:
         paths[mode] = path_experiment(
@@ -606,8 +665,23 @@ def evaluate_recording(
             if dr_vel is not None
             else {}
         ),
+        **(
+            {
+                "dead_reckoning_oracle_velocity": {
+                    "final_error_m": dr_orv.final_error_m,
+                    "final_error_pct": dr_orv.final_error_pct,
+                    "ate_m": dr_orv.ate_m,
+                    "speeds_in": dr_orv.speeds_in,
+                    "speeds_applied": dr_orv.speeds_applied,
+                    "speeds_rejected_gate": dr_orv.speeds_rejected_gate,
+                }
+            }
+            if dr_orv is not None
+            else {}
+        ),
         "n_speed_measurements": len(speeds),
         "n_oracle_speeds": len(given["oracle"]),
+        "n_oracle_velocities": len(given[ORACLE_VELOCITY_PATH_MODE]),
         "wall_s": 0.0,
     }
     arrays: dict[str, Any] = {

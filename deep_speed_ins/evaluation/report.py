@@ -15,7 +15,8 @@ removed or renamed), the stable keys::
                               "by_mode": {mode: rmse_mps}, "by_mode_n_windows": {mode: n},
                               "by_mode_const_mps": {mode: rmse_mps}},
                     "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle",
-                                    "velocity" (only with a model that has the velocity head)},
+                                    "velocity" (only with a model that has the velocity head),
+                                    "oracle_velocity" (only with velocity labels)},
                     "path_failures": {mode: reason} (modes whose run diverged numerically: no path),
                     "path": {"duration_s", "n_fixes", "n_samples", "init_still", "imu_quiet_at_start",
                              "initial_yaw_rad", "fix_interval_s"},
@@ -26,7 +27,8 @@ removed or renamed), the stable keys::
                     "dead_reckoning_oracle": {"final_error_m", "final_error_pct", "ate_m", "speeds_in",
                                               "speeds_applied", "speeds_rejected_gate"},
                     "dead_reckoning_velocity": {the same keys} (only with the velocity head),
-                    "n_speed_measurements", "n_oracle_speeds"}],
+                    "dead_reckoning_oracle_velocity": {the same keys} (only with velocity labels),
+                    "n_speed_measurements", "n_oracle_speeds", "n_oracle_velocities"}],
      "pooled": {"speed_rmse_mps", "speed_rmse_const_mps", "speed_rmse_mean_mps", "coverage_1sigma",
                 "coverage_2sigma", "n_windows", "by_mode": {mode: {"rmse_mps", "rmse_const_mps", "n"}},
                 "path_rmse_m": {"none", "constant", "cnn", "ins_only", "cnn_no_gate", "oracle"},
@@ -38,7 +40,9 @@ removed or renamed), the stable keys::
                 "dead_reckoning_no_gate_final_error_pct_median",
                 "dead_reckoning_oracle_final_error_pct_median", "dead_reckoning_speeds_rejected_share",
                 "dead_reckoning_velocity_final_error_pct_median", "dead_reckoning_velocity_ate_m_median"
-                (with the velocity head)},
+                (with the velocity head), "path_rmse_ratio_oracle_velocity_constant" (over the
+                sequences that have the mode), "dead_reckoning_oracle_velocity_final_error_pct_median",
+                "dead_reckoning_oracle_velocity_ate_m_median" (with velocity labels)},
      "wall_s"}
 
 Speeds in m/s, distances in m, times in s. Pooled speed numbers are over all windows of all sequences;
@@ -61,6 +65,7 @@ import numpy as np
 
 from deep_speed_ins.evaluation.config import (
     EXTRA_PATH_MODES,
+    ORACLE_VELOCITY_PATH_MODE,
     PATH_MODES,
     VELOCITY_PATH_MODE,
 )
@@ -127,8 +132,9 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
     still = [e["path"]["init_still"] for e in entries]
     # Mode velocity runs only with a model that has the velocity head: pooled over the entries that have it.
     all_modes = (*PATH_MODES, *EXTRA_PATH_MODES)
-    if any(VELOCITY_PATH_MODE in e["path_rmse_m"] for e in entries):
-        all_modes = (*all_modes, VELOCITY_PATH_MODE)
+    for optional in (VELOCITY_PATH_MODE, ORACLE_VELOCITY_PATH_MODE):
+        if any(optional in e["path_rmse_m"] for e in entries):
+            all_modes = (*all_modes, optional)
     pools = {"path_rmse_m": [a for a, ok in zip(arrays, still, strict=True) if ok], "path_rmse_m_all": arrays}
     for key, pool in pools.items():
         path_k: dict[str, float] = {}
@@ -170,6 +176,31 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
             [d["final_error_pct"] for d in velocity_dr]
         )
         out["dead_reckoning_velocity_ate_m_median"] = _median([d["ate_m"] for d in velocity_dr])
+    if ORACLE_VELOCITY_PATH_MODE in all_modes:
+        # Over the pooled sequences that have velocity labels, the constant's errors of the same ones.
+        have = [
+            a
+            for a, e, ok in zip(arrays, entries, still, strict=True)
+            if ok and ORACLE_VELOCITY_PATH_MODE in e["path_rmse_m"]
+        ]
+        sums = {
+            m: sum(a["path_sq_err"].get(m, (0.0, 0))[0] for a in have)
+            for m in (ORACLE_VELOCITY_PATH_MODE, "constant")
+        }
+        counts = {m: sum(a["path_sq_err"].get(m, (0.0, 0))[1] for a in have) for m in sums}
+        out["path_rmse_ratio_oracle_velocity_constant"] = (
+            math.sqrt(sums[ORACLE_VELOCITY_PATH_MODE] / counts[ORACLE_VELOCITY_PATH_MODE])
+            / math.sqrt(sums["constant"] / counts["constant"])
+            if all(counts.values()) and sums["constant"] > 0
+            else math.nan
+        )
+        oracle_dr = [
+            e["dead_reckoning_oracle_velocity"] for e in entries if "dead_reckoning_oracle_velocity" in e
+        ]
+        out["dead_reckoning_oracle_velocity_final_error_pct_median"] = _median(
+            [d["final_error_pct"] for d in oracle_dr]
+        )
+        out["dead_reckoning_oracle_velocity_ate_m_median"] = _median([d["ate_m"] for d in oracle_dr])
     out["dead_reckoning_no_gate_final_error_pct_median"] = _median(
         [e["dead_reckoning_no_gate"]["final_error_pct"] for e in entries]
     )

@@ -161,6 +161,11 @@ def run_evaluation(
                     if "dead_reckoning_velocity" in entry
                     else ""
                 )
+                + (
+                    f", oracle velocity {entry['dead_reckoning_oracle_velocity']['final_error_pct']:.1f}"
+                    if "dead_reckoning_oracle_velocity" in entry
+                    else ""
+                )
                 + f"), {entry['wall_s']:.0f} s"
             )
         del rec
