@@ -21,6 +21,7 @@ from deep_speed_ins.speed.cross_validation import (
     random_window_folds,
     sequence_folds,
     summarize,
+    venue_folds,
 )
 from deep_speed_ins.speed.inference import SpeedEstimator
 from deep_speed_ins.speed.training import (
@@ -131,6 +132,32 @@ def test_folds() -> None:
         sequence_folds(names, 1)
 
 
+def test_venue_folds_hold_out_one_place_each() -> None:
+    from deep_speed_ins.data.datasets import venue_of
+
+    names = [f"advio-{i:02d}" for i in (1, 2, 3, 5, 6, 8, 9, 10, 11, 12, 13, 15, 16, 17, 18, 19, 20, 21, 22)]
+    names += ["static-01", "static-02", "swing-01"]
+    assert [
+        venue_of(n) for n in ("advio-01", "advio-10", "advio-11", "advio-13", "advio-19", "advio-20")
+    ] == [
+        "mall",
+        "mall",
+        "metro",
+        "office",
+        "office",
+        "outdoor",
+    ]
+    assert venue_of("swing-01") == "aalto"
+    assert venue_of("my-walk") == "my-walk"  # unknown place: its own venue
+    folds = venue_folds(names)
+    assert [len(f) for f in folds] == [3, 8, 2, 6, 3]  # aalto, mall, metro, office, outdoor
+    assert sorted(n for f in folds for n in f) == sorted(names)
+    for f in folds:
+        assert len({venue_of(n) for n in f}) == 1
+    with pytest.raises(ConfigError):
+        venue_folds(["advio-01", "advio-02"])  # one venue only
+
+
 def test_metrics_and_variance_calibration() -> None:
     rng = np.random.default_rng(0)
     n = 20000
@@ -214,6 +241,25 @@ def test_cross_validation_and_export(sim_data: WindowSet, tmp_path: Path) -> Non
     # Leave-sequences-out: no sequence is split between folds.
     for name in small.sequence_names():
         assert len(set(cv.fold[small.sequence == name].tolist())) == 1
+    # Leave-one-venue-out: the six simulated sequences named as three venues, one fold each.
+    names = dict(
+        zip(
+            small.sequence_names(),
+            ("advio-01", "advio-02", "advio-11", "advio-12", "advio-20", "advio-21"),
+            strict=True,
+        )
+    )
+    venues = replace(small, sequence=np.array([names[s] for s in small.sequence.tolist()]))
+    cv_venue = cross_validate(venues, "venue", 99, cfg)
+    assert cv_venue.fold_sequences == [
+        ["advio-01", "advio-02"],
+        ["advio-11", "advio-12"],
+        ["advio-20", "advio-21"],
+    ]
+    assert sorted(set(cv_venue.fold.tolist())) == [0, 1, 2]
+    for k, held_out in enumerate(cv_venue.fold_sequences):
+        np.testing.assert_array_equal(cv_venue.fold == k, np.isin(venues.sequence, held_out))
+    assert np.all(np.isfinite(cv_venue.predictions.speed_mps))
     summary = summarize(small, cv)
     assert summary["pooled"]["baseline_constant_rmse"] == pytest.approx(
         rmse(np.full(len(small), 0.75), small.speed_mps)

@@ -54,7 +54,11 @@ def register(subparsers: Subparsers) -> None:
     p.add_argument(
         "--velocity-weight", type=float, default=1.0, help="velocity net: weight of the velocity NLL"
     )
-    p.add_argument("--cv", default="lso,random", help="protocols to run: comma list of lso, random, or none")
+    p.add_argument(
+        "--cv",
+        default="lso,random",
+        help="protocols to run: comma list of lso, venue (leave-one-venue-out), random, or none",
+    )
     p.add_argument("--lso-folds", type=int, default=5, help="leave-sequences-out folds")
     p.add_argument("--random-folds", type=int, default=10, help="random-window folds")
     p.add_argument(
@@ -95,8 +99,8 @@ def register(subparsers: Subparsers) -> None:
 def _protocols(text: str) -> list[str]:
     items = [t.strip() for t in text.split(",") if t.strip() and t.strip() != "none"]
     for item in items:
-        if item not in ("lso", "random"):
-            raise ConfigError(f"unknown protocol {item!r} (use lso, random or none)")
+        if item not in ("lso", "venue", "random"):
+            raise ConfigError(f"unknown protocol {item!r} (use lso, venue, random or none)")
     return items
 
 

@@ -56,6 +56,7 @@ __all__ = [
     "read_labels",
     "resolve_data_dir",
     "seconds_to_ns",
+    "venue_of",
     "window_speed_labels",
     "windows_from_arrays",
 ]
@@ -285,6 +286,31 @@ def resolve_data_dir(path: str | os.PathLike[str] | None = None) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------- I/O
+
+
+_ADVIO_VENUES = (
+    (range(1, 11), "mall"),
+    (range(11, 13), "metro"),
+    (range(13, 20), "office"),
+    (range(20, 24), "outdoor"),
+)
+"""ADVIO's venues by sequence number (Cortes et al., ECCV 2018; ``../shared/data/README.md``): 01-10 a
+shopping mall, 11-12 a metro station, 13-19 office buildings, 20-23 outdoors."""
+_AALTO_NAMES = ("static-", "swing-")
+
+
+def venue_of(sequence: str) -> str:
+    """The place a recording was made, for the leave-one-venue-out protocol: ``mall``, ``metro``,
+    ``office`` or ``outdoor`` for ``advio-NN``, ``aalto`` for the Aalto recordings (``static-*``,
+    ``swing-*``), and the name itself for anything else (a recording of unknown place is its own venue)."""
+    if sequence.startswith("advio-") and sequence[6:].isdigit():
+        number = int(sequence[6:])
+        for numbers, venue in _ADVIO_VENUES:
+            if number in numbers:
+                return venue
+    if sequence.startswith(_AALTO_NAMES):
+        return "aalto"
+    return sequence
 
 
 def seconds_to_ns(t_s: F64) -> I64:

@@ -6,6 +6,10 @@ Protocols (both reported by :func:`deep_speed_ins.speed.training_report.run_trai
   sequences are sorted by name and dealt round-robin into ``k`` folds, so each fold mixes venues
   (ADVIO's names are grouped by venue); every fold's test sequences are never seen in training.
   Early stopping and the variance calibration use held-out *sequences* of the training fold.
+* ``venue`` (leave-one-venue-out, generalisation to places never seen): one fold per venue
+  (:func:`~deep_speed_ins.data.datasets.venue_of`: ADVIO's mall, metro, office buildings and outdoors,
+  and the Aalto recordings), so a fold's test sequences share no place with its training; early
+  stopping and calibration as for ``lso``. The number of folds is the number of venues.
 * ``random`` (random-window k-fold, the MLSP 2018 protocol): windows are shuffled into folds; it is
   optimistic because overlapping neighbouring windows land in train and test alike.
 
@@ -23,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.data.datasets import WindowSet
+from deep_speed_ins.data.datasets import WindowSet, venue_of
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.metrics import regression_summary
 from deep_speed_ins.speed.predictions import Predictions, labels_in_g, predict
@@ -37,6 +41,7 @@ __all__ = [
     "sequence_folds",
     "summarize",
     "velocity_summary",
+    "venue_folds",
 ]
 
 F32 = NDArray[np.float32]
@@ -49,6 +54,17 @@ def sequence_folds(names: Sequence[str], k: int) -> list[list[str]]:
     if not 2 <= k <= len(uniq):
         raise ConfigError(f"need 2 <= folds <= number of sequences ({len(uniq)}), got {k}")
     return [uniq[i::k] for i in range(k)]
+
+
+def venue_folds(names: Sequence[str]) -> list[list[str]]:
+    """One fold per venue (:func:`~deep_speed_ins.data.datasets.venue_of`), venues and names sorted."""
+    uniq = sorted(set(names))
+    by_venue: dict[str, list[str]] = {}
+    for name in uniq:
+        by_venue.setdefault(venue_of(name), []).append(name)
+    if len(by_venue) < 2:
+        raise ConfigError(f"leave-one-venue-out needs recordings of >= 2 venues, got {sorted(by_venue)}")
+    return [by_venue[v] for v in sorted(by_venue)]
 
 
 def random_window_folds(n: int, k: int, seed: int) -> NDArray[np.int64]:
@@ -85,7 +101,7 @@ class CvResult:
 def _inner_split(train: WindowSet, protocol: str, seed: int) -> tuple[WindowSet, WindowSet]:
     """Validation carved out of a training fold: held-out sequences (lso) or 10 % of windows."""
     names = train.sequence_names()
-    if protocol == "lso" and len(names) >= 3:
+    if protocol in ("lso", "venue") and len(names) >= 3:
         val_names = sequence_folds(names, min(5, len(names)))[seed % min(5, len(names))]
         is_val = np.isin(train.sequence, val_names)
     else:
@@ -101,11 +117,17 @@ def cross_validate(
     *,
     log: Callable[[str], None] | None = None,
 ) -> CvResult:
-    """Out-of-fold predictions for every window of ``data`` under ``protocol`` (``lso``/``random``)."""
+    """Out-of-fold predictions for every window of ``data`` under ``protocol`` (``lso``/``venue``/
+    ``random``; ``folds`` is ignored for ``venue``: one fold per venue)."""
     start = time.perf_counter()
     n = len(data)
-    if protocol == "lso":
-        groups = sequence_folds(data.sequence_names(), folds)
+    if protocol in ("lso", "venue"):
+        groups = (
+            sequence_folds(data.sequence_names(), folds)
+            if protocol == "lso"
+            else venue_folds(data.sequence_names())
+        )
+        folds = len(groups)
         fold = np.full(n, -1, dtype=np.int64)
         for k, names in enumerate(groups):
             fold[np.isin(data.sequence, names)] = k
@@ -113,7 +135,7 @@ def cross_validate(
         groups = []
         fold = random_window_folds(n, folds, config.seed)
     else:
-        raise ConfigError(f"protocol must be 'lso' or 'random', got {protocol!r}")
+        raise ConfigError(f"protocol must be 'lso', 'venue' or 'random', got {protocol!r}")
     cols = {k: np.full(n, np.nan) for k in ("s", "sv", "h", "hv", "v", "vv")}
     mean_base = np.full(n, np.nan)
     best_epochs: list[int] = []

@@ -127,7 +127,7 @@ def run_training(
     results: dict[str, Any] = {"cross_validation": {}, "paper_baseline": {}}
     cvs: dict[str, CvResult] = {}
     for protocol in protocols:
-        folds = lso_folds if protocol == "lso" else random_folds
+        folds = lso_folds if protocol in ("lso", "venue") else random_folds  # venue: one per venue
         cv = cross_validate(data, protocol, folds, config, log=log)
         cvs[protocol] = cv
         _save_oof(report_dir / f"oof_{protocol}.npz", data, cv)
@@ -156,7 +156,7 @@ def run_training(
         (report_dir / "metrics.json").write_text(json.dumps(results, indent=1))
     pcfg = paper_config or replace(config, architecture="paper", hyperparameters={})
     for protocol in paper_baseline:
-        folds = lso_folds if protocol == "lso" else random_folds
+        folds = lso_folds if protocol in ("lso", "venue") else random_folds  # venue: one per venue
         cv = cross_validate(data, protocol, folds, pcfg, log=log)
         _save_oof(report_dir / f"oof_paper_{protocol}.npz", data, cv)
         results["paper_baseline"][protocol] = summarize(data, cv)
