@@ -6,6 +6,7 @@ deserializer."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,7 @@ import pytest
 from deep_speed_ins.bags import stream as bag_stream
 from deep_speed_ins.bags import writer as bag_writer
 from deep_speed_ins.bags.codec import (
+    CdrRows,
     decode_imu_batch,
     encode_imu_batch,
     encode_odometry_batch,
@@ -24,7 +26,7 @@ from deep_speed_ins.bags.messages import MSGTYPE_IMU, MSGTYPE_ODOMETRY, MSGTYPE_
 from deep_speed_ins.bags.stream import BagStream, RawMessage
 from deep_speed_ins.bags.writer import BagWriter
 
-Batches = list[tuple[str, str, np.ndarray, list[memoryview]]]
+Batches = list[tuple[str, str, np.ndarray, Sequence[memoryview]]]
 
 
 def _batches(seed: int) -> Batches:
@@ -48,16 +50,22 @@ def _batches(seed: int) -> Batches:
     ]
 
 
-def _write(path: Path, batches: Batches, pieces: int) -> None:
+def _write(path: Path, batches: Batches, pieces: int, *, rows: bool = False) -> None:
+    """``batches`` written in ``pieces`` calls; ``rows``: each piece's payloads as the encoders give
+    them (:class:`CdrRows`, written as whole runs) rather than a list of memoryviews."""
     with BagWriter(path, "mcap") as writer:
         n = batches[0][2].shape[0]
         bounds = np.linspace(0, n, pieces + 1).astype(int)
         for a, b in itertools.pairwise(bounds):
-            part = []
+            part: list[tuple[str, str, np.ndarray, Sequence[memoryview]]] = []
             for topic, kind, t, raws in batches:
                 sel = (t >= batches[0][2][a]) & (t < (batches[0][2][b] if b < n else np.iinfo(np.int64).max))
                 idx = np.flatnonzero(sel)
-                part.append((topic, kind, t[idx], [raws[i] for i in idx]))
+                if rows:
+                    assert isinstance(raws, CdrRows)
+                    part.append((topic, kind, t[idx], CdrRows(raws.rows[idx])))
+                else:
+                    part.append((topic, kind, t[idx], [raws[i] for i in idx.tolist()]))
             writer.write_raw(part)
 
 
@@ -65,11 +73,20 @@ def _files(bag: Path) -> dict[str, bytes]:
     return {f.name: f.read_bytes() for f in sorted(bag.iterdir())}
 
 
-@pytest.mark.parametrize("pieces", [1, 7])
+@pytest.mark.parametrize(
+    ("pieces", "rows", "shuffled"), [(1, False, False), (7, False, False), (1, True, False), (7, True, True)]
+)
 def test_batch_mcap_writer_is_byte_identical_to_rosbags(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, pieces: int
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, pieces: int, rows: bool, shuffled: bool
 ) -> None:
+    """The batch writer against rosbags' message-by-message ``write``, byte for byte: payloads as lists
+    or as :class:`CdrRows` runs, batches in stamp order or shuffled (runs broken up by the merge)."""
     batches = _batches(1)
+    if shuffled:
+        perm = np.random.default_rng(3).permutation(batches[1][2].shape[0])
+        topic, kind, t, raws = batches[1]
+        assert isinstance(raws, CdrRows)
+        batches[1] = (topic, kind, t[perm], CdrRows(raws.rows[perm]))
     (tmp_path / "fast").mkdir()
     (tmp_path / "slow").mkdir()
     calls = {"n": 0}
@@ -80,7 +97,7 @@ def test_batch_mcap_writer_is_byte_identical_to_rosbags(
         fast_write(*args)  # type: ignore[arg-type]
 
     monkeypatch.setattr(bag_writer, "_mcap_write_sorted", counting)
-    _write(tmp_path / "fast" / "bag", batches, pieces)
+    _write(tmp_path / "fast" / "bag", batches, pieces, rows=rows)
     assert calls["n"] == pieces
     with monkeypatch.context() as m:
         m.setattr(bag_writer, "McapWriter", type("NotMcap", (), {}))  # forces rosbags' per-message write

@@ -15,8 +15,8 @@ from __future__ import annotations
 import functools
 import operator
 import struct
-from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, NamedTuple, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -51,6 +51,7 @@ from deep_speed_ins.units import NS_PER_S
 
 __all__ = [
     "CODEC_MSGTYPES",
+    "CdrRows",
     "DecodedVectors",
     "Raws",
     "decode_accel_batch",
@@ -105,6 +106,47 @@ class DecodedVectors(NamedTuple):
 # Encoding.
 
 
+class CdrRows(Sequence[memoryview]):
+    """A batch of serialised messages of equal length: the rows of a ``(n, width)`` uint8 array.
+
+    A sequence of memoryviews (one per message, made when asked for), so it goes wherever a list of
+    serialised messages goes; :class:`~deep_speed_ins.bags.writer.BagWriter` writes it as whole runs
+    of rows instead of message by message."""
+
+    __slots__ = ("rows",)
+
+    def __init__(self, rows: NDArray[np.uint8]) -> None:
+        if rows.ndim != 2 or rows.dtype != np.uint8 or not rows.flags.c_contiguous:
+            raise BagError(
+                f"CdrRows needs a C-contiguous (n, width) uint8 array, got {rows.dtype} {rows.shape}"
+            )
+        self.rows = rows
+
+    def __len__(self) -> int:
+        return int(self.rows.shape[0])
+
+    @overload
+    def __getitem__(self, index: int) -> memoryview: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> CdrRows: ...
+
+    def __getitem__(self, index: int | slice) -> memoryview | CdrRows:
+        if isinstance(index, slice):
+            return CdrRows(np.ascontiguousarray(self.rows[index]))
+        return memoryview(self.rows[index])
+
+    def __iter__(self) -> Iterator[memoryview]:
+        view = self.rows.reshape(-1).data
+        width = int(self.rows.shape[1])
+        return (view[i * width : (i + 1) * width] for i in range(len(self)))
+
+    @property
+    def width(self) -> int:
+        """Bytes per message."""
+        return int(self.rows.shape[1])
+
+
 def _strings_block(strings: Sequence[str]) -> tuple[bytes, int]:
     """Payload bytes from offset 8 (after the stamp) to the first float64, and that offset."""
     buf = bytearray()
@@ -120,8 +162,8 @@ def _strings_block(strings: Sequence[str]) -> tuple[bytes, int]:
     return bytes(buf), off + pad
 
 
-def _encode_uniform_rows(t_ns: IntArray, strings: Sequence[str], doubles: FloatArray) -> list[memoryview]:
-    """CDR messages ``header(t, strings[0]) + strings[1:] + doubles (n, k)``, one memoryview each."""
+def _encode_uniform_rows(t_ns: IntArray, strings: Sequence[str], doubles: FloatArray) -> CdrRows:
+    """CDR messages ``header(t, strings[0]) + strings[1:] + doubles (n, k)``, one row each."""
     n, k = doubles.shape
     if t_ns.shape != (n,):
         raise BagError(f"encode: {t_ns.shape[0]} stamps for {n} messages")
@@ -136,8 +178,7 @@ def _encode_uniform_rows(t_ns: IntArray, strings: Sequence[str], doubles: FloatA
     rows[:, 8:12] = nanosec.astype("<u4").view(np.uint8).reshape(n, 4)
     rows[:, 12 : 4 + off] = np.frombuffer(prefix, dtype=np.uint8)
     rows[:, 4 + off :] = np.ascontiguousarray(doubles, dtype="<f8").view(np.uint8).reshape(n, 8 * k)
-    view = rows.reshape(-1).data  # no copy: the views keep ``rows`` alive
-    return [view[i * width : (i + 1) * width] for i in range(n)]
+    return CdrRows(rows)
 
 
 def encode_imu_batch(
@@ -149,7 +190,7 @@ def encode_imu_batch(
     gyro_variance: ArrayLike | None = None,
     accel_variance: ArrayLike | None = None,
     orientation_wxyz: ArrayLike | None = None,
-) -> list[memoryview]:
+) -> CdrRows:
     """``sensor_msgs/Imu`` CDR messages, the layout of :func:`~deep_speed_ins.bags.messages.imu_message`:
     gyro/accel (n, 3), variances a scalar, (3,) or (n, 3) on the covariance diagonals (None: zeros,
     unknown); ``orientation_wxyz`` (n, 4) or None (identity quaternion, ``orientation_covariance[0] = -1``:
@@ -180,7 +221,7 @@ def encode_odometry_batch(
     twist_covariance: ArrayLike | None = None,
     frame_id: str = "odom",
     child_frame_id: str = "base_link",
-) -> list[memoryview]:
+) -> CdrRows:
     """``nav_msgs/Odometry`` CDR messages, the layout of
     :func:`~deep_speed_ins.bags.messages.odometry_message`: position (n, 3), orientation (n, 4)
     ``[w, x, y, z]``, body twist (n, 3) + (n, 3), covariances (6, 6) or (n, 6, 6)."""
@@ -207,7 +248,7 @@ def encode_speed_batch(
     frame_id: str = "imu_link",
     horizontal: tuple[ArrayLike, ArrayLike] | None = None,
     vertical: tuple[ArrayLike, ArrayLike] | None = None,
-) -> list[memoryview]:
+) -> CdrRows:
     """Speed CDR messages, the layout of ``speed_node`` (:mod:`deep_speed_ins.bags.messages`): a part not
     provided is NaN with variance -1, the angular part and every other covariance entry 0."""
     where = "encode_speed_batch"
@@ -220,7 +261,7 @@ def encode_speed_batch(
 
 def encode_velocity_batch(
     t_ns: ArrayLike, velocity_mps: ArrayLike, covariance_mps2: ArrayLike, *, frame_id: str = "imu_link"
-) -> list[memoryview]:
+) -> CdrRows:
     """Velocity CDR messages, the layout of ``speed_node``'s ``/velocity``
     (:mod:`deep_speed_ins.bags.messages`): velocities (n, 3), covariances (n, 3, 3)."""
     where = "encode_velocity_batch"
@@ -232,7 +273,7 @@ def encode_velocity_batch(
 
 def encode_vector_batch(
     msgtype: str, t_ns: ArrayLike, vectors: ArrayLike, *, frame_id: str = "imu_link"
-) -> list[memoryview]:
+) -> CdrRows:
     """Split-IMU CDR messages: ``AccelStamped`` (``accel.linear``), ``TwistStamped`` (``twist.angular``)
     or ``Vector3Stamped`` (``vector``) holding ``vectors`` (n, 3); the other half of a message is zero."""
     where = "encode_vector_batch"

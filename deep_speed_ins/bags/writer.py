@@ -36,7 +36,7 @@ from rosbags.rosbag2.storage_mcap import write_record as mcap_write_record
 from rosbags.rosbag2.storage_mcap import write_string as mcap_write_string
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 
-from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_speed_batch
+from deep_speed_ins.bags.codec import CdrRows, encode_imu_batch, encode_odometry_batch, encode_speed_batch
 from deep_speed_ins.bags.messages import (
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
@@ -278,10 +278,8 @@ class BagWriter:
         try:
             if isinstance(storage, McapWriter) and self._writer.compression_mode == CompressionMode.NONE:
                 ids = np.array([c.id for c in conns], dtype=np.int64)[kind[order]]
-                data = [
-                    batches[k][3][i] for k, i in zip(kind[order].tolist(), index[order].tolist(), strict=True)
-                ]
-                _mcap_write_sorted(self._writer, storage, ids, all_t[order], data)
+                payloads = _MergedPayloads([raws for _, _, _, raws in batches], kind[order], index[order])
+                _mcap_write_sorted(self._writer, storage, ids, all_t[order], payloads)
                 return
             write = self._writer.write
             rows = zip(all_t[order].tolist(), kind[order].tolist(), index[order].tolist(), strict=True)
@@ -315,17 +313,62 @@ _MCAP_MESSAGE_HEADER = np.dtype(
 _MCAP_CHUNK_BYTES = 2**20  # rosbags closes a chunk once it holds more than this
 
 
+class _MergedPayloads:
+    """The payloads of several batches in merged (log time) order: batch ``kinds[j]``, message
+    ``index[j]`` for the ``j``-th record. Runs of consecutive messages of one :class:`CdrRows` batch are
+    joined with their record headers as whole arrays; other payloads message by message."""
+
+    def __init__(self, raws: Sequence[Sequence[Any]], kinds: IntArray, index: IntArray) -> None:
+        self._raws = raws
+        self._kinds = kinds
+        self._index = index
+        m = kinds.shape[0]
+        lengths = np.empty(m, dtype=np.int64)
+        for k, batch in enumerate(raws):
+            sel = kinds == k
+            if isinstance(batch, CdrRows):
+                lengths[sel] = batch.width
+            elif sel.any():
+                lengths[sel] = np.fromiter((len(batch[i]) for i in index[sel].tolist()), dtype=np.int64)
+        self.lengths = lengths
+        # A run: consecutive records of one batch whose messages follow each other in that batch.
+        breaks = (
+            np.flatnonzero((np.diff(kinds) != 0) | (np.diff(index) != 1)) + 1 if m > 1 else np.zeros(0, int)
+        )
+        self._run_starts = np.concatenate(([0], breaks)).astype(np.int64)
+
+    def records(self, headers: NDArray[np.uint8], start: int, stop: int) -> list[Any]:
+        """The bytes of records ``start..stop-1``: each header row of ``headers`` (one per record of
+        the whole merge) followed by its payload, as parts to join."""
+        parts: list[Any] = []
+        starts = self._run_starts
+        r = int(np.searchsorted(starts, start, side="right")) - 1
+        while r < starts.shape[0] and starts[r] < stop:
+            a = max(int(starts[r]), start)
+            b = min(int(starts[r + 1]) if r + 1 < starts.shape[0] else self._kinds.shape[0], stop)
+            batch = self._raws[int(self._kinds[a])]
+            first = int(self._index[a])
+            if isinstance(batch, CdrRows):
+                parts.append(np.concatenate((headers[a:b], batch.rows[first : first + b - a]), axis=1).data)
+            else:
+                for j in range(a, b):
+                    parts.append(headers[j].data)
+                    parts.append(batch[int(self._index[j])])
+            r += 1
+        return parts
+
+
 def _mcap_write_sorted(
-    writer: Writer, storage: McapWriter, channel_ids: IntArray, t_ns: IntArray, raws: list[Any]
+    writer: Writer, storage: McapWriter, channel_ids: IntArray, t_ns: IntArray, payloads: _MergedPayloads
 ) -> None:
     """Append Message records (sorted by log time) to rosbags' mcap storage in one pass per chunk:
     byte for byte what ``writer.write`` does message by message (record layout, chunk boundaries,
     chunk index, statistics, the metadata's counts and time span; no message compression), without
     its per-message Python."""
-    m = len(raws)
+    lengths = payloads.lengths
+    m = int(lengths.shape[0])
     if m == 0:
         return
-    lengths = np.fromiter((len(r) for r in raws), dtype=np.int64, count=m)
     size = _MCAP_MESSAGE_HEADER.itemsize
     record = size + lengths
     head = np.zeros(m, dtype=_MCAP_MESSAGE_HEADER)
@@ -334,7 +377,7 @@ def _mcap_write_sorted(
     head["channel"] = channel_ids
     head["log"] = t_ns
     head["pub"] = t_ns
-    headers = memoryview(head.tobytes())
+    headers = head.view(np.uint8).reshape(m, size)
     start = 0
     while start < m:
         chunk = storage.chunk
@@ -342,12 +385,8 @@ def _mcap_write_sorted(
         ends = pos0 + np.cumsum(record[start:])
         over = np.flatnonzero(ends > _MCAP_CHUNK_BYTES)
         stop = start + int(over[0]) + 1 if over.shape[0] else m
-        offsets = np.concatenate(([pos0], ends[: stop - start - 1])).tolist()
-        parts: list[Any] = []
-        for i in range(start, stop):
-            parts.append(headers[size * i : size * (i + 1)])
-            parts.append(raws[i])
-        chunk.bio.write(b"".join(parts))
+        offsets = np.concatenate(([pos0], ends[: stop - start - 1]))
+        chunk.bio.write(b"".join(payloads.records(headers, start, stop)))
         seg_t = t_ns[start:stop]
         t_min, t_max = int(seg_t.min()), int(seg_t.max())
         chunk.message_start_time = min(chunk.message_start_time, t_min)
@@ -357,12 +396,11 @@ def _mcap_write_sorted(
         writer.min_timestamp = min(writer.min_timestamp, t_min)
         writer.max_timestamp = max(writer.max_timestamp, t_max)
         seg_ids = channel_ids[start:stop]
-        stamps = seg_t.tolist()
         for cid in dict.fromkeys(seg_ids.tolist()):  # first-appearance order, as the index is written
-            rows = np.flatnonzero(seg_ids == cid).tolist()
-            chunk.msgs[cid].extend((stamps[r], offsets[r]) for r in rows)
-            storage.channel_stats[cid] += len(rows)
-            writer.counts[cid] += len(rows)
+            rows = np.flatnonzero(seg_ids == cid)
+            chunk.msgs[cid].extend(zip(seg_t[rows].tolist(), offsets[rows].tolist(), strict=True))
+            storage.channel_stats[cid] += int(rows.shape[0])
+            writer.counts[cid] += int(rows.shape[0])
         if over.shape[0]:
             _mcap_close_chunk(storage)
         start = stop

@@ -40,7 +40,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_vector_batch
+from deep_speed_ins.bags.codec import CdrRows, encode_imu_batch, encode_odometry_batch, encode_vector_batch
 from deep_speed_ins.bags.messages import (
     MSGTYPE_ACCEL_STAMPED,
     MSGTYPE_IMU,
@@ -161,7 +161,7 @@ def _accel_report(
     }
 
 
-def _ground_truth_raws(t_ns: IntArray, p: FloatArray, q: FloatArray | None) -> list[memoryview]:
+def _ground_truth_raws(t_ns: IntArray, p: FloatArray, q: FloatArray | None) -> CdrRows:
     n = t_ns.shape[0]
     pose_cov = np.zeros((n, 6, 6))
     if q is None:
