@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerate docs/RESULTS.md and docs/results/*.png from the shared recordings (two evaluations: the
-# default speed model and the velocity model; about 20 min on 2 cores with the fold models cached in
+# default speed model and the velocity model; about 30 min on 2 cores (29 min this release, both evaluations) with the fold models cached in
 # eval-out/folds/, about 40 min without).
 #
 #   scripts/make_results.sh [DATA]      (DATA defaults to ../shared/data)
