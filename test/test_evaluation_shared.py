@@ -43,6 +43,20 @@ def test_one_advio_sequence_gives_sane_finite_numbers() -> None:
     # ground-truth speeds at nearly every window (a few ARKit tracking losses have none)
     assert 0.9 * seq["n_speed_measurements"] < seq["n_oracle_speeds"] <= seq["n_speed_measurements"]
     assert math.isfinite(seq["dead_reckoning_oracle"]["final_error_pct"])
+    # ground-truth window velocities (the velocity labels) at nearly every labelled window; over these
+    # 120 s they hold the dead reckoning within 10 % of the distance (measured 3.1 %), where the oracle
+    # speeds, which carry no direction of travel, end 50 % off
+    assert seq["n_oracle_velocities"] > 0.9 * s["n_windows"]
+    dov = seq["dead_reckoning_oracle_velocity"]
+    print(
+        "dead reckoning: oracle velocity",
+        dov["final_error_pct"],
+        "oracle speeds",
+        seq["dead_reckoning_oracle"]["final_error_pct"],
+    )
+    assert dov["final_error_pct"] < 10.0
+    assert dov["final_error_pct"] < seq["dead_reckoning_oracle"]["final_error_pct"]
+    assert paths["oracle_velocity"] < paths["none"]
     assert paths["cnn"] < 5.0
     assert paths["ins_only"] > paths["cnn"]  # without ZUPTs or speeds the INS drifts between fixes
     dr = seq["dead_reckoning"]
