@@ -352,6 +352,17 @@ class DeadReckoningResult:
     """Times the pipeline restarted a filter whose state went non-finite (positions are NaN until it
     is running again: the metrics are then NaN)."""
 
+    def summary(self) -> dict[str, Any]:
+        """The report block: the final error (m, % of distance), the ATE and the speed counters."""
+        return {
+            "final_error_m": self.final_error_m,
+            "final_error_pct": self.final_error_pct,
+            "ate_m": self.ate_m,
+            "speeds_in": self.speeds_in,
+            "speeds_applied": self.speeds_applied,
+            "speeds_rejected_gate": self.speeds_rejected_gate,
+        }
+
 
 def _stream_config(config: EvalConfig, window_s: float) -> ImuStreamConfig:
     """The grid the filter runs on: the recording's (``config.windowing()``) with the model's window."""
@@ -629,13 +640,8 @@ def evaluate_recording(
             "initial_roll_pitch_rad": [init.roll_rad, init.pitch_rad],
         },
         "dead_reckoning": {
-            "final_error_m": dr.final_error_m,
-            "final_error_pct": dr.final_error_pct,
-            "ate_m": dr.ate_m,
+            **dr.summary(),
             "distance_m": dr.distance_m,
-            "speeds_in": dr.speeds_in,
-            "speeds_applied": dr.speeds_applied,
-            "speeds_rejected_gate": dr.speeds_rejected_gate,
             "non_finite_resets": dr.non_finite_resets,
         },
         "dead_reckoning_no_gate": {
@@ -643,42 +649,9 @@ def evaluate_recording(
             "final_error_pct": dr_ng.final_error_pct,
             "ate_m": dr_ng.ate_m,
         },
-        "dead_reckoning_oracle": {
-            "final_error_m": dr_or.final_error_m,
-            "final_error_pct": dr_or.final_error_pct,
-            "ate_m": dr_or.ate_m,
-            "speeds_in": dr_or.speeds_in,
-            "speeds_applied": dr_or.speeds_applied,
-            "speeds_rejected_gate": dr_or.speeds_rejected_gate,
-        },
-        **(
-            {
-                "dead_reckoning_velocity": {
-                    "final_error_m": dr_vel.final_error_m,
-                    "final_error_pct": dr_vel.final_error_pct,
-                    "ate_m": dr_vel.ate_m,
-                    "speeds_in": dr_vel.speeds_in,
-                    "speeds_applied": dr_vel.speeds_applied,
-                    "speeds_rejected_gate": dr_vel.speeds_rejected_gate,
-                }
-            }
-            if dr_vel is not None
-            else {}
-        ),
-        **(
-            {
-                "dead_reckoning_oracle_velocity": {
-                    "final_error_m": dr_orv.final_error_m,
-                    "final_error_pct": dr_orv.final_error_pct,
-                    "ate_m": dr_orv.ate_m,
-                    "speeds_in": dr_orv.speeds_in,
-                    "speeds_applied": dr_orv.speeds_applied,
-                    "speeds_rejected_gate": dr_orv.speeds_rejected_gate,
-                }
-            }
-            if dr_orv is not None
-            else {}
-        ),
+        "dead_reckoning_oracle": dr_or.summary(),
+        **({"dead_reckoning_velocity": dr_vel.summary()} if dr_vel is not None else {}),
+        **({"dead_reckoning_oracle_velocity": dr_orv.summary()} if dr_orv is not None else {}),
         "n_speed_measurements": len(speeds),
         "n_oracle_speeds": len(given["oracle"]),
         "n_oracle_velocities": len(given[ORACLE_VELOCITY_PATH_MODE]),
