@@ -130,7 +130,8 @@ def pool_results(entries: Sequence[dict[str, Any]], arrays: Sequence[dict[str, A
     # Path numbers pool the sequences that start standing (roll and pitch can be initialised);
     # ``path_rmse_m_all`` pools every sequence.
     still = [e["path"]["init_still"] for e in entries]
-    # Mode velocity runs only with a model that has the velocity head: pooled over the entries that have it.
+    # Modes velocity (a model with the velocity head) and oracle_velocity (recordings with velocity
+    # labels) run only where they can: pooled over the entries that have them.
     all_modes = (*PATH_MODES, *EXTRA_PATH_MODES)
     for optional in (VELOCITY_PATH_MODE, ORACLE_VELOCITY_PATH_MODE):
         if any(optional in e["path_rmse_m"] for e in entries):
