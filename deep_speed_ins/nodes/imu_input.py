@@ -43,8 +43,10 @@ from geometry_msgs.msg import AccelStamped, TwistStamped, Vector3Stamped
 from numpy.typing import NDArray
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import QoSMessageLostInfo, SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import Imu
 
 from deep_speed_ins.imu.stream import ImuStream
@@ -61,12 +63,14 @@ from deep_speed_ins.nodes.diagnostics import (
 from deep_speed_ins.nodes.parameters import InputConfig
 
 __all__ = [
+    "DRAIN_ROUNDS",
     "STREAM_REJECTION_COUNTERS",
     "ImuInput",
     "ImuSink",
     "MissingCounter",
     "TopicExpectation",
     "sensor_qos",
+    "take_queued",
     "topic_type_hints",
     "topics_elsewhere_hints",
 ]
@@ -280,6 +284,20 @@ class ImuSink(Protocol):
     def push_accel(self, t_ns: int, accel: FloatArray) -> None: ...
 
 
+DRAIN_ROUNDS = 32
+"""Most rounds of already-queued messages one subscription callback takes (:meth:`ImuInput._received`)."""
+
+
+def take_queued(sub: Subscription) -> Any:
+    """The next message already queued on ``sub`` (taken as the executor takes it), or None."""
+    try:
+        with sub.handle:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+    except InvalidHandle:  # destroyed while going down
+        return None
+    return None if taken is None else taken[0]
+
+
 def _type_name(msg_type: Any) -> str:
     """``pkg/msg/Type`` of a generated message class (as the ROS graph names it)."""
     module = msg_type.__module__.split(".")[0]
@@ -377,10 +395,19 @@ class ImuInput:
         self.messages_by_topic = dict.fromkeys(self.topics, 0)
         self._missing = {topic: MissingCounter() for topic in self.topics}
         self._dds_lost = dict.fromkeys(self.topics, 0)
-        for topic, msg_type, callback in subscriptions:
+        self._handlers = [callback for _, _, callback in subscriptions]
+        self._subscriptions: list[Subscription] = []
+        for index, (topic, msg_type, _) in enumerate(subscriptions):
             events = SubscriptionEventCallbacks(message_lost=partial(self._on_message_lost, topic))
-            node.create_subscription(
-                msg_type, topic, callback, qos, callback_group=callback_group, event_callbacks=events
+            self._subscriptions.append(
+                node.create_subscription(
+                    msg_type,
+                    topic,
+                    partial(self._received, index),
+                    qos,
+                    callback_group=callback_group,
+                    event_callbacks=events,
+                )
             )
 
     @property
@@ -441,6 +468,28 @@ class ImuInput:
             self.stamp_age.restart()
             self._on_time_reset()
         self._on_output(arrival_ns)
+
+    def _received(self, index: int, msg: Any) -> None:
+        """The executor's callback: ``msg`` of subscription ``index``, then what is already queued.
+
+        rclpy's executor rebuilds its wait set for every message it hands out (measured: about 70 %
+        of ``ekf_node``'s time at a 2 kHz intake, under cProfile), so once messages queue up the
+        node takes them itself: up to :data:`DRAIN_ROUNDS` rounds of one message per subscription
+        (the order the executor would hand them out), until every queue is empty. At a steady
+        100 Hz a queue rarely holds a second message and nothing changes; under a backlog each
+        executor round serves many messages. The bound leaves the executor its turn for the speed
+        subscription and the diagnostics timer.
+        """
+        self._handlers[index](msg)
+        for _ in range(DRAIN_ROUNDS):
+            taken = False
+            for sub, handle in zip(self._subscriptions, self._handlers, strict=True):
+                queued = take_queued(sub)
+                if queued is not None:
+                    handle(queued)
+                    taken = True
+            if not taken:
+                return
 
     def _on_imu(self, msg: Imu) -> None:
         t_ns, gyro, accel = imu_msg_to_arrays(msg)
