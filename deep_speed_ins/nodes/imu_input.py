@@ -11,6 +11,11 @@ into arrays (header stamp, never arrival time) and pushed into the node's proces
 ``on_output`` then processes what the chain produced. A backward stamp jump that the stream treats as a
 clock reset (a looped bag) calls ``on_time_reset`` first.
 
+Backlogs. rclpy's executor rebuilds its wait set for every message it hands out, which made it most of
+the intake's cost at high rates; each subscription callback therefore goes on to take the messages
+already queued on the IMU subscriptions itself (:meth:`ImuInput._received`, bounded by
+:data:`DRAIN_ROUNDS`).
+
 Bad data never raises here: the stream counts it (``rejected_*``), and :meth:`ImuInput.status` reports
 it with the message counts, gaps, input rate and time resets.
 
