@@ -477,8 +477,8 @@ class ImuInput:
     def _received(self, index: int, msg: Any) -> None:
         """The executor's callback: ``msg`` of subscription ``index``, then what is already queued.
 
-        rclpy's executor rebuilds its wait set for every message it hands out (measured: about 70 %
-        of ``ekf_node``'s time at a 2 kHz intake, under cProfile), so once messages queue up the
+        rclpy's executor rebuilds its wait set for every message it hands out (measured: 10.8 of
+        ``ekf_node``'s 20.7 s at a 2 kHz intake, under cProfile), so once messages queue up the
         node takes them itself: up to :data:`DRAIN_ROUNDS` rounds of one message per subscription
         (the order the executor would hand them out), until every queue is empty. At a steady
         100 Hz a queue rarely holds a second message and nothing changes; under a backlog each
