@@ -130,7 +130,28 @@ def _kill_leftovers() -> None:
     """No node outlives the test process, even when a test is interrupted before its clean-up."""
     for proc in _STARTED:
         if proc.poll() is None:
-            proc.kill()
+            _kill_tree(proc)
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (from ``/proc``; children of ``run`` live in their own sessions)."""
+    found: list[int] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            children = [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            continue
+        for child in children:
+            found += [child, *_descendants(child)]
+    return found
+
+
+def _kill_tree(proc: subprocess.Popen[bytes]) -> None:
+    """SIGKILL ``proc`` and its descendants (a process left behind would load the rest of the suite)."""
+    for pid in [*_descendants(proc.pid), proc.pid]:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    proc.wait()
 
 
 class NodeProcess:
@@ -162,8 +183,7 @@ class NodeProcess:
         try:
             return self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+            _kill_tree(self.proc)
             pytest.fail(f"{self.cmd[:3]} did not exit within {timeout_s} s; log:\n{self.log()}")
         finally:
             self._log.close()
@@ -177,10 +197,9 @@ class NodeProcess:
         return rc, time.monotonic() - start
 
     def kill(self) -> None:
-        """Kill it if still running (fixture clean-up)."""
+        """Kill it, and what it started, if still running (fixture clean-up)."""
         if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+            _kill_tree(self.proc)
         if not self._log.closed:
             self._log.close()
 

@@ -10,7 +10,9 @@ every ``--params-file``, the ``--model`` / ``--speed-mode`` / ``--use-sim-time``
 ``--ros-args ...`` (remappings such as ``-r imu:=/phone/imu`` apply to both nodes). The children's
 output passes through; a refused start-up (bad parameter or model) prints its one line once (the same
 line from both nodes is shown once), stops the other node and exits with status 2. Ctrl-C or SIGTERM is
-passed to both nodes once; they stop within 2 s and ``run`` exits with status 0.
+passed on once, to ``speed_node`` first and to ``ekf_node`` when it has exited (two participants leaving
+at once can deadlock Fast DDS 2.14's participant deletion: see ``nodes.node_main.TEARDOWN_TIMEOUT_S``);
+they stop within 2 s and ``run`` exits with status 0.
 """
 
 from __future__ import annotations
@@ -159,14 +161,26 @@ def _supervise(commands: dict[str, list[str]]) -> int:
     relay = _StartupRelay()
     children: dict[str, subprocess.Popen[bytes]] = {}
     stopping = threading.Event()
+    stop_signal: list[int] = []  # the signal to pass on, once set
+    signalled: set[str] = set()
 
     def forward(signum: int, _frame: object) -> None:
         if stopping.is_set():
             return
         stopping.set()
-        for child in children.values():
-            if child.poll() is None:
-                child.send_signal(signum)
+        stop_signal.append(signum)
+
+    def pass_on_stop() -> None:
+        """Signal the children in start order, each once the one before it has exited."""
+        if not stop_signal:
+            return
+        for name, child in children.items():
+            if child.poll() is not None:
+                continue
+            if name not in signalled:
+                signalled.add(name)
+                child.send_signal(stop_signal[0])
+            return  # wait for this one before the next
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     statuses: dict[str, int] = {}
@@ -181,6 +195,7 @@ def _supervise(commands: dict[str, list[str]]) -> int:
                 assert child.stderr is not None
                 threading.Thread(target=relay.pump, args=(child.stderr,), daemon=True).start()
             while len(statuses) < len(children):
+                pass_on_stop()
                 if not relay.released and all(path.exists() for path in ready.values()):
                     relay.release()  # both started: their output from now on as it comes
                 for name, child in children.items():
@@ -189,9 +204,7 @@ def _supervise(commands: dict[str, list[str]]) -> int:
                     statuses[name] = int(child.returncode)
                     if not stopping.is_set():  # one node stopped on its own: stop the other one too
                         stopping.set()
-                        for other in children.values():
-                            if other.poll() is None:
-                                other.send_signal(signal.SIGTERM)
+                        stop_signal.append(signal.SIGTERM)
                 time.sleep(0.02)
         finally:
             for child in children.values():

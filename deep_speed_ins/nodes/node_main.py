@@ -5,7 +5,8 @@
 ``SingleThreadedExecutor`` (both nodes; see :func:`spin_nodes`), and on Ctrl-C / SIGTERM (rclpy's
 signal handlers shut the context down, which ends the spin with ``ExternalShutdownException``, or with an
 ``RCLError`` when the shutdown races the executor's wait set) a clean shutdown and exit status 0, as in
-the Jazzy examples.
+the Jazzy examples. A teardown that hangs in DDS ends after :data:`TEARDOWN_TIMEOUT_S` with every
+thread's stack on stderr and exit status 1.
 
 :func:`send` publishes unless the context is already going down (a SIGTERM racing a callback), and
 :func:`start_diagnostics` publishes a node's ``/diagnostics`` array (its IMU input status and its own)
@@ -14,6 +15,7 @@ about once a second.
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import sys
 import time
@@ -38,6 +40,7 @@ from deep_speed_ins.nodes.imu_input import ImuInput
 __all__ = [
     "EXIT_CONFIG_ERROR",
     "PROG_ENV",
+    "TEARDOWN_TIMEOUT_S",
     "run_node",
     "send",
     "spin_nodes",
@@ -129,6 +132,17 @@ def run_node(
     spin_nodes([node], num_threads=num_threads)
 
 
+TEARDOWN_TIMEOUT_S = 3.0
+"""Longest the teardown after the spin may take before the process exits anyway (status 1).
+
+Fast DDS 2.14 (Jazzy's) can deadlock deleting its participant when a remote writer is removed at the same
+moment, for example a second node stopping beside this one: measured, 1 of 15 starts of ``run`` into a
+streaming bridge left ``ekf_node`` spinning in ``DomainParticipant::set_listener`` while a discovery
+thread waited for a lock that call held (gdb; eProsima/Fast-DDS#6513 describes the spin). The call holds
+the GIL, so no Python thread can end it; :mod:`faulthandler`'s watchdog thread, which needs no GIL, prints
+every thread's stack and exits. A normal teardown takes about 0.3 s.
+"""
+
 SIGNAL_SHUTDOWN_WAIT_S = 2.0
 """How long :func:`spin_nodes` waits, after the executor raised, for a signal's context shutdown."""
 
@@ -170,8 +184,13 @@ def spin_nodes(nodes: Sequence[Node], *, num_threads: int) -> None:
         if not _context_goes_down(nodes, SIGNAL_SHUTDOWN_WAIT_S):
             raise
     finally:
-        executor.shutdown(timeout_sec=1.0)
-        stop_worker_pool(executor)
-        for node in nodes:
-            node.destroy_node()  # type: ignore[no-untyped-call]
-        try_shutdown()
+        # The backstop for a DDS teardown that never ends (see TEARDOWN_TIMEOUT_S).
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT_S, exit=True)
+        try:
+            executor.shutdown(timeout_sec=1.0)
+            stop_worker_pool(executor)
+            for node in nodes:
+                node.destroy_node()  # type: ignore[no-untyped-call]
+            try_shutdown()
+        finally:
+            faulthandler.cancel_dump_traceback_later()
