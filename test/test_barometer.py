@@ -1,0 +1,164 @@
+"""The barometer's vertical speed and the speed correction (:mod:`deep_speed_ins.speed.barometer`).
+
+Plain numbers, no ROS: a climb sampled like a phone's barometer (about 1 Hz, its pressure 1 s late), the
+standard atmosphere checked at a known point, refusals counted, and the correction fitted on data made
+with known coefficients."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from deep_speed_ins.ekf.records import SpeedMeasurement
+from deep_speed_ins.errors import ConfigError, DataError
+from deep_speed_ins.speed.barometer import BarometerCorrection, BarometerTrack, altitude_m
+
+S = 1_000_000_000
+P0 = 101_325.0
+
+
+def _pressure_at(h_m: np.ndarray) -> np.ndarray:
+    """The inverse of the standard atmosphere's altitude (the reference test value)."""
+    return P0 * (1.0 - h_m / 44_330.0) ** 5.255
+
+
+def test_the_standard_atmosphere_at_known_points() -> None:
+    assert float(altitude_m(P0, P0)) == 0.0
+    # ISA: 89 875 Pa at 1000 m (tables give 89 874.6); about -12 Pa per metre at sea level.
+    assert float(altitude_m(89_874.6, P0)) == pytest.approx(1000.0, abs=1.0)
+    assert float(altitude_m(P0 - 12.0, P0)) == pytest.approx(1.0, abs=0.02)
+    h = np.array([-50.0, 0.0, 3.0, 250.0])
+    np.testing.assert_allclose(altitude_m(_pressure_at(h), P0), h, atol=1e-6)
+
+
+def _climb_track(rate_mps: float, lag_s: float, period_s: float = 1.1) -> BarometerTrack:
+    """A walk up at ``rate_mps`` from t = 10 s to 40 s, flat before and after, as a barometer whose
+    readings are ``lag_s`` late reports it."""
+    track = BarometerTrack(lag_s=lag_s, keep_s=120.0)
+    for t in np.arange(0.0, 60.0, period_s):
+        true_t = t - lag_s  # the reading at t describes the altitude at t - lag
+        h = rate_mps * float(np.clip(true_t - 10.0, 0.0, 30.0))
+        assert track.push(round(t * S), float(_pressure_at(np.array([h]))[0]))
+    return track
+
+
+def test_the_vertical_speed_of_a_climb_read_with_the_lag() -> None:
+    track = _climb_track(0.25, lag_s=1.0)
+    # Windows wholly inside the climb see its rate, up to the interpolation of the 1.1 s samples.
+    for t_end in (14.0, 20.3, 33.7):
+        vz = track.vertical_speed_mps(round((t_end - 2.0) * S), round(t_end * S))
+        assert vz == pytest.approx(0.25, abs=0.01)
+    flat = track.vertical_speed_mps(round(3.0 * S), round(5.0 * S))
+    assert flat == pytest.approx(0.0, abs=1e-9)
+    # Read without the lag, the window at the start of the climb would see half of it.
+    late = _climb_track(0.25, lag_s=0.0)
+    assert late.vertical_speed_mps(round(9.8 * S), round(11.8 * S)) == pytest.approx(0.45 / 2.0, abs=0.02)
+
+
+def test_windows_the_samples_do_not_cover_get_no_speed() -> None:
+    track = _climb_track(0.25, lag_s=1.0)
+    assert track.vertical_speed_mps(round(-2.0 * S), round(0.5 * S)) is None  # before the first sample
+    assert track.vertical_speed_mps(round(58.0 * S), round(62.0 * S)) is None  # after the last
+    gappy = BarometerTrack(lag_s=0.0, max_gap_s=3.0)
+    for t in (0.0, 1.0, 2.0, 8.0, 9.0):
+        gappy.push(round(t * S), P0)
+    assert gappy.vertical_speed_mps(round(1.0 * S), round(3.0 * S)) is None  # 2 -> 8 s is a gap
+    assert gappy.vertical_speed_mps(round(0.0 * S), round(2.0 * S)) == 0.0
+    with pytest.raises(DataError, match="must end after it starts"):
+        gappy.vertical_speed_mps(S, S)
+
+
+def test_bad_samples_are_refused_and_counted() -> None:
+    track = BarometerTrack(keep_s=10.0)
+    assert track.push(0, P0)
+    assert not track.push(S, math.nan)
+    assert not track.push(2 * S, 1013.25)  # hPa given as Pa
+    assert not track.push(3 * S, 101.325)  # kPa given as Pa
+    assert not track.push(0, P0)  # a duplicate stamp
+    assert not track.push(-S, P0)  # out of order
+    assert track.counters == {
+        "accepted": 1,
+        "rejected_non_finite": 1,
+        "rejected_out_of_range": 2,
+        "rejected_out_of_order": 2,
+    }
+    for k in range(1, 40):
+        track.push(k * S, P0)
+    assert len(track._t) == 11  # the last keep_s = 10 s (both ends)
+
+
+def _measurement(h: float, v: float) -> SpeedMeasurement:
+    return SpeedMeasurement(0, 2 * S, math.hypot(h, v), 0.01, h, 0.01, v, 0.0025)
+
+
+def test_the_correction_recovers_its_regression_and_leaves_level_windows_alone() -> None:
+    rng = np.random.default_rng(3)
+    n = 4000
+    h_cnn = rng.uniform(0.3, 1.4, n)
+    v_cnn = rng.uniform(0.0, 0.1, n)
+    vz = rng.choice([-1.0, 1.0], n) * rng.uniform(0.0, 0.5, n)
+    climb = np.abs(vz)
+    true_w = np.array([0.05, 0.9, 0.2, -0.3, 0.4, -0.6, 0.5, 0.2])
+    x = np.stack(
+        [
+            np.ones(n),
+            h_cnn,
+            v_cnn,
+            climb,
+            climb**2,
+            h_cnn * climb,
+            np.minimum(climb, 0.1),
+            np.maximum(climb - 0.1, 0) * h_cnn,
+        ],
+        axis=1,
+    )
+    y_h = x @ true_w + rng.normal(0.0, 0.05, n)
+    y_v = np.abs(climb + rng.normal(0.0, 0.03, n))
+    truth = np.stack([np.hypot(y_h, y_v), y_h, y_v], axis=1)
+    pred = np.stack([np.hypot(h_cnn, v_cnn), h_cnn, v_cnn], axis=1)
+    vz_with_gaps = vz.copy()
+    vz_with_gaps[:100] = np.nan  # windows without a barometer are left out of the fit
+    corr = BarometerCorrection.fit(pred, vz_with_gaps, truth, gate_mps=0.1)
+    used = np.isfinite(vz_with_gaps) & (climb >= 0.1)
+    assert corr.n_fitted == int(used.sum())
+    # The regressors are nearly collinear, so the function is compared, not each coefficient.
+    fitted = x[used] @ np.array(corr.coefficients)
+    assert float(np.sqrt(np.mean((fitted - x[used] @ true_w) ** 2))) < 0.005
+    assert corr.horizontal_variance_mps2 == pytest.approx(0.05**2, rel=0.1)
+    assert corr.vertical_variance_mps2 == pytest.approx(0.03**2, rel=0.15)
+    # A climbing window: its vertical speed is the barometer's, the total their norm, variances no smaller.
+    m = _measurement(1.1, 0.03)
+    out = corr.apply(m, 0.25)
+    expected_h = float(
+        np.array([1, 1.1, 0.03, 0.25, 0.0625, 0.275, 0.1, 0.165]) @ np.array(corr.coefficients)
+    )
+    assert out.horizontal_mps == pytest.approx(expected_h)
+    assert out.vertical_mps == 0.25
+    assert out.speed_mps == pytest.approx(math.hypot(expected_h, 0.25))
+    assert out.variance_mps2 >= m.variance_mps2
+    assert out.horizontal_variance_mps2 is not None
+    assert out.horizontal_variance_mps2 >= 0.01
+    assert out.invalid_reason() is None
+    # Level windows, windows without a barometer and windows without parts stay the same object.
+    assert corr.apply(m, 0.05) is m
+    assert corr.apply(m, None) is m
+    bare = SpeedMeasurement(0, 2 * S, 1.0, 0.01)
+    assert corr.apply(bare, 0.3) is bare
+
+
+def test_the_correction_survives_its_metadata_and_refuses_a_tampered_one() -> None:
+    corr = BarometerCorrection((0.1,) * 8, 0.1, 0.02, 0.03, 0.004, 500)
+    assert BarometerCorrection.from_dict(corr.as_dict()) == corr
+    bad = corr.as_dict() | {"coefficients": [0.1] * 7}
+    with pytest.raises(ConfigError, match="8 finite coefficients"):
+        BarometerCorrection.from_dict(bad)
+    with pytest.raises(ConfigError, match="finite and > 0"):
+        BarometerCorrection.from_dict(corr.as_dict() | {"gate_mps": float("nan")})
+    with pytest.raises(ConfigError, match="malformed"):
+        BarometerCorrection.from_dict(corr.as_dict() | {"n_fitted": "many"})
+    with pytest.raises(ConfigError, match="needs the keys"):
+        BarometerCorrection.from_dict({"coefficients": [0.0] * 8})
+    with pytest.raises(DataError, match="climb at least"):
+        BarometerCorrection.fit(np.ones((50, 3)), np.full(50, 0.3), np.ones((50, 3)))
