@@ -1,4 +1,5 @@
-"""The barometer's vertical speed and the speed correction (:mod:`deep_speed_ins.speed.barometer`).
+"""The barometer's vertical speed (:mod:`deep_speed_ins.barometer`) and the speed correction
+(:mod:`deep_speed_ins.speed.barometer_correction`).
 
 Plain numbers, no ROS: a climb sampled like a phone's barometer (about 1 Hz, its pressure 1 s late), the
 standard atmosphere checked at a known point, refusals counted, and the correction fitted on data made
@@ -7,13 +8,15 @@ with known coefficients."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from deep_speed_ins.barometer import BarometerTrack, altitude_m
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
-from deep_speed_ins.speed.barometer import BarometerCorrection, BarometerTrack, altitude_m
+from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 
 S = 1_000_000_000
 P0 = 101_325.0
@@ -33,10 +36,10 @@ def test_the_standard_atmosphere_at_known_points() -> None:
     np.testing.assert_allclose(altitude_m(_pressure_at(h), P0), h, atol=1e-6)
 
 
-def _climb_track(rate_mps: float, lag_s: float, period_s: float = 1.1) -> BarometerTrack:
+def _climb_track(rate_mps: float, lag_s: float, read_lag_s: float, period_s: float = 1.1) -> BarometerTrack:
     """A walk up at ``rate_mps`` from t = 10 s to 40 s, flat before and after, as a barometer whose
-    readings are ``lag_s`` late reports it."""
-    track = BarometerTrack(lag_s=lag_s, keep_s=120.0)
+    readings are ``lag_s`` late reports it, in a track that reads them ``read_lag_s`` later."""
+    track = BarometerTrack(lag_s=read_lag_s, keep_s=120.0)
     for t in np.arange(0.0, 60.0, period_s):
         true_t = t - lag_s  # the reading at t describes the altitude at t - lag
         h = rate_mps * float(np.clip(true_t - 10.0, 0.0, 30.0))
@@ -45,22 +48,23 @@ def _climb_track(rate_mps: float, lag_s: float, period_s: float = 1.1) -> Barome
 
 
 def test_the_vertical_speed_of_a_climb_read_with_the_lag() -> None:
-    track = _climb_track(0.25, lag_s=1.0)
+    track = _climb_track(0.25, lag_s=1.0, read_lag_s=1.0)
     # Windows wholly inside the climb see its rate, up to the interpolation of the 1.1 s samples.
-    for t_end in (14.0, 20.3, 33.7):
+    for t_end in (13.2, 20.3, 38.7):
         vz = track.vertical_speed_mps(round((t_end - 2.0) * S), round(t_end * S))
         assert vz == pytest.approx(0.25, abs=0.01)
     flat = track.vertical_speed_mps(round(3.0 * S), round(5.0 * S))
     assert flat == pytest.approx(0.0, abs=1e-9)
-    # Read without the lag, the window at the start of the climb would see half of it.
-    late = _climb_track(0.25, lag_s=0.0)
-    assert late.vertical_speed_mps(round(9.8 * S), round(11.8 * S)) == pytest.approx(0.45 / 2.0, abs=0.02)
+    # The first climbing window (10-12 s) read without the lag sees half of the climb only: the late
+    # readings up to 12 s describe 11 s.
+    late = _climb_track(0.25, lag_s=1.0, read_lag_s=0.0)
+    assert late.vertical_speed_mps(round(10.0 * S), round(12.0 * S)) == pytest.approx(0.125, abs=0.01)
 
 
 def test_windows_the_samples_do_not_cover_get_no_speed() -> None:
-    track = _climb_track(0.25, lag_s=1.0)
+    track = _climb_track(0.25, lag_s=1.0, read_lag_s=1.0)
     assert track.vertical_speed_mps(round(-2.0 * S), round(0.5 * S)) is None  # before the first sample
-    assert track.vertical_speed_mps(round(58.0 * S), round(62.0 * S)) is None  # after the last
+    assert track.vertical_speed_mps(round(56.0 * S), round(59.5 * S)) is None  # after the last, read 1 s on
     gappy = BarometerTrack(lag_s=0.0, max_gap_s=3.0)
     for t in (0.0, 1.0, 2.0, 8.0, 9.0):
         gappy.push(round(t * S), P0)
@@ -162,3 +166,34 @@ def test_the_correction_survives_its_metadata_and_refuses_a_tampered_one() -> No
         BarometerCorrection.from_dict({"coefficients": [0.0] * 8})
     with pytest.raises(DataError, match="climb at least"):
         BarometerCorrection.fit(np.ones((50, 3)), np.full(50, 0.3), np.ones((50, 3)))
+
+
+def test_an_advio_folder_with_a_barometer_gives_every_window_its_climb(tmp_path: Path) -> None:
+    from test_evaluation import write_advio_fixture
+
+    from deep_speed_ins.data.loaders import load_advio_sequence
+    from deep_speed_ins.sim.simulator import simulate
+
+    rec = simulate("stairs", 40.0, seed=0)
+    plain = write_advio_fixture(tmp_path / "plain", rec)
+    assert load_advio_sequence(plain, ground_truth="arkit").barometer_vertical_mps is None
+    folder = write_advio_fixture(tmp_path / "baro", rec)
+    # A phone barometer: about 1 Hz, 0.1 Pa steps, each reading 1 s late (ADVIO's layout: t, kPa, m).
+    t_s = np.arange(rec.truth_t_ns[0] / S + 1.0, rec.truth_t_ns[-1] / S, 1.1)
+    z = np.interp(t_s - 1.0, rec.truth_t_ns / S, rec.position_m[:, 2])
+    pa = np.round(_pressure_at(z), 1)
+    np.savetxt(
+        folder / "iphone" / "barometer.csv", np.column_stack([t_s, pa / 1000.0, z]), delimiter=",", fmt="%.6f"
+    )
+    ws = load_advio_sequence(folder, ground_truth="arkit")
+    vz = ws.barometer_vertical_mps
+    assert vz is not None
+    assert vz.shape == (len(ws),)
+    covered = np.isfinite(vz)
+    assert covered.mean() > 0.9  # all but the first windows, before the barometer's first reading
+    err = np.abs(np.abs(vz[covered]) - ws.vertical_mps[covered])
+    assert float(np.sqrt(np.mean(err**2))) < 0.03  # 0.1 Pa steps and 1.1 s interpolation
+    assert float(np.max(ws.vertical_mps)) > 0.15  # the walk climbs
+    both = ws.subset(np.arange(len(ws)) % 2 == 0)
+    assert both.barometer_vertical_mps is not None
+    np.testing.assert_array_equal(both.barometer_vertical_mps, vz[::2])

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.barometer import BarometerTrack
 from deep_speed_ins.data.velocity_labels import window_velocity_labels_covered
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.imu.config import ImuStreamConfig
@@ -188,7 +189,9 @@ class WindowSet:
     float32; ``t_end_ns`` ``(B,)`` int64; ``sequence`` and ``mode`` ``(B,)`` str arrays;
     ``velocity_mps`` ``(B, 3)`` float32 or None: the window's mean velocity in the device frame at the
     window end (:mod:`deep_speed_ins.data.velocity_labels`), NaN rows where a sequence has no usable
-    ground-truth orientation.
+    ground-truth orientation. ``barometer_vertical_mps`` ``(B,)`` float32 or None: the barometer's signed
+    vertical speed over the window (:class:`deep_speed_ins.barometer.BarometerTrack`), NaN where
+    the recording's pressure does not cover it.
     """
 
     windows: F32
@@ -202,6 +205,7 @@ class WindowSet:
     rate_hz: float
     reports: tuple[SequenceReport, ...] = field(default=())
     velocity_mps: F32 | None = None
+    barometer_vertical_mps: F32 | None = None
 
     def __post_init__(self) -> None:
         n = round(self.window_s * self.rate_hz)
@@ -217,6 +221,9 @@ class WindowSet:
         if self.velocity_mps is not None and self.velocity_mps.shape != (b, 3):
             shape = self.velocity_mps.shape
             raise ConfigError(f"WindowSet.velocity_mps must have shape ({b}, 3), got {shape}")
+        if self.barometer_vertical_mps is not None and self.barometer_vertical_mps.shape != (b,):
+            shape = self.barometer_vertical_mps.shape
+            raise ConfigError(f"WindowSet.barometer_vertical_mps must have shape ({b},), got {shape}")
 
     def __len__(self) -> int:
         return int(self.windows.shape[0])
@@ -235,6 +242,9 @@ class WindowSet:
             rate_hz=self.rate_hz,
             reports=self.reports,
             velocity_mps=None if self.velocity_mps is None else self.velocity_mps[index],
+            barometer_vertical_mps=(
+                None if self.barometer_vertical_mps is None else self.barometer_vertical_mps[index]
+            ),
         )
 
     def sequence_names(self) -> list[str]:
@@ -259,6 +269,16 @@ def concat_window_sets(sets: Sequence[WindowSet]) -> WindowSet:
                 for s in sets
             ]
         )
+    barometer = None
+    if any(s.barometer_vertical_mps is not None for s in sets):
+        barometer = np.concatenate(
+            [
+                s.barometer_vertical_mps
+                if s.barometer_vertical_mps is not None
+                else np.full(len(s), np.nan, np.float32)
+                for s in sets
+            ]
+        )
     return WindowSet(
         windows=np.concatenate([s.windows for s in sets]),
         speed_mps=np.concatenate([s.speed_mps for s in sets]),
@@ -271,6 +291,7 @@ def concat_window_sets(sets: Sequence[WindowSet]) -> WindowSet:
         rate_hz=first.rate_hz,
         reports=tuple(r for s in sets for r in s.reports),
         velocity_mps=velocity,
+        barometer_vertical_mps=barometer,
     )
 
 
@@ -473,6 +494,26 @@ def check_accel_convention(
     )
 
 
+def barometer_window_speeds(pressure_t_ns: I64, pressure_pa: F64, t_end_ns: I64, window_ns: int) -> F32:
+    """The barometric vertical speed of the windows ending at ``t_end_ns`` ``(B,)`` (NaN where the
+    samples do not cover one), from the whole recording's pressure (a track that keeps it all)."""
+
+    if pressure_t_ns.ndim != 1 or pressure_pa.shape != pressure_t_ns.shape:
+        raise DataError(
+            f"pressure needs times (j,) and values (j,), got {pressure_t_ns.shape}, {pressure_pa.shape}"
+        )
+    span_s = float(pressure_t_ns[-1] - pressure_t_ns[0]) / NS_PER_S if pressure_t_ns.size else 0.0
+    track = BarometerTrack(keep_s=span_s + 10.0)
+    for t, p in zip(pressure_t_ns.tolist(), pressure_pa.tolist(), strict=True):
+        track.push(t, p)
+    out = np.full(t_end_ns.shape, np.nan, dtype=np.float32)
+    for i, t in enumerate(t_end_ns.tolist()):
+        vz = track.vertical_speed_mps(t - window_ns, t)
+        if vz is not None:
+            out[i] = vz
+    return out
+
+
 def windows_from_arrays(
     name: str,
     gyro_t_ns: I64,
@@ -491,6 +532,7 @@ def windows_from_arrays(
     device_orientation: tuple[I64, F64] | None = None,
     truth_offset_ns: int = 0,
     velocity_label: dict[str, Any] | None = None,
+    pressure: tuple[I64, F64] | None = None,
 ) -> WindowSet:
     """Window one recording given as arrays and label every window from ``position_m``.
 
@@ -504,7 +546,9 @@ def windows_from_arrays(
     ground truth's navigation frame; with it the windows also get velocity labels
     (:func:`deep_speed_ins.data.velocity_labels.window_velocity_labels`) taken at ``t + truth_offset_ns``
     on the ground truth's clock (speed labels keep ``t``), NaN where that shifted window is not covered.
-    ``velocity_label`` (how the orientation was obtained) goes into the report.
+    ``velocity_label`` (how the orientation was obtained) goes into the report. ``pressure``: the
+    barometer's ``(t_ns (j,), pressure_pa (j,))``; with it every window gets its barometric vertical
+    speed (``barometer_vertical_mps``; samples the track refuses are left out).
     """
     cfg = config or WindowingConfig()
     if not 0 <= up_axis <= 2:
@@ -549,6 +593,9 @@ def windows_from_arrays(
             truth_offset_ns=truth_offset_ns,
         )
         velocity = np.ascontiguousarray(v[keep].astype(np.float32))
+    barometer: F32 | None = None
+    if pressure is not None:
+        barometer = barometer_window_speeds(pressure[0], pressure[1], t_end_ns[keep], cfg.window_ns)
     mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / NS_PER_S
     modes = _modes_at(mid_s, labels)
     b = int(keep.sum())
@@ -575,4 +622,5 @@ def windows_from_arrays(
         rate_hz=cfg.rate_hz,
         reports=(report,),
         velocity_mps=velocity,
+        barometer_vertical_mps=barometer,
     )

@@ -59,7 +59,8 @@ class RawSequence(NamedTuple):
     the ARKit *camera* frame (not the IMU's; :func:`deep_speed_ins.data.velocity_labels.fit_mounting`
     relates them), for the Aalto pose rows built from their Euler angles ``(rx, ry, rz)`` as
     ``Ry Rx Rz`` (ARKit's ``eulerAngles`` order; checked by the gyro fit, see models/README.md).
-    ``merged``: gyro and accel share their instants.
+    ``merged``: gyro and accel share their instants. ``pressure_*``: the barometer (ADVIO's
+    ``iphone/barometer.csv``, kPa there, Pa here), None where the folder has none.
     """
 
     name: str
@@ -74,6 +75,8 @@ class RawSequence(NamedTuple):
     truth_position_yup_m: F64
     truth_orientation_wxyz: F64 | None
     labels: list[tuple[float, float, str]]
+    pressure_t_ns: I64 | None = None
+    pressure_pa: F64 | None = None
 
 
 def read_raw_sequence(
@@ -108,6 +111,8 @@ def read_raw_sequence(
         truth = load_csv(truth_path, 8)
         t0_s = float(min(accel[0, 0], gyro[0, 0]))
         t_last_s = float(max(accel[-1, 0], gyro[-1, 0]))
+        baro_path = root / "iphone" / "barometer.csv"
+        baro = load_csv(baro_path, 2) if baro_path.is_file() else None
         return RawSequence(
             name=root.name,
             source="advio",
@@ -121,6 +126,8 @@ def read_raw_sequence(
             truth_position_yup_m=truth[:, 1:4],
             truth_orientation_wxyz=truth[:, 4:8],
             labels=read_labels(labels_path, t0_s, t_last_s) if labels_path.is_file() else [],
+            pressure_t_ns=None if baro is None else seconds_to_ns(baro[:, 0]),
+            pressure_pa=None if baro is None else baro[:, 1] * 1000.0,
         )
     data = load_csv(root / "iphone" / "imu-gyro.csv", 6)
     imu = data[data[:, 1] == _AALTO_IMU_KIND]
@@ -214,6 +221,11 @@ def _windows_of(raw: RawSequence, config: WindowingConfig | None) -> WindowSet:
         device_orientation=orientation,
         truth_offset_ns=offset_ns,
         velocity_label=velocity_report,
+        pressure=(
+            None
+            if raw.pressure_t_ns is None or raw.pressure_pa is None
+            else (raw.pressure_t_ns, raw.pressure_pa)
+        ),
     )
 
 

@@ -1,134 +1,29 @@
-"""The phone barometer's vertical speed, and the correction of a CNN speed it allows (core: no ROS).
+"""A CNN speed corrected with the barometer's vertical speed (core: no ROS).
 
-A 2 s IMU window does not show a climb: the mean vertical velocity over the window is the integration
-constant the accelerometer cannot see, so on stairs the speed network calls the stepping walking
-(horizontal speed about 1.1 m/s against 0.6) and its vertical speed stays near zero. A phone's barometer
-measures the climb directly: on the ADVIO recordings its window vertical speed is within 0.06 m/s RMS
-of the ARKit label on stairs (``models/README.md``, "The barometer sees the climb").
-
-* :func:`altitude_m`: pressure -> altitude above a reference pressure, the standard atmosphere's
-  troposphere (only differences are used, so the reference and the weather cancel within a window).
-* :class:`BarometerTrack`: pressure samples in stamp order -> the vertical speed over a window
-  ``(h(t_end - lag) - h(t_start - lag)) / W``. Phones filter their pressure (ADVIO's iPhone: the best
-  match to ARKit is 1 s late), hence the lag.
-* :class:`BarometerCorrection`: a least-squares correction of the CNN's horizontal speed given the
-  barometer's ``|vz|``, fitted on out-of-fold predictions, applied to windows whose ``|vz|`` reaches
-  ``gate_mps``; the vertical speed is then the barometer's and the total their norm.
-
-Bad input never raises here: :meth:`BarometerTrack.push` refuses and counts non-finite values,
-pressures outside 30-110 kPa (a wrong unit: hPa or kPa given as Pa) and stamps that do not increase.
+On stairs the speed network calls the stepping walking (horizontal speed about 1.1 m/s against 0.6) and
+its vertical speed stays near zero: a 2 s window does not show the climb, the barometer does
+(:mod:`deep_speed_ins.barometer`). :class:`BarometerCorrection` is a least-squares correction of the
+network's horizontal speed given the barometer's ``|vz|``, fitted on out-of-fold predictions (models that
+never saw the windows' sequences) and applied to windows whose ``|vz|`` reaches ``gate_mps``; their
+vertical speed is then the barometer's and the total the norm of the two (``models/README.md``, "The
+barometer sees the climb").
 """
 
 from __future__ import annotations
 
-import bisect
 import math
-from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 
-__all__ = [
-    "PRESSURE_RANGE_PA",
-    "BarometerCorrection",
-    "BarometerTrack",
-    "altitude_m",
-]
+__all__ = ["N_COEFFICIENTS", "BarometerCorrection"]
 
 F64 = NDArray[np.float64]
-
-PRESSURE_RANGE_PA = (30_000.0, 110_000.0)
-"""Pressures accepted (Pa): from above Everest to below the Dead Sea; anything else is a unit error."""
-
-_ISA_EXPONENT = 1.0 / 5.255  # the troposphere's barometric formula, h = 44330 m (1 - (p / p0)^(1/5.255))
-_ISA_SCALE_M = 44_330.0
-
-
-def altitude_m(pressure_pa: ArrayLike, reference_pa: float) -> F64:
-    """Altitude (m) above the level of ``reference_pa``: ``44330 (1 - (p / p_ref)^(1 / 5.255))``."""
-    p = np.asarray(pressure_pa, dtype=np.float64)
-    return np.asarray(_ISA_SCALE_M * (1.0 - (p / float(reference_pa)) ** _ISA_EXPONENT), dtype=np.float64)
-
-
-class BarometerTrack:
-    """Pressure samples of one barometer, oldest first, kept for ``keep_s``; see the module docstring.
-
-    Args:
-        lag_s: how late the pressure is against the IMU (the window is read ``lag_s`` earlier).
-        max_gap_s: the longest interval between two samples that is interpolated across.
-        keep_s: how much history is kept (windows further back get no vertical speed).
-    """
-
-    def __init__(self, *, lag_s: float = 1.0, max_gap_s: float = 3.0, keep_s: float = 30.0) -> None:
-        for name, value in (("lag_s", lag_s), ("max_gap_s", max_gap_s), ("keep_s", keep_s)):
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"BarometerTrack: {name} must be finite and >= 0, got {value}")
-        if max_gap_s <= 0.0 or keep_s <= max_gap_s:
-            raise ConfigError(f"BarometerTrack: need 0 < max_gap_s < keep_s, got {max_gap_s}, {keep_s}")
-        self.lag_ns = round(lag_s * 1e9)
-        self._max_gap_ns = round(max_gap_s * 1e9)
-        self._keep_ns = round(keep_s * 1e9)
-        self._t: deque[int] = deque()
-        self._h: deque[float] = deque()
-        self.reference_pa: float | None = None
-        self.counters = {
-            "accepted": 0,
-            "rejected_non_finite": 0,
-            "rejected_out_of_range": 0,
-            "rejected_out_of_order": 0,
-        }
-
-    def push(self, t_ns: int, pressure_pa: float) -> bool:
-        """Offer one sample; False (and counted) when refused."""
-        p = float(pressure_pa)
-        if not math.isfinite(p):
-            self.counters["rejected_non_finite"] += 1
-            return False
-        if not PRESSURE_RANGE_PA[0] <= p <= PRESSURE_RANGE_PA[1]:
-            self.counters["rejected_out_of_range"] += 1
-            return False
-        t = int(t_ns)
-        if self._t and t <= self._t[-1]:
-            self.counters["rejected_out_of_order"] += 1
-            return False
-        if self.reference_pa is None:
-            self.reference_pa = p
-        self._t.append(t)
-        self._h.append(float(altitude_m(p, self.reference_pa)))
-        while self._t and self._t[0] < t - self._keep_ns:
-            self._t.popleft()
-            self._h.popleft()
-        self.counters["accepted"] += 1
-        return True
-
-    def _altitude_at(self, t: int) -> float | None:
-        ts = self._t
-        k = bisect.bisect_left(ts, t)
-        if k < len(ts) and ts[k] == t:
-            return self._h[k]
-        if k == 0 or k == len(ts) or ts[k] - ts[k - 1] > self._max_gap_ns:
-            return None
-        w = (t - ts[k - 1]) / (ts[k] - ts[k - 1])
-        return (1.0 - w) * self._h[k - 1] + w * self._h[k]
-
-    def vertical_speed_mps(self, t_start_ns: int, t_end_ns: int) -> float | None:
-        """Signed vertical speed (m/s, up positive) over ``(t_start, t_end]`` read ``lag_s`` earlier, or
-        None where the samples do not cover both ends (before the first, after the last, across a gap
-        longer than ``max_gap_s``)."""
-        if t_end_ns <= t_start_ns:
-            raise DataError(
-                f"vertical_speed_mps: the window must end after it starts, got {t_start_ns}, {t_end_ns}"
-            )
-        h0 = self._altitude_at(int(t_start_ns) - self.lag_ns)
-        h1 = self._altitude_at(int(t_end_ns) - self.lag_ns)
-        if h0 is None or h1 is None:
-            return None
-        return (h1 - h0) / ((int(t_end_ns) - int(t_start_ns)) / 1e9)
 
 
 def _features(horizontal_mps: F64, vertical_mps: F64, climb_mps: F64) -> F64:
