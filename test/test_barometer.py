@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -153,7 +154,7 @@ def test_the_correction_recovers_its_regression_and_leaves_level_windows_alone()
 
 
 def test_the_correction_survives_its_metadata_and_refuses_a_tampered_one() -> None:
-    corr = BarometerCorrection((0.1,) * 8, 0.1, 0.02, 0.03, 0.004, 500)
+    corr = BarometerCorrection((0.1,) * 8, 0.1, 0.02, 0.03, 0.004, 500, 0.6)
     assert BarometerCorrection.from_dict(corr.as_dict()) == corr
     bad = corr.as_dict() | {"coefficients": [0.1] * 7}
     with pytest.raises(ConfigError, match="8 finite coefficients"):
@@ -197,3 +198,114 @@ def test_an_advio_folder_with_a_barometer_gives_every_window_its_climb(tmp_path:
     both = ws.subset(np.arange(len(ws)) % 2 == 0)
     assert both.barometer_vertical_mps is not None
     np.testing.assert_array_equal(both.barometer_vertical_mps, vz[::2])
+
+
+def test_train_fits_the_correction_out_of_fold_and_the_model_file_carries_it(tmp_path: Path) -> None:
+    from deep_speed_ins.data.datasets import WindowingConfig, concat_window_sets
+    from deep_speed_ins.data.loaders import load_simulation
+    from deep_speed_ins.sim.simulator import simulate
+    from deep_speed_ins.speed.inference import SpeedEstimator
+    from deep_speed_ins.speed.training import TrainConfig
+    from deep_speed_ins.speed.training_report import run_training
+
+    win = WindowingConfig(hop_s=0.2)
+    sets = [
+        load_simulation(simulate(sc, 40.0, seed=k), config=win)
+        for k, sc in enumerate(("stairs", "walk", "stairs", "elevator"))
+    ]
+    data = concat_window_sets(sets)
+    rng = np.random.default_rng(0)
+    # A barometer that sees the true climb to 0.03 m/s; one sequence has none.
+    vz = (data.vertical_mps + rng.normal(0.0, 0.03, len(data))).astype(np.float32)
+    vz[data.sequence == data.sequence_names()[1]] = np.nan
+    data = replace_barometer(data, vz)
+    cfg = TrainConfig(
+        hyperparameters={"width": 16, "depth": 3, "hidden": 16}, epochs=2, batch_size=64, progress=False
+    )
+    out = tmp_path / "m.safetensors"
+    results = run_training(
+        data,
+        out,
+        cfg,
+        windowing=win,
+        report_dir=tmp_path / "rep",
+        protocols=("lso",),
+        lso_folds=2,
+        paper_baseline=(),
+        paper_config=cfg,
+        command="test",
+    )
+    report = results["barometer_correction"]
+    assert report["lso_windows_with_barometer"] == int(np.isfinite(vz).sum())
+    assert set(report["lso_by_mode"]) >= {"stairs", "elevator"}
+    for key in ("lso_rmse_before_mps", "lso_rmse_after_mps"):
+        assert math.isfinite(report[key])
+    meta = SpeedEstimator.load(out).metadata
+    corr = BarometerCorrection.from_dict(meta["barometer_correction"])
+    assert corr.n_fitted == report["n_fitted"]
+    assert corr.n_fitted == int((np.abs(np.nan_to_num(vz)) >= corr.gate_mps).sum())
+
+
+def replace_barometer(data: Any, vz: np.ndarray) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(data, barometer_vertical_mps=vz)
+
+
+def test_the_out_of_fold_report_of_the_correction() -> None:
+    """``_barometer_correction`` on predictions made to order: on the climbing windows the network
+    says 0.45 m/s too much horizontally and no vertical speed (the stairs' error), elsewhere it is right
+    to 0.05 m/s; each fold's correction is fitted on the other fold only."""
+    from deep_speed_ins.data.datasets import WindowSet
+    from deep_speed_ins.speed.cross_validation import CvResult
+    from deep_speed_ins.speed.predictions import Predictions
+    from deep_speed_ins.speed.training import TrainConfig
+    from deep_speed_ins.speed.training_report import _barometer_correction
+
+    rng = np.random.default_rng(5)
+    n = 2000
+    climbing = rng.random(n) < 0.4
+    y_v = np.where(climbing, rng.uniform(0.15, 0.35, n), rng.uniform(0.0, 0.03, n))
+    y_h = np.where(climbing, rng.uniform(0.45, 0.75, n), rng.uniform(0.6, 1.5, n))
+    y_s = np.hypot(y_h, y_v)
+    h = y_h + np.where(climbing, 0.45, 0.0) + rng.normal(0.0, 0.05, n)
+    v = np.where(climbing, 0.03, y_v)
+    s = np.hypot(h, v)
+    var = np.full(n, 0.01)
+    data = WindowSet(
+        windows=np.zeros((n, 200, 6), np.float32),
+        speed_mps=y_s.astype(np.float32),
+        horizontal_mps=y_h.astype(np.float32),
+        vertical_mps=y_v.astype(np.float32),
+        t_end_ns=np.arange(n, dtype=np.int64),
+        sequence=np.where(np.arange(n) < n // 2, "a", "b"),
+        mode=np.where(climbing, "stairs", "walking"),
+        window_s=2.0,
+        rate_hz=100.0,
+        barometer_vertical_mps=(y_v + rng.normal(0.0, 0.03, n)).astype(np.float32),
+    )
+    fold = (np.arange(n) >= n // 2).astype(np.int64)
+    cv = CvResult(
+        "lso", "default", Predictions(s, var, h, var, v, var), fold, np.zeros(n), [1, 1], [1.0, 1.0], 0.0
+    )
+    out = _barometer_correction(data, cv, TrainConfig(), None)
+    assert out is not None
+    corr, report = out
+    stairs = report["lso_by_mode"]["stairs"]
+    assert stairs["rmse_before_mps"] > 0.4
+    assert stairs["rmse_after_mps"] < 0.1  # what is left: the 0.05 m/s noise and the barometer's 0.03
+    walking = report["lso_by_mode"]["walking"]
+    # Level windows are left alone, except the few whose barometer noise passes the gate (here about
+    # 1 %): those are corrected like stairs. A known cost (on ADVIO walking 0.126 -> 0.135 m/s).
+    assert walking["rmse_after_mps"] < walking["rmse_before_mps"] + 0.02
+    assert data.barometer_vertical_mps is not None
+    assert corr.n_fitted == int((np.abs(data.barometer_vertical_mps) >= 0.1).sum())
+    # Without a barometer or without parts there is nothing to fit.
+    import dataclasses
+
+    assert (
+        _barometer_correction(dataclasses.replace(data, barometer_vertical_mps=None), cv, TrainConfig(), None)
+        is None
+    )
+    bare = dataclasses.replace(cv, predictions=Predictions(s, var, None, None, None, None))
+    assert _barometer_correction(data, bare, TrainConfig(), None) is None

@@ -132,6 +132,9 @@ def _load(args: argparse.Namespace, windowing: Any) -> Any:
             window_s=float(z["window_s"]),
             rate_hz=float(z["rate_hz"]),
             velocity_mps=z["velocity_mps"] if "velocity_mps" in z.files else None,
+            barometer_vertical_mps=(
+                z["barometer_vertical_mps"] if "barometer_vertical_mps" in z.files else None
+            ),
         )
     sets = []
     for item in args.data:
@@ -160,6 +163,8 @@ def _load(args: argparse.Namespace, windowing: Any) -> Any:
         }
         if data.velocity_mps is not None:
             arrays["velocity_mps"] = data.velocity_mps
+        if data.barometer_vertical_mps is not None:
+            arrays["barometer_vertical_mps"] = data.barometer_vertical_mps
         np.savez(args.cache, **arrays)
     return data
 

@@ -45,7 +45,9 @@ class BarometerCorrection:
     ``coefficients`` (8,) of the horizontal speed's regression (:func:`_features`); ``gate_mps``: the
     smallest ``|vz|`` corrected (below it the window is left as the network gave it); the three
     variances: the correction's out-of-fold mean squared errors on the windows it was fitted on (a
-    corrected window's variance is at least these); ``n_fitted``: those windows.
+    corrected window's variance is at least these); ``n_fitted``: those windows; ``max_climb_mps``: the
+    largest ``|vz|`` among them. A faster climb (a lift after stairs only) enters the regression as
+    this one: the fit says nothing beyond it, and its square terms would run away.
     """
 
     coefficients: tuple[float, ...]
@@ -54,13 +56,21 @@ class BarometerCorrection:
     speed_variance_mps2: float
     vertical_variance_mps2: float
     n_fitted: int
+    max_climb_mps: float
 
     def __post_init__(self) -> None:
         c = tuple(float(x) for x in self.coefficients)
         if len(c) != N_COEFFICIENTS or not all(math.isfinite(x) for x in c):
             raise ConfigError(f"barometer correction: {N_COEFFICIENTS} finite coefficients needed, got {c}")
         object.__setattr__(self, "coefficients", c)
-        for name in ("gate_mps", "horizontal_variance_mps2", "speed_variance_mps2", "vertical_variance_mps2"):
+        names = (
+            "gate_mps",
+            "horizontal_variance_mps2",
+            "speed_variance_mps2",
+            "vertical_variance_mps2",
+            "max_climb_mps",
+        )
+        for name in names:
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"barometer correction: {name} must be finite and > 0, got {value}")
@@ -110,7 +120,23 @@ class BarometerCorrection:
             speed_variance_mps2=float(np.mean((s - y[use, 0]) ** 2)),
             vertical_variance_mps2=float(np.mean((climb - y[use, 2]) ** 2)),
             n_fitted=n,
+            max_climb_mps=float(np.max(climb)),
         )
+
+    def corrected_speeds(self, predicted: F64, vertical_speed_mps: F64) -> F64:
+        """Arrays: ``predicted`` ``(n, 3)`` (total, horizontal, vertical) corrected where
+        ``|vertical_speed_mps|`` ``(n,)`` reaches the gate (NaN: no barometer, left as given); the same
+        rule as :meth:`apply`."""
+        out = np.array(predicted, dtype=np.float64, copy=True)
+        vz = np.asarray(vertical_speed_mps, dtype=np.float64)
+        use = np.isfinite(vz) & (np.abs(vz) >= self.gate_mps)
+        climb = np.abs(vz[use])
+        x = _features(out[use, 1], out[use, 2], np.minimum(climb, self.max_climb_mps))
+        h = np.maximum(x @ np.asarray(self.coefficients), 0.0)
+        out[use, 0] = np.hypot(h, climb)
+        out[use, 1] = h
+        out[use, 2] = climb
+        return out
 
     def apply(self, m: SpeedMeasurement, vertical_speed_mps: float | None) -> SpeedMeasurement:
         """``m`` corrected, or ``m`` itself when there is no barometer speed, it is below the gate, or
@@ -120,7 +146,11 @@ class BarometerCorrection:
         climb = abs(float(vertical_speed_mps))
         if climb < self.gate_mps or m.horizontal_mps is None or m.vertical_mps is None:
             return m
-        x = _features(np.array([m.horizontal_mps]), np.array([m.vertical_mps]), np.array([climb]))
+        x = _features(
+            np.array([m.horizontal_mps]),
+            np.array([m.vertical_mps]),
+            np.array([min(climb, self.max_climb_mps)]),
+        )
         h = max(float((x @ np.asarray(self.coefficients))[0]), 0.0)
         h_var = max(self.horizontal_variance_mps2, m.horizontal_variance_mps2 or 0.0)
         return replace(
@@ -142,6 +172,7 @@ class BarometerCorrection:
             "speed_variance_mps2": self.speed_variance_mps2,
             "vertical_variance_mps2": self.vertical_variance_mps2,
             "n_fitted": self.n_fitted,
+            "max_climb_mps": self.max_climb_mps,
         }
 
     @classmethod
@@ -154,6 +185,7 @@ class BarometerCorrection:
             "speed_variance_mps2",
             "vertical_variance_mps2",
             "n_fitted",
+            "max_climb_mps",
         )
         if not isinstance(d, dict) or any(k not in d for k in keys):
             raise ConfigError(f"barometer correction: needs the keys {', '.join(keys)}")
@@ -165,6 +197,7 @@ class BarometerCorrection:
                 speed_variance_mps2=float(d["speed_variance_mps2"]),
                 vertical_variance_mps2=float(d["vertical_variance_mps2"]),
                 n_fitted=int(d["n_fitted"]),
+                max_climb_mps=float(d["max_climb_mps"]),
             )
         except (TypeError, ValueError) as err:
             if isinstance(err, ConfigError):

@@ -10,6 +10,7 @@ metrics JSON, the plots and the out-of-fold predictions.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
@@ -17,10 +18,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from deep_speed_ins import __version__
 from deep_speed_ins.data.datasets import WindowingConfig, WindowSet
+from deep_speed_ins.errors import DataError
 from deep_speed_ins.metrics import fit_variance_scale
+from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 from deep_speed_ins.speed.calibration_plot import calibration_block, plot_calibration
 from deep_speed_ins.speed.cross_validation import CvResult, cross_validate, summarize
 from deep_speed_ins.speed.model_file import save_model
@@ -94,6 +98,74 @@ def _save_oof(path: Path, data: WindowSet, cv: CvResult) -> None:
         variance_mps2=variance,
         label_speed_mps=data.speed_mps,
     )
+
+
+F64 = NDArray[np.float64]
+
+
+def _oof_parts(cv: CvResult) -> F64 | None:
+    """The out-of-fold total, horizontal and vertical speeds ``(n, 3)``, None without the parts."""
+    p = cv.predictions
+    if p.horizontal_mps is None or p.vertical_mps is None:
+        return None
+    return np.stack([p.speed_mps, p.horizontal_mps, p.vertical_mps], axis=1).astype(np.float64)
+
+
+def _barometer_correction(
+    data: WindowSet, cv: CvResult | None, config: TrainConfig, log: Callable[[str], None] | None
+) -> tuple[BarometerCorrection, dict[str, Any]] | None:
+    """The barometer correction fitted on the leave-sequences-out predictions (they come from models
+    that never saw the windows' sequences), and its report: the correction of each fold fitted on the
+    other folds and scored on it (RMSE of the total speed before and after, pooled and per mode).
+    None without a barometer, without LSO predictions with parts, or with too few climbing windows."""
+    vz = data.barometer_vertical_mps
+    if cv is None or vz is None or config.architecture == "paper":
+        return None
+    pred = _oof_parts(cv)
+    if pred is None:
+        return None
+    truth = np.stack([data.speed_mps, data.horizontal_mps, data.vertical_mps], axis=1).astype(np.float64)
+    vz64 = vz.astype(np.float64)
+    try:
+        final = BarometerCorrection.fit(pred, vz64, truth)
+    except DataError as why:
+        if log:
+            log(f"no barometer correction: {why}")
+        return None
+    after = pred[:, 0].copy()
+    for k in np.unique(cv.fold).tolist():
+        test = cv.fold == k
+        try:
+            corr = BarometerCorrection.fit(pred[~test], vz64[~test], truth[~test])
+        except DataError:
+            continue
+        after[test] = corr.corrected_speeds(pred[test], vz64[test])[:, 0]
+    has = np.isfinite(vz64)
+
+    def rmse(values: F64, mask: NDArray[np.bool_]) -> float:
+        return float(np.sqrt(np.mean((values[mask] - truth[mask, 0]) ** 2))) if mask.any() else math.nan
+
+    report: dict[str, Any] = {
+        **final.as_dict(),
+        "lso_windows_with_barometer": int(has.sum()),
+        "lso_rmse_before_mps": rmse(pred[:, 0], has),
+        "lso_rmse_after_mps": rmse(after, has),
+        "lso_by_mode": {
+            str(m): {
+                "n": int((has & (data.mode == m)).sum()),
+                "rmse_before_mps": rmse(pred[:, 0], has & (data.mode == m)),
+                "rmse_after_mps": rmse(after, has & (data.mode == m)),
+            }
+            for m in np.unique(data.mode[has]).tolist()
+        },
+    }
+    if log:
+        log(
+            f"barometer correction: {final.n_fitted} climbing windows; out of fold on the "
+            f"{report['lso_windows_with_barometer']} windows with a barometer RMSE "
+            f"{report['lso_rmse_before_mps']:.3f} -> {report['lso_rmse_after_mps']:.3f} m/s"
+        )
+    return final, report
 
 
 def run_training(
@@ -193,6 +265,9 @@ def run_training(
             assert cv.predictions.variance_mps2 is not None
             raw_var[sel] = cv.predictions.variance_mps2[sel] / s
         variance_scale = fit_variance_scale(cv.predictions.speed_mps, data.speed_mps, raw_var)
+    barometer = _barometer_correction(data, cvs.get("lso"), config, log)
+    if barometer is not None:
+        results["barometer_correction"] = barometer[1]
     lso_pooled = results["cross_validation"].get("lso", {}).get("pooled", {})
     metrics_meta = {
         "lso_speed_rmse_mps": lso_pooled.get("speed", {}).get("rmse"),
@@ -227,6 +302,7 @@ def run_training(
         extra_metadata={
             "variance_scale": variance_scale,
             **({} if velocity_scales is None else {"velocity_variance_scale": list(velocity_scales)}),
+            **({} if barometer is None else {"barometer_correction": barometer[0].as_dict()}),
             "training": {
                 "data": data_description or {},
                 "config": {k: v for k, v in asdict(config).items() if k != "progress"},
