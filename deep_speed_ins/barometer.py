@@ -33,9 +33,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from deep_speed_ins.errors import ConfigError, DataError
 
-__all__ = ["PRESSURE_RANGE_PA", "BarometerTrack", "altitude_m"]
+__all__ = ["DEFAULT_LAG_S", "PRESSURE_RANGE_PA", "BarometerTrack", "altitude_m"]
 
 F64 = NDArray[np.float64]
+
+DEFAULT_LAG_S = 0.0
+"""The lag the package reads barometers with: none, so that a window's vertical speed exists as soon as
+the window ends, live and offline alike (on ADVIO's stairs, advio-13, 0.033 against 0.029 m/s RMS with
+the best lag, 1 s)."""
 
 PRESSURE_RANGE_PA = (30_000.0, 110_000.0)
 """Pressures accepted (Pa): from above Everest to below the Dead Sea; anything else is a unit error."""
@@ -59,7 +64,7 @@ class BarometerTrack:
         keep_s: how much history is kept (windows further back get no vertical speed).
     """
 
-    def __init__(self, *, lag_s: float = 1.0, max_gap_s: float = 3.0, keep_s: float = 30.0) -> None:
+    def __init__(self, *, lag_s: float = DEFAULT_LAG_S, max_gap_s: float = 3.0, keep_s: float = 30.0) -> None:
         for name, value in (("lag_s", lag_s), ("max_gap_s", max_gap_s), ("keep_s", keep_s)):
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"BarometerTrack: {name} must be finite and >= 0, got {value}")

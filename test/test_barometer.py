@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deep_speed_ins.barometer import BarometerTrack, altitude_m
+from deep_speed_ins.barometer import DEFAULT_LAG_S, BarometerTrack, altitude_m
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.speed.barometer_correction import BarometerCorrection
@@ -154,7 +154,7 @@ def test_the_correction_recovers_its_regression_and_leaves_level_windows_alone()
 
 
 def test_the_correction_survives_its_metadata_and_refuses_a_tampered_one() -> None:
-    corr = BarometerCorrection((0.1,) * 8, 0.1, 0.02, 0.03, 0.004, 500, 0.6)
+    corr = BarometerCorrection((0.1,) * 8, 0.1, 0.02, 0.03, 0.004, 500, 0.6, 1.0)
     assert BarometerCorrection.from_dict(corr.as_dict()) == corr
     bad = corr.as_dict() | {"coefficients": [0.1] * 7}
     with pytest.raises(ConfigError, match="8 finite coefficients"):
@@ -179,9 +179,9 @@ def test_an_advio_folder_with_a_barometer_gives_every_window_its_climb(tmp_path:
     plain = write_advio_fixture(tmp_path / "plain", rec)
     assert load_advio_sequence(plain, ground_truth="arkit").barometer_vertical_mps is None
     folder = write_advio_fixture(tmp_path / "baro", rec)
-    # A phone barometer: about 1 Hz, 0.1 Pa steps, each reading 1 s late (ADVIO's layout: t, kPa, m).
+    # A phone barometer: about 1 Hz, 0.1 Pa steps (ADVIO's layout: t, kPa, m), read with the package's lag.
     t_s = np.arange(rec.truth_t_ns[0] / S + 1.0, rec.truth_t_ns[-1] / S, 1.1)
-    z = np.interp(t_s - 1.0, rec.truth_t_ns / S, rec.position_m[:, 2])
+    z = np.interp(t_s - DEFAULT_LAG_S, rec.truth_t_ns / S, rec.position_m[:, 2])
     pa = np.round(_pressure_at(z), 1)
     np.savetxt(
         folder / "iphone" / "barometer.csv", np.column_stack([t_s, pa / 1000.0, z]), delimiter=",", fmt="%.6f"
@@ -309,3 +309,49 @@ def test_the_out_of_fold_report_of_the_correction() -> None:
     )
     bare = dataclasses.replace(cv, predictions=Predictions(s, var, None, None, None, None))
     assert _barometer_correction(data, bare, TrainConfig(), None) is None
+
+
+def test_the_speed_chain_corrects_the_windows_the_barometer_shows_climbing() -> None:
+    from test_replay_harness import OraclePredictor
+
+    from deep_speed_ins.imu.config import ImuStreamConfig
+    from deep_speed_ins.pipeline.speed import SpeedPipeline
+    from deep_speed_ins.sim.simulator import simulate
+
+    rec = simulate("stairs", 40.0, seed=1)
+    # A correction that takes 0.2 m/s off the horizontal speed of every climbing window.
+    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    plain = SpeedPipeline(ImuStreamConfig(), OraclePredictor(rec))
+    chain = SpeedPipeline(ImuStreamConfig(), OraclePredictor(rec), barometer_correction=corr)
+    t_b = np.arange(rec.truth_t_ns[0], rec.truth_t_ns[0] + 30 * S, S)  # the barometer stops after 30 s
+    z = np.interp(t_b, rec.truth_t_ns, rec.position_m[:, 2])
+    for t, p in zip(t_b.tolist(), _pressure_at(z).tolist(), strict=True):
+        assert chain.push_pressure(t, p)
+        plain.push_pressure(t, p)
+    assert not chain.push_pressure(int(t_b[-1]), P0)  # a repeated stamp
+    assert not chain.push_pressure(int(t_b[-1]) + S, 1013.25)  # hPa
+    for pipe in (plain, chain):
+        pipe.push_imu_batch(rec.imu_t_ns, rec.gyro_rad_s, rec.accel_mps2)
+    ref, out = plain.process(), chain.process()
+    assert [m.t_end_ns for m in ref] == [m.t_end_ns for m in out]
+    counters = chain.counters
+    assert counters["pressure_in"] == len(t_b)
+    assert counters["pressure_rejected"] == 2
+    track = BarometerTrack(lag_s=DEFAULT_LAG_S)
+    for t, p in zip(t_b.tolist(), _pressure_at(z).tolist(), strict=True):
+        track.push(t, p)
+    corrected = 0
+    for r, m in zip(ref, out, strict=True):
+        vz = track.vertical_speed_mps(r.t_start_ns, r.t_end_ns)
+        if vz is None or abs(vz) < 0.1:
+            assert m == r  # level, or not covered by the barometer (after 30 s): as the network gave it
+            continue
+        corrected += 1
+        assert r.horizontal_mps is not None
+        assert m.horizontal_mps is not None
+        assert m.horizontal_mps == pytest.approx(max(r.horizontal_mps - 0.2, 0.0))
+        assert m.vertical_mps == pytest.approx(abs(vz))
+        assert m.speed_mps == pytest.approx(math.hypot(m.horizontal_mps, abs(vz)))
+    assert corrected == counters["speeds_barometer_corrected"]
+    assert corrected > 20  # the stairs of the first 30 s
+    assert plain.counters["speeds_barometer_corrected"] == 0

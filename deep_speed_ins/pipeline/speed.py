@@ -5,6 +5,10 @@ batched ``predictor.predict`` -> :class:`~deep_speed_ins.ekf.filter.SpeedMeasure
 ``speed_node``, ``deep-speed-ins replay`` and the evaluation run :class:`SpeedPipeline`, so a window's
 speed is computed by the same code wherever it is used. IMU input (per sample or batch, one combined
 stream or split gyro/accel, the device-to-body rotation): :mod:`deep_speed_ins.pipeline.input`.
+With a :class:`~deep_speed_ins.speed.barometer_correction.BarometerCorrection`, pressure pushed with
+:meth:`SpeedPipeline.push_pressure` corrects the speeds of the windows it shows climbing (the
+barometer's vertical speed read with the correction's lag; windows it does not cover stay as the
+network gave them).
 
 Not thread-safe; call it from one thread (or one single-threaded executor).
 """
@@ -18,12 +22,14 @@ from typing import Final, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.barometer import BarometerTrack
 from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError
 from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.imu.stream import ImuStream, ImuWindow
 from deep_speed_ins.imu.units_check import UnitsCheck
 from deep_speed_ins.pipeline.input import BodyFrameInput
+from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 
 __all__ = [
     "WINDOW_GRAVITY_FRACTION",
@@ -127,12 +133,16 @@ class SpeedPipeline(BodyFrameInput):
         max_batch: windows per ``predict`` call at most.
         max_pending_windows: when :meth:`process` finds more windows waiting than this, the oldest are
             dropped and counted (a live node that cannot keep up); None keeps all (offline).
+        barometer_correction: corrects climbing windows with the pressure pushed (None: pressure is
+            counted and ignored).
 
     Counters (:attr:`counters`): ``windows`` (complete windows taken from the stream), ``windows_dropped``
     (backlog), ``predict_calls``, ``speeds_out``, ``speeds_non_finite`` (model outputs that were not
     finite: dropped), ``velocities_out`` (speeds carrying a velocity), ``velocities_invalid`` (a
-    velocity not finite or its covariance not positive definite: dropped, its speed kept), and the
-    stream's counters prefixed ``stream_``.
+    velocity not finite or its covariance not positive definite: dropped, its speed kept),
+    ``pressure_in`` / ``pressure_rejected`` (samples the barometer track took / refused: non-finite, outside
+    30-110 kPa, stamps not increasing), ``speeds_barometer_corrected``, and the stream's counters
+    prefixed ``stream_``.
     """
 
     def __init__(
@@ -143,6 +153,7 @@ class SpeedPipeline(BodyFrameInput):
         device_to_body_rpy_rad: Sequence[float] = (0.0, 0.0, 0.0),
         max_batch: int = _DEFAULT_MAX_BATCH,
         max_pending_windows: int | None = None,
+        barometer_correction: BarometerCorrection | None = None,
     ) -> None:
         if not isinstance(stream_config, ImuStreamConfig):
             raise ConfigError(f"stream_config must be an ImuStreamConfig, got {type(stream_config).__name__}")
@@ -179,9 +190,15 @@ class SpeedPipeline(BodyFrameInput):
                 "speeds_non_finite",
                 "velocities_out",
                 "velocities_invalid",
+                "pressure_in",
+                "pressure_rejected",
+                "speeds_barometer_corrected",
             ),
             0,
         )
+        self._barometer = barometer_correction
+        lag_s = barometer_correction.lag_s if barometer_correction is not None else 0.0
+        self._track = BarometerTrack(lag_s=lag_s)
         self._gravity_mps2 = float(stream_config.standard_gravity_mps2)
 
     @property
@@ -195,6 +212,12 @@ class SpeedPipeline(BodyFrameInput):
         out = dict(self._counts)
         out.update({f"stream_{k}": v for k, v in self._stream.counters.items()})
         return out
+
+    def push_pressure(self, t_ns: int, pressure_pa: float) -> bool:
+        """Offer one barometer sample (Pa); False, and counted, when the track refuses it."""
+        taken = self._track.push(t_ns, pressure_pa)
+        self._counts["pressure_in" if taken else "pressure_rejected"] += 1
+        return taken
 
     def pending_windows(self) -> int:
         """Windows produced by the stream and not yet processed (popped by :meth:`process`)."""
@@ -247,6 +270,13 @@ class SpeedPipeline(BodyFrameInput):
                     else:  # the speed stays usable; a velocity that is not finite or not PD does not
                         self._counts["velocities_invalid"] += 1
                         m = dataclasses.replace(m, velocity=None)
+                if self._barometer is not None:
+                    corrected = self._barometer.apply(
+                        m, self._track.vertical_speed_mps(m.t_start_ns, m.t_end_ns)
+                    )
+                    if corrected is not m:
+                        self._counts["speeds_barometer_corrected"] += 1
+                        m = corrected
                 out.append(m)
         self._counts["speeds_out"] += len(out)
         return out

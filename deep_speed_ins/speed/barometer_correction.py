@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from deep_speed_ins.barometer import DEFAULT_LAG_S
 from deep_speed_ins.ekf.records import SpeedMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
 
@@ -47,7 +48,8 @@ class BarometerCorrection:
     variances: the correction's out-of-fold mean squared errors on the windows it was fitted on (a
     corrected window's variance is at least these); ``n_fitted``: those windows; ``max_climb_mps``: the
     largest ``|vz|`` among them. A faster climb (a lift after stairs only) enters the regression as
-    this one: the fit says nothing beyond it, and its square terms would run away.
+    this one: the fit says nothing beyond it, and its square terms would run away. ``lag_s``: the
+    barometer lag of the vertical speeds it was fitted on; apply it to speeds read with the same.
     """
 
     coefficients: tuple[float, ...]
@@ -57,6 +59,7 @@ class BarometerCorrection:
     vertical_variance_mps2: float
     n_fitted: int
     max_climb_mps: float
+    lag_s: float = DEFAULT_LAG_S
 
     def __post_init__(self) -> None:
         c = tuple(float(x) for x in self.coefficients)
@@ -74,6 +77,8 @@ class BarometerCorrection:
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"barometer correction: {name} must be finite and > 0, got {value}")
+        if not (math.isfinite(float(self.lag_s)) and float(self.lag_s) >= 0.0):
+            raise ConfigError(f"barometer correction: lag_s must be finite and >= 0, got {self.lag_s}")
         if int(self.n_fitted) < N_COEFFICIENTS:
             raise ConfigError(
                 f"barometer correction: fitted on {self.n_fitted} windows, need >= {N_COEFFICIENTS}"
@@ -87,6 +92,7 @@ class BarometerCorrection:
         truth: F64,
         *,
         gate_mps: float = 0.1,
+        lag_s: float = DEFAULT_LAG_S,
     ) -> BarometerCorrection:
         """Least squares on the windows whose ``|vz|`` reaches ``gate_mps``.
 
@@ -121,6 +127,7 @@ class BarometerCorrection:
             vertical_variance_mps2=float(np.mean((climb - y[use, 2]) ** 2)),
             n_fitted=n,
             max_climb_mps=float(np.max(climb)),
+            lag_s=float(lag_s),
         )
 
     def corrected_speeds(self, predicted: F64, vertical_speed_mps: F64) -> F64:
@@ -173,6 +180,7 @@ class BarometerCorrection:
             "vertical_variance_mps2": self.vertical_variance_mps2,
             "n_fitted": self.n_fitted,
             "max_climb_mps": self.max_climb_mps,
+            "lag_s": self.lag_s,
         }
 
     @classmethod
@@ -186,6 +194,7 @@ class BarometerCorrection:
             "vertical_variance_mps2",
             "n_fitted",
             "max_climb_mps",
+            "lag_s",
         )
         if not isinstance(d, dict) or any(k not in d for k in keys):
             raise ConfigError(f"barometer correction: needs the keys {', '.join(keys)}")
@@ -198,6 +207,7 @@ class BarometerCorrection:
                 vertical_variance_mps2=float(d["vertical_variance_mps2"]),
                 n_fitted=int(d["n_fitted"]),
                 max_climb_mps=float(d["max_climb_mps"]),
+                lag_s=float(d["lag_s"]),
             )
         except (TypeError, ValueError) as err:
             if isinstance(err, ConfigError):
