@@ -355,3 +355,26 @@ def test_the_speed_chain_corrects_the_windows_the_barometer_shows_climbing() -> 
     assert corrected == counters["speeds_barometer_corrected"]
     assert corrected > 20  # the stairs of the first 30 s
     assert plain.counters["speeds_barometer_corrected"] == 0
+
+
+def test_the_simulated_barometer_reads_the_true_climb() -> None:
+    from deep_speed_ins.sim.simulator import simulate
+
+    rec = simulate("stairs", 40.0, seed=4)
+    t, pa = rec.barometer()
+    assert t[0] == rec.truth_t_ns[0]
+    np.testing.assert_array_equal(np.diff(t), S)
+    np.testing.assert_array_equal(pa, np.round(pa, 1))  # 0.1 Pa steps
+    _, pa2 = rec.barometer()
+    np.testing.assert_array_equal(pa, pa2)  # the recording's seed decides the noise
+    track = BarometerTrack(keep_s=120.0)
+    for ti, p in zip(t.tolist(), pa.tolist(), strict=True):
+        assert track.push(ti, p)
+    ends = np.arange(int(t[0]) + 3 * S, int(t[-1]), S // 2, dtype=np.int64)
+    _, _, vertical = rec.window_speed_parts_mps(ends, 2.0)
+    vz = np.array([track.vertical_speed_mps(int(e) - 2 * S, int(e)) for e in ends], dtype=np.float64)
+    # 0.5 Pa noise over 2 s is about 0.03 m/s; linear interpolation of 1 Hz readings adds a little.
+    assert float(np.sqrt(np.mean((np.abs(vz) - vertical) ** 2))) < 0.05
+    assert float(np.max(vertical)) > 0.15
+    with pytest.raises(ConfigError, match="rate_hz > 0"):
+        rec.barometer(rate_hz=0.0)

@@ -20,7 +20,7 @@ from geometry_msgs.msg import (
 )
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import FluidPressure, Imu
 
 from deep_speed_ins.bags.messages import (
     ODOM_ANGULAR,
@@ -53,6 +53,7 @@ __all__ = [
     "gyro_msg_to_arrays",
     "imu_msg_to_arrays",
     "ns_to_stamp",
+    "pressure_msg_to_sample",
     "speed_measurement_to_msg",
     "speed_msg_to_measurement",
     "speed_to_msg",
@@ -170,6 +171,12 @@ def speed_measurement_to_msg(measurement: SpeedMeasurement, frame_id: str) -> Tw
         horizontal=speed_component(m.horizontal_mps, m.horizontal_variance_mps2),
         vertical=speed_component(m.vertical_mps, m.vertical_variance_mps2),
     )
+
+
+def pressure_msg_to_sample(msg: FluidPressure) -> tuple[int, float]:
+    """``sensor_msgs/FluidPressure`` -> ``(header stamp ns, fluid_pressure in Pa)`` (not validated here:
+    the barometer track refuses and counts bad values)."""
+    return stamp_to_ns(msg.header.stamp), float(msg.fluid_pressure)
 
 
 def speed_msg_to_measurement(msg: TwistWithCovarianceStamped, window_ns: int) -> SpeedMeasurement:

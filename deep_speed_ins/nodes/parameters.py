@@ -213,8 +213,17 @@ class SpeedNodeConfig:
             1000,
         ),
     )
+    use_barometer: bool = field(
+        default=True,
+        metadata=_doc(
+            "when the model file carries a barometer correction: subscribe 'pressure' "
+            "(sensor_msgs/FluidPressure, Pa) and correct the speeds of the windows it shows climbing"
+        ),
+    )
 
     def __post_init__(self) -> None:
+        if not isinstance(self.use_barometer, bool):
+            raise ConfigError(f"use_barometer must be a bool, got {self.use_barometer!r}")
         if not isinstance(self.model_path, str):
             raise ConfigError(f"model_path must be a string, got {self.model_path!r}")
         for name in ("num_threads", "max_pending_windows"):

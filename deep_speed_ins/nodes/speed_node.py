@@ -3,6 +3,9 @@
 Topics (all remappable):
 
 * in ``imu`` (``sensor_msgs/Imu``, SensorDataQoS), or with ``input_mode:=split`` ``accel`` and ``gyro``;
+* in ``pressure`` (``sensor_msgs/FluidPressure``, Pa, SensorDataQoS), only when the model file carries a
+  barometer correction and ``use_barometer`` is true: climbing windows get corrected speeds
+  (:class:`~deep_speed_ins.speed.barometer_correction.BarometerCorrection`);
 * out ``speed`` (reliable, depth 10): one message per window end, every ``hop_s`` of IMU time (mapping in
   :mod:`deep_speed_ins.nodes.conversions`), ``header.stamp`` = window end, ``frame_id`` = IMU frame;
 * out ``/diagnostics`` about once a second.
@@ -36,16 +39,21 @@ import numpy as np
 from geometry_msgs.msg import TwistWithCovarianceStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from sensor_msgs.msg import FluidPressure
 
 from deep_speed_ins.imu.stream import ImuWindow
-from deep_speed_ins.nodes.conversions import speed_measurement_to_msg, velocity_measurement_to_msg
+from deep_speed_ins.nodes.conversions import (
+    pressure_msg_to_sample,
+    speed_measurement_to_msg,
+    velocity_measurement_to_msg,
+)
 from deep_speed_ins.nodes.diagnostics import (
     LEVEL_ERROR,
     LEVEL_OK,
     LEVEL_WARN,
     LatencyStats,
 )
-from deep_speed_ins.nodes.imu_input import ImuInput
+from deep_speed_ins.nodes.imu_input import ImuInput, sensor_qos
 from deep_speed_ins.nodes.node_main import run_node, send, start_diagnostics
 from deep_speed_ins.nodes.parameters import SPEED_NODE_SPECS, declare_and_read, speed_node_parameters
 from deep_speed_ins.pipeline.speed import WINDOW_GRAVITY_FRACTION, SpeedPipeline
@@ -87,8 +95,12 @@ class SpeedNode(Node):
         # One inference now: the first call touches every weight page and BLAS's buffers, which would
         # otherwise delay the first speeds on a busy machine.
         self._estimator.predict(np.zeros((1, self._estimator.window_samples, 6), dtype=np.float32))
+        barometer = self._estimator.barometer_correction if params.node.use_barometer else None
         self._pipeline = SpeedPipeline(
-            stream_cfg, self._estimator, device_to_body_rpy_rad=params.inputs.device_to_body_rpy_rad
+            stream_cfg,
+            self._estimator,
+            device_to_body_rpy_rad=params.inputs.device_to_body_rpy_rad,
+            barometer_correction=barometer,
         )
         self._pending: deque[_Queued] = deque()
         self._pending_lock = threading.Lock()
@@ -126,6 +138,15 @@ class SpeedNode(Node):
             on_output=self._on_stream_output,
             on_time_reset=self._on_time_reset,
         )
+        self._uses_barometer = barometer is not None
+        if barometer is not None:  # in the intake's group: the pipeline takes pressure and IMU in one thread
+            self.create_subscription(
+                FluidPressure,
+                "pressure",
+                self._on_pressure,
+                sensor_qos(params.inputs.imu_queue_depth),
+                callback_group=intake_group,
+            )
         period_s = params.inputs.diagnostics_period_s
         start_diagnostics(self, self._input, "speed inference", self._inference_status, period_s)
         components = "yes" if self._estimator.provides_components else "no"
@@ -133,6 +154,7 @@ class SpeedNode(Node):
             f"{self._input.describe()}; model {model_path} ({self._estimator.architecture}, components "
             f"{components}); speed every {stream_cfg.hop_s:g} s on {self.resolve_topic_name('speed')}"
             + (f", velocity on {self.resolve_topic_name('velocity')}" if self._provides_velocity else "")
+            + (f"; barometer on {self.resolve_topic_name('pressure')}" if self._uses_barometer else "")
         )
         self._refused_reported = 0
 
@@ -154,6 +176,12 @@ class SpeedNode(Node):
                     self._windows_dropped += 1
                 self._pending.append(_Queued(window, frame_id, arrival_ns))
         self._wake.set()
+
+    def _on_pressure(self, msg: FluidPressure) -> None:
+        """One barometer reading (refused and counted by the pipeline when bad)."""
+        t_ns, pressure_pa = pressure_msg_to_sample(msg)
+        with self._input.lock:
+            self._pipeline.push_pressure(t_ns, pressure_pa)
 
     def _on_time_reset(self) -> None:
         """The IMU clock jumped back (looped bag): drop the windows of the old epoch."""
@@ -231,6 +259,10 @@ class SpeedNode(Node):
             "inference_errors": self._inference_errors,
             "speeds_non_finite": counters["speeds_non_finite"],
             "windows_refused_gravity": refused,
+            "uses_barometer": self._uses_barometer,
+            "pressure_in": counters["pressure_in"],
+            "pressure_rejected": counters["pressure_rejected"],
+            "speeds_barometer_corrected": counters["speeds_barometer_corrected"],
             **self._latency.summary("inference_latency"),
             **self._speed_latency.summary("speed_latency"),
             **self._model_time.summary("model_time"),

@@ -42,6 +42,7 @@ __all__ = [
 F32 = NDArray[np.float32]
 
 _DEFAULT_MAX_BATCH: Final = 256
+_MAX_HELD_VERTICAL_SPEEDS: Final = 4096
 WINDOW_GRAVITY_FRACTION: Final = 0.25
 """A window whose mean ``|a|`` is further than this fraction of ``g`` from ``g`` is refused. Over two
 seconds of hand-held motion the mean stays within a few percent of gravity (the shared recordings:
@@ -199,6 +200,8 @@ class SpeedPipeline(BodyFrameInput):
         self._barometer = barometer_correction
         lag_s = barometer_correction.lag_s if barometer_correction is not None else 0.0
         self._track = BarometerTrack(lag_s=lag_s)
+        # The barometer's vertical speed of each window taken by take_windows, until predict uses it.
+        self._window_vz: dict[int, float | None] = {}
         self._gravity_mps2 = float(stream_config.standard_gravity_mps2)
 
     @property
@@ -214,7 +217,8 @@ class SpeedPipeline(BodyFrameInput):
         return out
 
     def push_pressure(self, t_ns: int, pressure_pa: float) -> bool:
-        """Offer one barometer sample (Pa); False, and counted, when the track refuses it."""
+        """Offer one barometer sample (Pa); False, and counted, when the track refuses it. Call it from
+        the thread that pushes the IMU and takes the windows."""
         taken = self._track.push(t_ns, pressure_pa)
         self._counts["pressure_in" if taken else "pressure_rejected"] += 1
         return taken
@@ -231,6 +235,12 @@ class SpeedPipeline(BodyFrameInput):
         """
         windows = self._stream.pop_windows()
         self._counts["windows"] += len(windows)
+        if self._barometer is not None:
+            # Read now, in the intake's thread, with the pressure pushed so far: predict may run in another.
+            for w in windows:
+                self._window_vz[w.t_end_ns] = self._track.vertical_speed_mps(w.t_start_ns, w.t_end_ns)
+            while len(self._window_vz) > _MAX_HELD_VERTICAL_SPEEDS:  # windows dropped, never predicted
+                del self._window_vz[next(iter(self._window_vz))]
         return windows
 
     @property
@@ -271,9 +281,11 @@ class SpeedPipeline(BodyFrameInput):
                         self._counts["velocities_invalid"] += 1
                         m = dataclasses.replace(m, velocity=None)
                 if self._barometer is not None:
-                    corrected = self._barometer.apply(
-                        m, self._track.vertical_speed_mps(m.t_start_ns, m.t_end_ns)
-                    )
+                    if m.t_end_ns in self._window_vz:
+                        vz = self._window_vz.pop(m.t_end_ns)
+                    else:  # windows given to predict directly (the evaluation): read the track now
+                        vz = self._track.vertical_speed_mps(m.t_start_ns, m.t_end_ns)
+                    corrected = self._barometer.apply(m, vz)
                     if corrected is not m:
                         self._counts["speeds_barometer_corrected"] += 1
                         m = corrected

@@ -426,6 +426,24 @@ class SimRecording:
             raise ConfigError("window_velocity_body_mps: window ends must be truth instants")
         return quat_rotate(quat_conj(self.orientation_wxyz[idx]), d)
 
+    def barometer(
+        self, *, rate_hz: float = 1.0, noise_pa: float = 0.5, reference_pa: float = 101_325.0
+    ) -> tuple[IntArray, FloatArray]:
+        """A phone barometer's readings of this walk: ``(t_ns (j,), pressure_pa (j,))`` every
+        ``1 / rate_hz`` from the first truth instant, the standard atmosphere's pressure at the true
+        altitude (``reference_pa`` at the start) plus white noise ``noise_pa`` (0.5 Pa: 4 cm) rounded to
+        0.1 Pa, as ADVIO's iPhone stores it; the noise is drawn from the recording's seed."""
+        if not (math.isfinite(rate_hz) and rate_hz > 0.0 and math.isfinite(noise_pa) and noise_pa >= 0.0):
+            raise ConfigError(f"barometer: rate_hz > 0 and noise_pa >= 0 needed, got {rate_hz}, {noise_pa}")
+        step = round(NS_PER_S / rate_hz)
+        t = np.arange(int(self.truth_t_ns[0]), int(self.truth_t_ns[-1]) + 1, step, dtype=np.int64)
+        z = np.interp(t.astype(np.float64), self.truth_t_ns.astype(np.float64), self.position_m[:, 2])
+        rng = np.random.default_rng([self.seed, 0xBA0])
+        pressure = reference_pa * (1.0 - (z - z[0]) / 44_330.0) ** 5.255 + noise_pa * rng.standard_normal(
+            t.size
+        )
+        return t, np.round(pressure, 1)
+
     def walked_distance_m(self) -> float:
         """Horizontal path length of the walker (without gait and hand oscillation)."""
         steps = np.diff(self.walker_position_m[:, :2], axis=0)

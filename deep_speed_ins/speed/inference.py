@@ -32,8 +32,9 @@ import numpy as np
 from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
-from deep_speed_ins.errors import ModelFileError
+from deep_speed_ins.errors import ConfigError, ModelFileError
 from deep_speed_ins.speed.architecture import NUM_CHANNELS, VelocityNetConfig
+from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 from deep_speed_ins.speed.canonical import canonicalize
 from deep_speed_ins.speed.forward import NetworkForward, build_forward
 from deep_speed_ins.speed.model_file import load_weights
@@ -98,7 +99,19 @@ class SpeedEstimator:
                     "paper model file lacks metrics.variance_rmse_mps (needed as its variance)"
                 )
             self._constant_variance = float(rmse) ** 2
+        self._barometer: BarometerCorrection | None = None
+        if "barometer_correction" in metadata:
+            try:
+                self._barometer = BarometerCorrection.from_dict(metadata["barometer_correction"])
+            except ConfigError as err:
+                raise ModelFileError(f"model file: {err}") from None
         threadpool_limits(limits=num_threads, user_api="blas")
+
+    @property
+    def barometer_correction(self) -> BarometerCorrection | None:
+        """The barometer correction the model file carries (``train`` fits it where the data has a
+        barometer), or None."""
+        return self._barometer
 
     @classmethod
     def load(
