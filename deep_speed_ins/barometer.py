@@ -11,10 +11,8 @@ of the ARKit label on stairs (``models/README.md``, "The barometer sees the clim
 * :class:`BarometerTrack`: pressure samples in stamp order -> the vertical speed over a window. Phones
   filter their pressure: a reading stamped ``t`` describes the altitude at about ``t - lag`` (ADVIO's
   iPhone: ``lag`` about 1 s, the best match to ARKit), so the window ``(t_start, t_end]`` is read at
-  ``(t_start + lag, t_end + lag]``: ``(h(t_end + lag) - h(t_start + lag)) / W``. A live consumer
-  therefore has a window's vertical speed only ``lag`` plus one reading interval after the window
-  ends; ``lag_s = 0`` reads it at once, from readings that are late (on ADVIO's stairs the error grew
-  from 0.029 to 0.033 m/s RMS on advio-13).
+  ``(t_start + lag, t_end + lag]``: the slope between the newest readings at or before its two ends. A live consumer therefore has a window's vertical speed only ``lag``
+  after the window ends; ``lag_s = 0`` reads it at once, from readings that are late.
 
 What the speed model makes of it: :mod:`deep_speed_ins.speed.barometer_correction`.
 
@@ -39,8 +37,8 @@ F64 = NDArray[np.float64]
 
 DEFAULT_LAG_S = 0.0
 """The lag the package reads barometers with: none, so that a window's vertical speed exists as soon as
-the window ends, live and offline alike (on ADVIO's stairs, advio-13, 0.033 against 0.029 m/s RMS with
-the best lag, 1 s)."""
+the window ends, live and offline alike (measured with interpolated readings on ADVIO's stairs,
+advio-13: 0.033 against 0.029 m/s RMS with the best lag, 1 s)."""
 
 PRESSURE_RANGE_PA = (30_000.0, 110_000.0)
 """Pressures accepted (Pa): from above Everest to below the Dead Sea; anything else is a unit error."""
@@ -106,26 +104,27 @@ class BarometerTrack:
         self.counters["accepted"] += 1
         return True
 
-    def _altitude_at(self, t: int) -> float | None:
+    def _held(self, t: int) -> int | None:
+        """Index of the newest reading at or before ``t`` (what a live consumer has at ``t``, whatever
+        arrives later), None when there is none or it is older than ``max_gap_s``."""
         ts = self._t
-        k = bisect.bisect_left(ts, t)
-        if k < len(ts) and ts[k] == t:
-            return self._h[k]
-        if k == 0 or k == len(ts) or ts[k] - ts[k - 1] > self._max_gap_ns:
+        k = bisect.bisect_right(ts, t) - 1
+        if k < 0 or t - ts[k] > self._max_gap_ns:
             return None
-        w = (t - ts[k - 1]) / (ts[k] - ts[k - 1])
-        return (1.0 - w) * self._h[k - 1] + w * self._h[k]
+        return k
 
     def vertical_speed_mps(self, t_start_ns: int, t_end_ns: int) -> float | None:
-        """Signed vertical speed (m/s, up positive) over ``(t_start, t_end]``, read from the readings
-        ``lag_s`` later, or None where the samples do not cover both ends (before the first, after the
-        last, across a gap longer than ``max_gap_s``)."""
+        """Signed vertical speed (m/s, up positive) over ``(t_start, t_end]``: the slope between the
+        readings held at ``t_start + lag`` and at ``t_end + lag`` (the newest at or before each), or
+        None where either has no reading (none yet, or the newest older than ``max_gap_s``) or both are
+        the same one. Holding the newest reading, rather than interpolating to a later one, makes the
+        answer the same live and offline."""
         if t_end_ns <= t_start_ns:
             raise DataError(
                 f"vertical_speed_mps: the window must end after it starts, got {t_start_ns}, {t_end_ns}"
             )
-        h0 = self._altitude_at(int(t_start_ns) + self.lag_ns)
-        h1 = self._altitude_at(int(t_end_ns) + self.lag_ns)
-        if h0 is None or h1 is None:
+        k0 = self._held(int(t_start_ns) + self.lag_ns)
+        k1 = self._held(int(t_end_ns) + self.lag_ns)
+        if k0 is None or k1 is None or k1 == k0:
             return None
-        return (h1 - h0) / ((int(t_end_ns) - int(t_start_ns)) / 1e9)
+        return (self._h[k1] - self._h[k0]) / ((self._t[k1] - self._t[k0]) / 1e9)

@@ -56,20 +56,22 @@ def test_the_vertical_speed_of_a_climb_read_with_the_lag() -> None:
         assert vz == pytest.approx(0.25, abs=0.01)
     flat = track.vertical_speed_mps(round(3.0 * S), round(5.0 * S))
     assert flat == pytest.approx(0.0, abs=1e-9)
-    # The first climbing window (10-12 s) read without the lag sees half of the climb only: the late
-    # readings up to 12 s describe 11 s.
-    late = _climb_track(0.25, lag_s=1.0, read_lag_s=0.0)
-    assert late.vertical_speed_mps(round(10.0 * S), round(12.0 * S)) == pytest.approx(0.125, abs=0.01)
+    # The first climbing window (10-12 s): read 1 s on, the held readings (stamped 11.0 and 13.2 s)
+    # describe 10.0 and 12.2 s and give the climb; read without the lag, those stamped 9.9 and 11.0 s
+    # still describe the flat before it.
+    at_once = _climb_track(0.25, lag_s=1.0, read_lag_s=0.0)
+    assert track.vertical_speed_mps(round(10.0 * S), round(12.0 * S)) == pytest.approx(0.25, abs=0.01)
+    assert at_once.vertical_speed_mps(round(10.0 * S), round(12.0 * S)) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_windows_the_samples_do_not_cover_get_no_speed() -> None:
     track = _climb_track(0.25, lag_s=1.0, read_lag_s=1.0)
     assert track.vertical_speed_mps(round(-2.0 * S), round(0.5 * S)) is None  # before the first sample
-    assert track.vertical_speed_mps(round(56.0 * S), round(59.5 * S)) is None  # after the last, read 1 s on
+    assert track.vertical_speed_mps(round(62.0 * S), round(64.0 * S)) is None  # the last is 5.6 s old then
     gappy = BarometerTrack(lag_s=0.0, max_gap_s=3.0)
     for t in (0.0, 1.0, 2.0, 8.0, 9.0):
         gappy.push(round(t * S), P0)
-    assert gappy.vertical_speed_mps(round(1.0 * S), round(3.0 * S)) is None  # 2 -> 8 s is a gap
+    assert gappy.vertical_speed_mps(round(4.0 * S), round(6.0 * S)) is None  # 2 -> 8 s is a gap: 4 s old
     assert gappy.vertical_speed_mps(round(0.0 * S), round(2.0 * S)) == 0.0
     with pytest.raises(DataError, match="must end after it starts"):
         gappy.vertical_speed_mps(S, S)
@@ -193,7 +195,8 @@ def test_an_advio_folder_with_a_barometer_gives_every_window_its_climb(tmp_path:
     covered = np.isfinite(vz)
     assert covered.mean() > 0.9  # all but the first windows, before the barometer's first reading
     err = np.abs(np.abs(vz[covered]) - ws.vertical_mps[covered])
-    assert float(np.sqrt(np.mean(err**2))) < 0.03  # 0.1 Pa steps and 1.1 s interpolation
+    # 0.1 Pa steps, and the held readings' slope trails the window by up to a reading interval.
+    assert float(np.sqrt(np.mean(err**2))) < 0.05
     assert float(np.max(ws.vertical_mps)) > 0.15  # the walk climbs
     both = ws.subset(np.arange(len(ws)) % 2 == 0)
     assert both.barometer_vertical_mps is not None

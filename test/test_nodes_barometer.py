@@ -2,9 +2,10 @@
 subscribe ``pressure`` (``sensor_msgs/FluidPressure``) and publish the speeds the offline speed chain
 computes from the same IMU and pressure; ``use_barometer:=false`` publishes the network's own speeds.
 
-A simulated stairs walk, published flow-controlled; the barometer's readings (1 Hz, from the true
-altitude) are all sent before the IMU, so the node and the offline chain see the same pressure when each
-window ends."""
+A simulated stairs walk, published flow-controlled, its barometer readings (1 Hz, from the true
+altitude) interleaved in stamp order as a bridge sends them (each chunk's readings a moment before its
+IMU); the offline chain is given all readings first. The track holds the newest reading at or before a
+window's ends, so both see the same vertical speeds."""
 
 from __future__ import annotations
 
@@ -113,14 +114,16 @@ def test_speed_node_corrects_climbing_windows_as_the_offline_chain_does(tmp_path
             {f"/speed_{k}: IMU input": ["imu"] for k in nodes},
             lambda: imu_pub.publish(imu_msg(t0, [math.nan] * 3, [math.nan] * 3)),
         )
-        for t, p in zip(t_b.tolist(), pressure.tolist(), strict=True):
-            msg = FluidPressure()
-            msg.header.stamp = ns_to_stamp(t)
-            msg.fluid_pressure = float(p)
-            baro_pub.publish(msg)
-        time.sleep(0.5)
+        sent_b = 0
         ends = np.array(sorted(expected), dtype=np.int64)
         for start, stop in chunks(rec.imu_t_ns, HOP_NS):
+            while sent_b < t_b.size and t_b[sent_b] <= rec.imu_t_ns[stop - 1]:
+                msg = FluidPressure()
+                msg.header.stamp = ns_to_stamp(int(t_b[sent_b]))
+                msg.fluid_pressure = float(pressure[sent_b])
+                baro_pub.publish(msg)
+                sent_b += 1
+            time.sleep(0.05)  # the readings are in before the IMU that follows them (a bridge's order)
             for i in range(start, stop):
                 imu_pub.publish(imu_msg(int(rec.imu_t_ns[i]), rec.gyro_rad_s[i], rec.accel_mps2[i]))
             due = int(np.count_nonzero(ends <= rec.imu_t_ns[stop - 1]))
