@@ -11,8 +11,9 @@ of the ARKit label on stairs (``models/README.md``, "The barometer sees the clim
 * :class:`BarometerTrack`: pressure samples in stamp order -> the vertical speed over a window. Phones
   filter their pressure: a reading stamped ``t`` describes the altitude at about ``t - lag`` (ADVIO's
   iPhone: ``lag`` about 1 s, the best match to ARKit), so the window ``(t_start, t_end]`` is read at
-  ``(t_start + lag, t_end + lag]``: the slope between the newest readings at or before its two ends. A live consumer therefore has a window's vertical speed only ``lag``
-  after the window ends; ``lag_s = 0`` reads it at once, from readings that are late.
+  ``(t_start + lag, t_end + lag]``: the slope between the newest readings at or before its two ends.
+  A live consumer therefore has a window's vertical speed only ``lag`` after the window ends;
+  ``lag_s = 0`` (the default) reads it at once, from readings that are late.
 
 What the speed model makes of it: :mod:`deep_speed_ins.speed.barometer_correction`.
 
@@ -103,6 +104,11 @@ class BarometerTrack:
             self._h.popleft()
         self.counters["accepted"] += 1
         return True
+
+    @property
+    def newest_ns(self) -> int | None:
+        """Stamp of the newest reading kept, None before the first."""
+        return self._t[-1] if self._t else None
 
     def _held(self, t: int) -> int | None:
         """Index of the newest reading at or before ``t`` (what a live consumer has at ``t``, whatever

@@ -20,8 +20,10 @@ from deep_speed_ins.bags.codec import (
     decode_gyro_batch,
     decode_imu_batch,
     decode_odometry_batch,
+    decode_pressure_batch,
     encode_imu_batch,
     encode_odometry_batch,
+    encode_pressure_batch,
     encode_speed_batch,
     encode_vector_batch,
     fields_of_message,
@@ -29,12 +31,14 @@ from deep_speed_ins.bags.codec import (
 from deep_speed_ins.bags.messages import (
     IMU_DOUBLES,
     MSGTYPE_ACCEL_STAMPED,
+    MSGTYPE_FLUID_PRESSURE,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,
     MSGTYPE_TWIST_STAMPED,
     MSGTYPE_VECTOR3_STAMPED,
     ODOM_DOUBLES,
+    PRESSURE_DOUBLES,
     SPEED_DOUBLES,
     UNKNOWN_VARIANCE,
     VECTOR_DOUBLES,
@@ -105,11 +109,22 @@ def _serialized(msgs: list[Any], msgtype: str, *, little_endian: bool = True) ->
 
 @pytest.mark.parametrize("msgtype", CODEC_MSGTYPES)
 def test_field_counts_are_the_message_definitions(msgtype: str) -> None:
-    expected = {MSGTYPE_IMU: IMU_DOUBLES, MSGTYPE_ODOMETRY: ODOM_DOUBLES, MSGTYPE_SPEED: SPEED_DOUBLES}
+    expected = {
+        MSGTYPE_IMU: IMU_DOUBLES,
+        MSGTYPE_ODOMETRY: ODOM_DOUBLES,
+        MSGTYPE_SPEED: SPEED_DOUBLES,
+        MSGTYPE_FLUID_PRESSURE: PRESSURE_DOUBLES,
+    }
     expected.update(VECTOR_DOUBLES)
     msg = _deserialize(_one_zero_message(msgtype), msgtype)
     assert fields_of_message(msg, msgtype).shape == (expected[msgtype],)
-    assert set(CODEC_MSGTYPES) == {MSGTYPE_IMU, MSGTYPE_ODOMETRY, MSGTYPE_SPEED, *VECTOR_TYPES}
+    assert set(CODEC_MSGTYPES) == {
+        MSGTYPE_IMU,
+        MSGTYPE_ODOMETRY,
+        MSGTYPE_SPEED,
+        MSGTYPE_FLUID_PRESSURE,
+        *VECTOR_TYPES,
+    }
 
 
 def _one_zero_message(msgtype: str) -> bytes:
@@ -122,6 +137,8 @@ def _one_zero_message(msgtype: str) -> bytes:
         return bytes(encode_odometry_batch(t, z, np.array([[1.0, 0, 0, 0]]), z, z)[0])
     if msgtype == MSGTYPE_SPEED:
         return bytes(encode_speed_batch(t, np.zeros(1), np.zeros(1))[0])
+    if msgtype == MSGTYPE_FLUID_PRESSURE:
+        return bytes(encode_pressure_batch(t, np.zeros(1))[0])
     return bytes(encode_vector_batch(msgtype, t, z)[0])
 
 
@@ -273,6 +290,27 @@ def test_vector_encoding_is_rosbags_serialization(msgtype: str, frame_id: str) -
     assert [bytes(r) for r in raws] == _serialized(msgs, msgtype)
 
 
+def _pressure_message(t_ns: int, pressure_pa: float, variance: float, frame_id: str) -> Any:
+    """A ``sensor_msgs/FluidPressure`` rosbags message built field by field."""
+    ts = typestore().types
+    sec, nanosec = divmod(int(t_ns), NS_PER_S)
+    header = ts["std_msgs/msg/Header"](
+        stamp=ts["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
+    )
+    return ts[MSGTYPE_FLUID_PRESSURE](header=header, fluid_pressure=pressure_pa, variance=variance)
+
+
+@pytest.mark.parametrize("frame_id", FRAME_IDS)
+def test_pressure_encoding_is_rosbags_serialization(frame_id: str) -> None:
+    rng = np.random.default_rng(9)
+    pa = _values(rng, STAMPS.shape[0], 1)[:, 0]
+    raws = encode_pressure_batch(STAMPS, pa, variance_pa2=0.25, frame_id=frame_id)
+    msgs = [_pressure_message(int(t), float(p), 0.25, frame_id) for t, p in zip(STAMPS, pa, strict=True)]
+    assert [bytes(r) for r in raws] == _serialized(msgs, MSGTYPE_FLUID_PRESSURE)
+    with pytest.raises(BagError, match="pressures for"):
+        encode_pressure_batch(STAMPS, pa[:-1])
+
+
 def test_encoders_refuse_what_cdr_cannot_hold() -> None:
     z = np.zeros((1, 3))
     with pytest.raises(BagError, match="below 2"):
@@ -312,6 +350,9 @@ def _messages(msgtype: str, rng: np.random.Generator, frame_ids: list[str]) -> l
             speed_message(int(t[i]), s[i, 0], s[i, 1], frame_id=f, horizontal=(s[i, 2], s[i, 3]))
             for i, f in enumerate(frame_ids)
         ]
+    if msgtype == MSGTYPE_FLUID_PRESSURE:
+        pv = _values(rng, n, 2)
+        return [_pressure_message(int(t[i]), pv[i, 0], pv[i, 1], f) for i, f in enumerate(frame_ids)]
     values = _values(rng, n, 6)
     return [_vector_message(msgtype, int(t[i]), values[i], f) for i, f in enumerate(frame_ids)]
 
@@ -345,6 +386,10 @@ def _check_decoded(msgtype: str, msgs: list[Any], raws: list[bytes]) -> None:
         values = fields.values
         assert _same(values[:, 0:3], [_xyz(m.twist.twist.linear) for m in msgs])
         assert _same(values[:, 6:], [m.twist.covariance for m in msgs])
+    elif msgtype == MSGTYPE_FLUID_PRESSURE:
+        pressure = decode_pressure_batch(raws)
+        assert pressure.t_ns.tolist() == stamps
+        assert _same(pressure.values, [[m.fluid_pressure] for m in msgs])
     else:
         if msgtype != MSGTYPE_TWIST_STAMPED:
             accel = decode_accel_batch(raws, msgtype)

@@ -365,7 +365,7 @@ def test_the_simulated_barometer_reads_the_true_climb() -> None:
 
     rec = simulate("stairs", 40.0, seed=4)
     t, pa = rec.barometer()
-    assert t[0] == rec.truth_t_ns[0]
+    assert t[0] == rec.truth_t_ns[0] + 3_000_000  # off the IMU grid
     np.testing.assert_array_equal(np.diff(t), S)
     np.testing.assert_array_equal(pa, np.round(pa, 1))  # 0.1 Pa steps
     _, pa2 = rec.barometer()
@@ -381,3 +381,177 @@ def test_the_simulated_barometer_reads_the_true_climb() -> None:
     assert float(np.max(vertical)) > 0.15
     with pytest.raises(ConfigError, match="rate_hz > 0"):
         rec.barometer(rate_hz=0.0)
+
+
+def test_the_evaluation_corrects_the_speeds_as_the_live_chain_does() -> None:
+    """``evaluate`` (the whole recording's pressure at once) gives every window the speed the live chain
+    gives it with pressure and IMU interleaved as a bridge sends them: the same correction, the same
+    causal reading of the barometer."""
+    from test_replay_harness import OraclePredictor
+
+    from deep_speed_ins.evaluation.config import EvalConfig
+    from deep_speed_ins.evaluation.experiments import _cnn_measurements
+    from deep_speed_ins.evaluation.recordings import recording_from_arrays
+    from deep_speed_ins.imu.config import ImuStreamConfig
+    from deep_speed_ins.pipeline.speed import SpeedPipeline
+    from deep_speed_ins.sim.simulator import simulate
+
+    sim = simulate("stairs", 40.0, seed=3)
+    t_p, pa = sim.barometer()
+    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    cfg = EvalConfig()
+    rec = recording_from_arrays(
+        "sim",
+        sim.imu_t_ns,
+        sim.gyro_rad_s,
+        sim.imu_t_ns,
+        sim.accel_mps2,
+        truth_t_ns=sim.truth_t_ns,
+        truth_position_m=sim.position_m,
+        config=cfg,
+        merged=True,
+        pressure=(t_p, pa),
+    )
+    assert rec.labelled.barometer_vertical_mps is not None
+    offline, counts = _cnn_measurements(rec, OraclePredictor(sim), cfg, corr)
+    plain, _ = _cnn_measurements(rec, OraclePredictor(sim), cfg, None)
+    live_chain = SpeedPipeline(
+        ImuStreamConfig(hop_s=cfg.hop_s), OraclePredictor(sim), barometer_correction=corr
+    )
+    live = []
+    j = 0
+    for start in range(0, sim.imu_t_ns.size, 10):  # 0.1 s of IMU at a time, the pressure due before it
+        stop = min(start + 10, sim.imu_t_ns.size)
+        while j < t_p.size and t_p[j] <= sim.imu_t_ns[stop - 1]:
+            live_chain.push_pressure(int(t_p[j]), float(pa[j]))
+            j += 1
+        live_chain.push_imu_batch(
+            sim.imu_t_ns[start:stop], sim.gyro_rad_s[start:stop], sim.accel_mps2[start:stop]
+        )
+        live += live_chain.process()
+    assert [m.t_end_ns for m in offline] == [m.t_end_ns for m in live]
+    assert offline == live
+    assert counts["speeds_barometer_corrected"] == live_chain.counters["speeds_barometer_corrected"]
+    assert counts["speeds_barometer_corrected"] > 15  # the simulated stairs
+    assert counts["windows_with_barometer"] >= len(offline) - 2
+    changed = sum(a != b for a, b in zip(offline, plain, strict=True))
+    assert changed == counts["speeds_barometer_corrected"]
+
+
+def test_each_folds_correction_is_fitted_on_the_other_folds_only(tmp_path: Path) -> None:
+    """``evaluate --cross-validate``: the correction used on a fold's sequences never saw them."""
+    from test_nodes_speed import save_small_model
+
+    from deep_speed_ins.data.datasets import WindowingConfig, concat_window_sets
+    from deep_speed_ins.data.loaders import load_simulation
+    from deep_speed_ins.evaluation.cross_validation import FoldModel
+    from deep_speed_ins.evaluation.run import fold_barometer_corrections
+    from deep_speed_ins.sim.simulator import simulate
+    from deep_speed_ins.speed.inference import SpeedEstimator
+
+    win = WindowingConfig(hop_s=0.2)
+    sets = []
+    for k in range(4):
+        sim = simulate("stairs", 40.0, seed=20 + k)
+        sets.append(load_simulation(sim, config=win, name=f"s{k}", pressure=sim.barometer()))
+    data = concat_window_sets(sets)
+    assert data.barometer_vertical_mps is not None
+    model = save_small_model(tmp_path / "m.safetensors")
+    folds = [
+        FoldModel(0, ("s0", "s1"), ("s2", "s3"), (), model, "a", True, 0.0, 1.0),
+        FoldModel(1, ("s2", "s3"), ("s0", "s1"), (), model, "b", True, 0.0, 1.0),
+    ]
+    out = fold_barometer_corrections(data, folds)
+    p = SpeedEstimator.load(model).predict(data.windows)
+    assert p.horizontal_mps is not None
+    assert p.vertical_mps is not None
+    pred = np.stack([p.speed_mps, p.horizontal_mps, p.vertical_mps], axis=1).astype(np.float64)
+    truth = np.stack([data.speed_mps, data.horizontal_mps, data.vertical_mps], axis=1).astype(np.float64)
+    vz = data.barometer_vertical_mps.astype(np.float64)
+    for fm in folds:
+        others = ~np.isin(data.sequence, fm.test_sequences)
+        want = BarometerCorrection.fit(pred[others], vz[others], truth[others])
+        got = out[fm.index]
+        assert got is not None
+        assert got.coefficients == pytest.approx(want.coefficients, rel=1e-4, abs=1e-6)
+        assert got.n_fitted == want.n_fitted
+    assert out[0] is not None
+    assert out[1] is not None
+    assert out[0].coefficients != pytest.approx(out[1].coefficients)
+
+
+def _model_with_correction(path: Path, correction: BarometerCorrection) -> Path:
+    import torch
+
+    from deep_speed_ins.speed.architecture import DefaultSpeedNetConfig
+    from deep_speed_ins.speed.model_file import save_model
+    from deep_speed_ins.speed.network import DefaultSpeedNet
+
+    torch.manual_seed(0)
+    cfg = DefaultSpeedNetConfig(window_samples=200, width=8, depth=2, hidden=8)
+    save_model(
+        path,
+        DefaultSpeedNet(cfg),
+        architecture="default",
+        hyperparameters=cfg.hyperparameters(),
+        window_s=2.0,
+        rate_hz=100.0,
+        storage_dtype="float32",
+        extra_metadata={"barometer_correction": correction.as_dict()},
+    )
+    return path
+
+
+def test_replay_reads_the_bags_pressure_as_speed_node_does(tmp_path: Path) -> None:
+    """A bag with ``/pressure`` (``simulate --barometer``) replays with the model's correction: the
+    speeds are the offline chain's with the same pressure, ``--no-barometer`` gives the network's own,
+    and ``evaluate`` on the bag reads the same pressure."""
+    from deep_speed_ins.bags.reader import read_pressure, read_speed
+    from deep_speed_ins.evaluation.recordings import load_recording
+    from deep_speed_ins.imu.config import ImuStreamConfig
+    from deep_speed_ins.pipeline.speed import SpeedPipeline
+    from deep_speed_ins.replay.bag_replay import replay_bag
+    from deep_speed_ins.replay.options import ReplayOptions
+    from deep_speed_ins.sim.recording_bag import write_recording
+    from deep_speed_ins.sim.simulator import simulate
+    from deep_speed_ins.speed.inference import SpeedEstimator
+
+    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    model = _model_with_correction(tmp_path / "m.safetensors", corr)
+    sim = simulate("stairs", 30.0, seed=5)
+    bag = tmp_path / "walk"
+    write_recording(bag, sim, barometer=True)
+    t_p, pa = sim.barometer()
+    got = read_pressure(bag)
+    assert got is not None
+    assert got[0].tolist() == t_p.tolist()
+    assert np.array_equal(got[1], pa)
+
+    estimator = SpeedEstimator.load(model)
+    offline = SpeedPipeline(ImuStreamConfig(), estimator, barometer_correction=corr)
+    for t, p in zip(t_p.tolist(), pa.tolist(), strict=True):
+        offline.push_pressure(t, p)
+    offline.push_imu_batch(sim.imu_t_ns, sim.gyro_rad_s, sim.accel_mps2)
+    expected = offline.process()
+    assert offline.counters["speeds_barometer_corrected"] > 10
+
+    summary = replay_bag(bag, tmp_path / "out", ReplayOptions(model_path=model))
+    speeds = read_speed(tmp_path / "out")
+    assert speeds.t_ns.tolist() == [m.t_end_ns for m in expected]
+    assert speeds.speed_mps.tolist() == [m.speed_mps for m in expected]
+    assert summary.counters["speed_pipeline_pressure_in"] == t_p.size
+    assert (
+        summary.counters["speed_pipeline_speeds_barometer_corrected"]
+        == offline.counters["speeds_barometer_corrected"]
+    )
+    assert "Barometer:" in summary.format()
+
+    plain = replay_bag(bag, tmp_path / "plain", ReplayOptions(model_path=model, use_barometer=False))
+    uncorrected = read_speed(tmp_path / "plain")
+    assert plain.counters["speed_pipeline_speeds_barometer_corrected"] == 0
+    changed = int(np.count_nonzero(uncorrected.speed_mps != speeds.speed_mps))
+    assert changed == offline.counters["speeds_barometer_corrected"]
+
+    rec = load_recording(bag)
+    assert rec.pressure is not None
+    assert rec.pressure[0].tolist() == t_p.tolist()

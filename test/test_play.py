@@ -45,11 +45,22 @@ def test_bad_input_exits_2_with_one_line_before_ros_starts(
         (["play", str(garbage)], "cannot open bag"),
         (["play", str(bag), "--topics", "/nope"], "no topic /nope"),
         (["play", str(bag), "--rate", "0"], "positive"),
+        (["play", str(bag), "--subscribers", "0"], "N >= 1"),
+        (["play", str(bag), "--subscribers", "=2"], "TOPIC=N"),
+        (["play", str(bag), "--subscribers", "/imu=x"], "TOPIC=N"),
     ):
         assert cli.main(argv) == 2
         err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
         assert len(err) == 1, err
         assert message in err[0], err
+
+
+def test_subscriber_counts_per_topic() -> None:
+    from deep_speed_ins.commands.play import _subscriber_count
+
+    assert _subscriber_count("2") == (None, 2)
+    assert _subscriber_count("/pressure=1") == ("/pressure", 1)
+    assert _subscriber_count("/a=b=3") == ("/a=b", 3)
 
 
 @pytest.mark.dds

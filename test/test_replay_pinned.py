@@ -31,9 +31,11 @@ from deep_speed_ins.speed.model_file import default_model_path
 # AMD EPYC of family 26 (AVX-512 with BF16/VNNI); second, an AMD EPYC (AVX2), 2026-12-22. cnn: the
 # family-26 EPYC, 2026-12-25, when inference moved from torch to numpy (speed.forward): the speeds differ
 # from torch's in the last bits, so the cnn pins were retaken (the constant pins, which run no network,
-# held); the earlier machines' cnn digests belonged to the torch inference and are gone with it.
+# held); the earlier machines' cnn digests belonged to the torch inference and are gone with it. The cnn
+# pins were retaken again on the same machine, 2026-12-25, for the retrained model of the barometer
+# release (new weights; these bags have no pressure, so the correction does not enter).
 DEMO_PINS = {
-    "cnn": ("1d55e7801bde56ba134e70b1527eb15276af25da8ab0d73f60cf2a84a31d5070",),
+    "cnn": ("b0ec11c59f46b824c7cd086c71be0acfae74c22e8ec7412606cac03cbdf37686",),
     "constant": (
         "57301229fe065070d5f53853d61358a5a9338ffb63b24e6243b4bc4e26d299f9",
         "e7f78affbe11cacc774b2c8426161c669a13a14cf18130ac2c1364aae7dbdeff",
@@ -41,7 +43,7 @@ DEMO_PINS = {
 }
 ADVIO_SEQUENCE = "advio-05"
 ADVIO_PINS = {
-    "cnn": ("a359788195050a7a060bf64e4e49e2c14f49a1dc8637d366bd4647980bf0a131",),
+    "cnn": ("3f65d6974e18e5e0b99f364a2dca0f6a1062aa99aa936a926b093c1bd8a3e6f9",),
     "constant": ("7a3f39455ccf8c3cf799896088595283a18421c2c2f38c260099a8730b6c2256",),
 }
 

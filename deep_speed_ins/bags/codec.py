@@ -28,10 +28,12 @@ from deep_speed_ins.bags.messages import (
     IMU_ANGULAR_VELOCITY,
     IMU_DOUBLES,
     IMU_LINEAR_ACCELERATION,
+    MSGTYPE_FLUID_PRESSURE,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,
     ODOM_DOUBLES,
+    PRESSURE_DOUBLES,
     SPEED_DOUBLES,
     VECTOR_DOUBLES,
     Message,
@@ -59,8 +61,10 @@ __all__ = [
     "decode_gyro_batch",
     "decode_imu_batch",
     "decode_odometry_batch",
+    "decode_pressure_batch",
     "encode_imu_batch",
     "encode_odometry_batch",
+    "encode_pressure_batch",
     "encode_speed_batch",
     "encode_vector_batch",
     "encode_velocity_batch",
@@ -75,6 +79,7 @@ _STRINGS_AND_DOUBLES: dict[str, tuple[int, int]] = {
     MSGTYPE_IMU: (1, IMU_DOUBLES),
     MSGTYPE_ODOMETRY: (2, ODOM_DOUBLES),
     MSGTYPE_SPEED: (1, SPEED_DOUBLES),
+    MSGTYPE_FLUID_PRESSURE: (1, PRESSURE_DOUBLES),
     **{msgtype: (1, k) for msgtype, k in VECTOR_DOUBLES.items()},
 }
 """Per message type: its strings (``header.frame_id`` included) and float64 fields after the stamp."""
@@ -271,6 +276,20 @@ def encode_velocity_batch(
     )
 
 
+def encode_pressure_batch(
+    t_ns: ArrayLike, pressure_pa: ArrayLike, *, variance_pa2: float = 0.0, frame_id: str = "barometer"
+) -> CdrRows:
+    """``sensor_msgs/FluidPressure`` CDR messages: ``fluid_pressure`` (n,) in Pa, ``variance`` (0:
+    unknown, as the message defines it)."""
+    t = stamps_ns("encode_pressure_batch", t_ns)
+    p = np.asarray(pressure_pa, dtype=np.float64)
+    if p.shape != t.shape:
+        raise BagError(
+            f"encode_pressure_batch: {p.shape[0] if p.ndim else 1} pressures for {t.shape[0]} stamps"
+        )
+    return _encode_uniform_rows(t, [frame_id], np.column_stack([p, np.full(p.shape, float(variance_pa2))]))
+
+
 def encode_vector_batch(
     msgtype: str, t_ns: ArrayLike, vectors: ArrayLike, *, frame_id: str = "imu_link"
 ) -> CdrRows:
@@ -436,6 +455,11 @@ def decode_accel_batch(raws: Raws, msgtype: str) -> DecodedVectors:
 def decode_gyro_batch(raws: Raws, msgtype: str) -> DecodedVectors:
     """Gyroscope messages (``TwistStamped``: ``twist.angular``; ``Vector3Stamped``) -> values (n, 3)."""
     return _decode_vector_part(raws, msgtype, GYRO_FIELDS, "gyroscope")
+
+
+def decode_pressure_batch(raws: Raws) -> DecodedVectors:
+    """``sensor_msgs/FluidPressure`` CDR messages -> values (n, 1): the pressure in Pa (header stamps)."""
+    return _select_fields(decode_fields_batch(raws, MSGTYPE_FLUID_PRESSURE), slice(0, 1))
 
 
 def decode_odometry_batch(raws: Sequence[bytes | memoryview]) -> tuple[IntArray, FloatArray, FloatArray]:

@@ -71,6 +71,7 @@ __all__ = [
     "IMU_ORIENTATION_COVARIANCE",
     "IMU_ORIENTATION_XYZW",
     "MSGTYPE_ACCEL_STAMPED",
+    "MSGTYPE_FLUID_PRESSURE",
     "MSGTYPE_IMU",
     "MSGTYPE_ODOMETRY",
     "MSGTYPE_SPEED",
@@ -83,6 +84,7 @@ __all__ = [
     "ODOM_POSE_COVARIANCE",
     "ODOM_POSITION",
     "ODOM_TWIST_COVARIANCE",
+    "PRESSURE_DOUBLES",
     "SPEED_ANGULAR",
     "SPEED_COVARIANCE",
     "SPEED_COVARIANCE_ENTRIES",
@@ -91,6 +93,7 @@ __all__ = [
     "TOPIC_GROUND_TRUTH",
     "TOPIC_IMU",
     "TOPIC_ODOM",
+    "TOPIC_PRESSURE",
     "TOPIC_SPEED",
     "TOPIC_VELOCITY",
     "UNKNOWN_VARIANCE",
@@ -123,6 +126,7 @@ TOPIC_GROUND_TRUTH = "/ground_truth/odom"
 TOPIC_SPEED = "/speed"
 TOPIC_VELOCITY = "/velocity"
 TOPIC_ODOM = "/odom"
+TOPIC_PRESSURE = "/pressure"
 
 MSGTYPE_IMU = "sensor_msgs/msg/Imu"
 MSGTYPE_ODOMETRY = "nav_msgs/msg/Odometry"
@@ -130,6 +134,7 @@ MSGTYPE_SPEED = "geometry_msgs/msg/TwistWithCovarianceStamped"
 MSGTYPE_ACCEL_STAMPED = "geometry_msgs/msg/AccelStamped"
 MSGTYPE_VECTOR3_STAMPED = "geometry_msgs/msg/Vector3Stamped"
 MSGTYPE_TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+MSGTYPE_FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
 
 UNKNOWN_VARIANCE = -1.0
 """The "not provided" marker: the variance of a speed component the model does not provide (its value
@@ -163,6 +168,9 @@ SPEED_DOUBLES = 42
 VELOCITY_COVARIANCE_ENTRIES = np.array([6 * r + c for r in range(3) for c in range(3)], dtype=np.int64)
 """The ``twist.covariance`` entries of the velocity message's 3 x 3 linear block, row-major (same
 message type and fields as the speed message: ``SPEED_LINEAR``, ``SPEED_COVARIANCE``)."""
+
+# sensor_msgs/msg/FluidPressure after header.frame_id: fluid_pressure (Pa), variance (Pa^2; 0 unknown).
+PRESSURE_DOUBLES = 2
 
 VECTOR_DOUBLES = {MSGTYPE_ACCEL_STAMPED: 6, MSGTYPE_VECTOR3_STAMPED: 3, MSGTYPE_TWIST_STAMPED: 6}
 """The float64 fields of the split-IMU types after header.frame_id."""

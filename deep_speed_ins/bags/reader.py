@@ -24,10 +24,12 @@ from deep_speed_ins.bags.messages import (
     IMU_ANGULAR_VELOCITY,
     IMU_DOUBLES,
     IMU_LINEAR_ACCELERATION,
+    MSGTYPE_FLUID_PRESSURE,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     MSGTYPE_SPEED,
     ODOM_DOUBLES,
+    PRESSURE_DOUBLES,
     SPEED_DOUBLES,
     TOPIC_ODOM,
     TOPIC_SPEED,
@@ -51,6 +53,7 @@ __all__ = [
     "open_reader",
     "read_imu",
     "read_odometry",
+    "read_pressure",
     "read_speed",
     "summarize_bag",
 ]
@@ -223,6 +226,24 @@ def read_odometry(path: str | Path, topic: str = TOPIC_ODOM) -> OdometryArrays:
     frame = str(msgs[0].header.frame_id) if msgs else ""
     child = str(msgs[0].child_frame_id) if msgs else ""
     return OdometryArrays(t, *odometry_parts(fields), frame, child)
+
+
+def read_pressure(path: str | Path, topic: str | None = None) -> tuple[IntArray, FloatArray] | None:
+    """Barometer readings ``(t_ns (n,), pressure_pa (n,))`` of ``topic`` (default: the bag's only
+    ``sensor_msgs/FluidPressure`` topic; None when it has none or several), sorted by header stamp."""
+    if topic is None:
+        reader = open_reader(path)
+        try:
+            found = sorted({c.topic for c in reader.connections if c.msgtype == MSGTYPE_FLUID_PRESSURE})
+        finally:
+            reader.close()
+        if len(found) != 1:
+            return None
+        topic = found[0]
+    _, msgs = _read_messages(path, topic, MSGTYPE_FLUID_PRESSURE)
+    t, fields = _stamps_and_fields(msgs, MSGTYPE_FLUID_PRESSURE, PRESSURE_DOUBLES)
+    order = np.argsort(t, kind="stable")
+    return t[order], np.ascontiguousarray(fields[order, 0])
 
 
 def read_speed(path: str | Path, topic: str = TOPIC_SPEED) -> SpeedArrays:

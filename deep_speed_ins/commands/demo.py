@@ -1,8 +1,8 @@
 """``deep-speed-ins demo``: the built-in demonstration (``make demo``), with nothing but the repository.
 
 1. Simulates a 60 s "mixed" walk (standing, walking, turns, stairs, standing) into ``OUT/walk.mcap``
-   (``/imu`` and the exact ``/ground_truth/odom``). Every bag here is a single MCAP file (named
-   ``.mcap``: :func:`~deep_speed_ins.bags.writer.bag_files`).
+   (``/imu``, the phone's barometer on ``/pressure`` and the exact ``/ground_truth/odom``). Every bag
+   here is a single MCAP file (named ``.mcap``: :func:`~deep_speed_ins.bags.writer.bag_files`).
 2. Runs the package on it. Inside the loopback-only network namespace (``DEEP_SPEED_INS_NETNS=1``,
    which ``make demo`` arranges) ``speed_node`` and ``ekf_node`` run live as processes (shared
    parameter files, ``use_sim_time``), ``deep-speed-ins play`` publishes the bag with ``/clock`` in real
@@ -48,7 +48,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, TOPIC_ODOM, TOPIC_SPEED, stamp_to_ns
+from deep_speed_ins.bags.messages import (
+    MSGTYPE_ODOMETRY,
+    MSGTYPE_SPEED,
+    TOPIC_ODOM,
+    TOPIC_PRESSURE,
+    TOPIC_SPEED,
+    stamp_to_ns,
+)
 from deep_speed_ins.bags.reader import OdometryArrays, SpeedArrays, read_odometry, read_speed
 from deep_speed_ins.bags.storage import is_rosbag2
 from deep_speed_ins.bags.writer import BagWriter
@@ -362,7 +369,7 @@ def _live_run(walk_bag: Path, out_bag: Path, logs: Path, expected: tuple[int, in
         # --delay: the nodes must also match play's publisher before its first best-effort sample
         # (discovery on a loaded machine can take a second or two).
         play += ["--clock", "100", "--wait-for-subscribers", "30", "--subscribers", "2", "--delay", "3.0"]
-        play += ["--topics", "/imu"]
+        play += ["--topics", "/imu", TOPIC_PRESSURE, "--subscribers", f"{TOPIC_PRESSURE}=1"]
         start = time.monotonic()
         with (logs / "play.log").open("w") as play_log:
             player = subprocess.run(
@@ -388,10 +395,11 @@ def _live_run(walk_bag: Path, out_bag: Path, logs: Path, expected: tuple[int, in
             odom_msgs, speed_msgs = list(odom), list(speeds)
             (logs / "diagnostics.json").write_text(json.dumps(last_status, indent=2, sort_keys=True) + "\n")
     finally:
+        # One node after the other (SIGINT: they exit 0): two participants leaving at once can deadlock
+        # Fast DDS's participant deletion (nodes.node_main.TEARDOWN_TIMEOUT_S).
         for proc in procs.values():
             if proc.poll() is None:
-                proc.send_signal(2)  # SIGINT: the nodes exit 0
-        for proc in procs.values():
+                proc.send_signal(2)
             try:
                 proc.wait(timeout=10.0)
             except subprocess.TimeoutExpired:
@@ -480,7 +488,7 @@ def run(out: Path, seed: int = 0, live: bool | None = None) -> int:
     for bag in bags.values():
         _remove_old_bag(bag)
     recording = simulate(DEMO_SCENARIO, DEMO_DURATION_S, seed=seed)
-    summary = write_recording(bags[DEMO_BAG_NAME], recording, storage="mcap")
+    summary = write_recording(bags[DEMO_BAG_NAME], recording, storage="mcap", barometer=True)
     print(describe_recording(summary, recording))
     segments = "; ".join(
         f"{s.kind} {s.duration_s:.1f} s" for s in recording.segments if s.end_ns > s.start_ns

@@ -73,6 +73,12 @@ def register(subparsers: Subparsers) -> None:
         "where they enter the filter and the smoother (the path and dead-reckoning experiments; the speed "
         "metrics keep the model's): a study of how much the filter should trust them",
     )
+    p.add_argument(
+        "--no-barometer",
+        action="store_true",
+        help="leave the CNN speeds uncorrected where a recording has pressure (default: corrected with "
+        "the model's barometer correction; with --cross-validate, one fitted per fold)",
+    )
     p.add_argument("--imu-topic", default=None, help="bags: sensor_msgs/Imu topic (default: the only one)")
     p.add_argument("--pose-topic", default=TOPIC_GROUND_TRUTH, help="bags: ground-truth Odometry topic")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -97,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         max_path_s=args.max_path_s,
         oracle_sigma_mps=args.oracle_sigma,
         cnn_variance_scale=args.cnn_variance_scale,
+        use_barometer=not args.no_barometer,
     )
     if args.folds < 2:
         raise ConfigError(f"--folds must be >= 2, got {args.folds}")

@@ -11,8 +11,9 @@ them as ``message_lost``), the same paced at 10 000/s none. ``--clock`` also pub
 running with ``use_sim_time``. ``--loop`` plays the bag again and again (its stamps jump back each time:
 the nodes reset). Publishers are reliable with a deep queue (compatible with best-effort subscribers);
 ``--wait-for-subscribers`` waits (up to that many seconds) until every topic has ``--subscribers``
-subscribers (default 1; name the topics that have any with ``--topics``: a topic nobody subscribes
-makes it wait the whole timeout, and with two nodes on ``/imu`` one subscriber is not enough) and
+subscribers (default 1; ``--subscribers TOPIC=N`` for one topic; name the topics that have any with
+``--topics``: a topic nobody subscribes makes it wait the whole timeout, and with two nodes on ``/imu``
+one subscriber is not enough) and
 ``--delay`` then waits a little longer (a best-effort subscriber may miss the first samples after it
 is discovered).
 
@@ -90,10 +91,12 @@ def register(subparsers: Subparsers) -> None:
     )
     parser.add_argument(
         "--subscribers",
-        type=int,
-        default=1,
-        metavar="N",
-        help="with --wait-for-subscribers: the subscribers every topic must have (default 1)",
+        type=_subscriber_count,
+        action="append",
+        default=[],
+        metavar="N|TOPIC=N",
+        help="with --wait-for-subscribers: the subscribers every topic must have (default 1); TOPIC=N "
+        "sets one topic's (repeatable)",
     )
     parser.add_argument(
         "--delay",
@@ -106,7 +109,26 @@ def register(subparsers: Subparsers) -> None:
     parser.set_defaults(func=_main)
 
 
+def _subscriber_count(text: str) -> tuple[str | None, int]:
+    """``N`` (every topic) or ``TOPIC=N``, N >= 1."""
+    topic, _, count = text.rpartition("=")
+    try:
+        n = int(count)
+    except ValueError:
+        n = 0
+    if n < 1 or (topic == "" and "=" in text):
+        raise argparse.ArgumentTypeError(f"expected N or TOPIC=N with N >= 1, got {text!r}")
+    return (topic or None, n)
+
+
 def _main(args: argparse.Namespace) -> int:
+    default = 1
+    per_topic: dict[str, int] = {}
+    for topic, n in args.subscribers:
+        if topic is None:
+            default = n
+        else:
+            per_topic[topic] = n
     return run(
         Path(args.input),
         rate=float(args.rate),
@@ -114,7 +136,8 @@ def _main(args: argparse.Namespace) -> int:
         clock_hz=None if args.clock is None else float(args.clock),
         topics=None if args.topics is None else [str(t) for t in args.topics],
         wait_for_subscribers_s=max(0.0, float(args.wait_for_subscribers)),
-        subscribers=max(1, int(args.subscribers)),
+        subscribers=default,
+        topic_subscribers=per_topic,
         delay_s=max(0.0, float(args.delay)),
         quiet=bool(args.quiet),
     )
@@ -171,8 +194,10 @@ def run(
     subscribers: int = 1,
     delay_s: float = 0.0,
     quiet: bool = False,
+    topic_subscribers: dict[str, int] | None = None,
 ) -> int:
-    """Play ``bag`` (module docstring); returns 0 (also after Ctrl-C)."""
+    """Play ``bag`` (module docstring); returns 0 (also after Ctrl-C). ``topic_subscribers``: the
+    subscribers to wait for on those topics (others: ``subscribers``)."""
     chosen, warnings = _resolve(bag, topics)
     for line in warnings:
         print(f"deep-speed-ins play: warning: {line}", file=sys.stderr)
@@ -191,7 +216,8 @@ def run(
             for name, kind in chosen.items()
         }
         clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if clock_hz is not None else None
-        _wait_for_subscribers(pubs, wait_for_subscribers_s, subscribers)
+        wanted = {name: (topic_subscribers or {}).get(name, subscribers) for name in pubs}
+        _wait_for_subscribers(pubs, wait_for_subscribers_s, wanted)
         time.sleep(delay_s)  # discovery done, let new subscribers settle (best effort drops early samples)
         while True:
             passes += 1
@@ -237,11 +263,11 @@ def _linger(pubs: dict[str, Any]) -> None:
     time.sleep(_LINGER_S / 2)
 
 
-def _wait_for_subscribers(pubs: dict[str, Any], timeout_s: float, subscribers: int) -> None:
+def _wait_for_subscribers(pubs: dict[str, Any], timeout_s: float, subscribers: dict[str, int]) -> None:
     deadline = time.monotonic() + timeout_s
 
     def missing() -> bool:
-        return any(p.get_subscription_count() < subscribers for p in pubs.values())
+        return any(p.get_subscription_count() < subscribers[name] for name, p in pubs.items())
 
     while time.monotonic() < deadline and missing():
         time.sleep(0.02)

@@ -60,6 +60,14 @@ def register(subparsers: Subparsers) -> None:
     parser.add_argument(
         "--imu-topic", metavar="T", help="sensor_msgs/Imu topic (default: the only Imu topic)"
     )
+    parser.add_argument(
+        "--pressure-topic",
+        metavar="T",
+        help="sensor_msgs/FluidPressure topic for the model's barometer correction (default: the only one)",
+    )
+    parser.add_argument(
+        "--no-barometer", action="store_true", help="ignore the bag's pressure (speeds stay uncorrected)"
+    )
     parser.add_argument("--accel-topic", metavar="T", help="split input: accelerometer topic")
     parser.add_argument("--gyro-topic", metavar="T", help="split input: gyroscope topic")
     parser.add_argument(
@@ -139,7 +147,9 @@ def _main(args: argparse.Namespace) -> int:
     }
     if args.speed_mode is not None:
         overrides["speed_mode"] = str(args.speed_mode)
-    for name in ("imu_topic", "accel_topic", "gyro_topic"):
+    if args.no_barometer:
+        overrides["use_barometer"] = False
+    for name in ("imu_topic", "accel_topic", "gyro_topic", "pressure_topic"):
         if getattr(args, name) is not None:
             overrides[name] = str(getattr(args, name))
     if args.model is not None:

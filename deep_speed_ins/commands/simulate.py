@@ -43,6 +43,9 @@ def register(subparsers: Subparsers) -> None:
     parser.add_argument(
         "--speed-mps", type=positive_float, default=SimConfig.walking_speed_mps, help="walking speed"
     )
+    parser.add_argument(
+        "--barometer", action="store_true", help="also /pressure (sensor_msgs/FluidPressure, 1 Hz)"
+    )
     parser.set_defaults(func=_main)
 
 
@@ -57,6 +60,7 @@ def _main(args: argparse.Namespace) -> int:
         noiseless=bool(args.noiseless),
         holding=str(args.holding),
         speed_mps=float(args.speed_mps),
+        barometer=bool(args.barometer),
     )
 
 
@@ -71,6 +75,7 @@ def run(
     noiseless: bool = False,
     holding: str = "auto",
     speed_mps: float = SimConfig.walking_speed_mps,
+    barometer: bool = False,
 ) -> int:
     """Simulate, write the bag to ``out`` (which must not exist; named as
     :func:`~deep_speed_ins.bags.writer.bag_files` says), print a summary; returns 0."""
@@ -84,7 +89,7 @@ def run(
         holding=holding,
     )
     recording = simulate(scenario, duration_s, seed=seed, config=config)
-    summary = write_recording(out, recording, storage=storage)
+    summary = write_recording(out, recording, storage=storage, barometer=barometer)
     print(describe_recording(summary, recording))
     return 0
 

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.barometer import BarometerTrack
+from deep_speed_ins.barometer import DEFAULT_LAG_S, BarometerTrack
 from deep_speed_ins.data.velocity_labels import window_velocity_labels_covered
 from deep_speed_ins.errors import ConfigError, DataError
 from deep_speed_ins.imu.config import ImuStreamConfig
@@ -494,19 +494,22 @@ def check_accel_convention(
     )
 
 
-def barometer_window_speeds(pressure_t_ns: I64, pressure_pa: F64, t_end_ns: I64, window_ns: int) -> F32:
+def barometer_window_speeds(
+    pressure_t_ns: I64, pressure_pa: F64, t_end_ns: I64, window_ns: int, *, lag_s: float = DEFAULT_LAG_S
+) -> F64:
     """The barometric vertical speed of the windows ending at ``t_end_ns`` ``(B,)`` (NaN where the
-    samples do not cover one), from the whole recording's pressure (a track that keeps it all)."""
+    samples do not cover one), from the whole recording's pressure (a track that keeps it all; its
+    readings are held causally, so each window gets what a live track has when the window ends)."""
 
     if pressure_t_ns.ndim != 1 or pressure_pa.shape != pressure_t_ns.shape:
         raise DataError(
             f"pressure needs times (j,) and values (j,), got {pressure_t_ns.shape}, {pressure_pa.shape}"
         )
     span_s = float(pressure_t_ns[-1] - pressure_t_ns[0]) / NS_PER_S if pressure_t_ns.size else 0.0
-    track = BarometerTrack(keep_s=span_s + 10.0)
+    track = BarometerTrack(lag_s=lag_s, keep_s=span_s + 10.0)
     for t, p in zip(pressure_t_ns.tolist(), pressure_pa.tolist(), strict=True):
         track.push(t, p)
-    out = np.full(t_end_ns.shape, np.nan, dtype=np.float32)
+    out = np.full(t_end_ns.shape, np.nan, dtype=np.float64)
     for i, t in enumerate(t_end_ns.tolist()):
         vz = track.vertical_speed_mps(t - window_ns, t)
         if vz is not None:
@@ -595,7 +598,9 @@ def windows_from_arrays(
         velocity = np.ascontiguousarray(v[keep].astype(np.float32))
     barometer: F32 | None = None
     if pressure is not None:
-        barometer = barometer_window_speeds(pressure[0], pressure[1], t_end_ns[keep], cfg.window_ns)
+        barometer = barometer_window_speeds(pressure[0], pressure[1], t_end_ns[keep], cfg.window_ns).astype(
+            np.float32
+        )
     mid_s = (t_end_ns - cfg.window_ns // 2).astype(np.float64) / NS_PER_S
     modes = _modes_at(mid_s, labels)
     b = int(keep.sum())

@@ -363,9 +363,14 @@ def mode_intervals(
 
 
 def load_simulation(
-    recording: Any, *, config: WindowingConfig | None = None, name: str | None = None
+    recording: Any,
+    *,
+    config: WindowingConfig | None = None,
+    name: str | None = None,
+    pressure: tuple[I64, F64] | None = None,
 ) -> WindowSet:
-    """Windows and labels of a :class:`deep_speed_ins.sim.simulator.SimRecording` (ENU, z up)."""
+    """Windows and labels of a :class:`deep_speed_ins.sim.simulator.SimRecording` (ENU, z up);
+    ``pressure`` (e.g. its ``barometer()``) gives the windows their barometric vertical speed."""
     from deep_speed_ins.sim.simulator import MODE_NAMES  # noqa: PLC0415
 
     return windows_from_arrays(
@@ -384,6 +389,7 @@ def load_simulation(
         ground_truth="simulator",
         device_orientation=(recording.truth_t_ns, recording.orientation_wxyz),
         velocity_label={"method": "simulator truth"},
+        pressure=pressure,
     )
 
 

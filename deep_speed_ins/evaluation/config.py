@@ -66,6 +66,9 @@ class EvalConfig:
     multiplied by it where they enter the filter and the smoother (dead reckoning, the start alignment
     and the path experiments; the speed metrics keep the model's variances): a study knob, 1
     reproduces the nodes;
+    ``use_barometer``: correct the CNN speeds of climbing windows with the recording's pressure, as
+    ``speed_node`` does (the model file's correction; with ``--cross-validate`` one fitted per fold on
+    the other folds' out-of-fold predictions);
     ``ground_truth``: ``arkit`` or ``pose`` (ADVIO); ground truth within ``jump_margin_s`` of a step
     faster than ``max_step_speed_mps`` (or across a gap > ``max_truth_gap_s``) is not used.
     """
@@ -86,10 +89,11 @@ class EvalConfig:
     max_step_speed_mps: float = 4.0
     jump_margin_s: float = 1.0
     still_speed_mps: float = 0.1
+    use_barometer: bool = True
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            if f.name in ("ground_truth", "max_path_s"):
+            if f.name in ("ground_truth", "max_path_s", "use_barometer"):
                 continue
             _positive(f.name, getattr(self, f.name))
         if self.max_path_s is not None:

@@ -78,7 +78,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from deep_speed_ins.data.datasets import window_speed_labels
+from deep_speed_ins.data.datasets import barometer_window_speeds, window_speed_labels
 from deep_speed_ins.ekf.config import EkfConfig, SpeedMode
 from deep_speed_ins.ekf.records import SpeedMeasurement, VelocityMeasurement
 from deep_speed_ins.errors import ConfigError, DataError
@@ -109,6 +109,7 @@ from deep_speed_ins.metrics import (
 from deep_speed_ins.pipeline.config import ekf_config_for_stream
 from deep_speed_ins.pipeline.odometry import OdometryPipeline
 from deep_speed_ins.pipeline.speed import SpeedPipeline
+from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS, NS_PER_S
 
 __all__ = [
@@ -184,14 +185,19 @@ def speed_metrics(
     return out
 
 
-def _cnn_measurements(rec: Recording, model: Any, config: EvalConfig) -> list[SpeedMeasurement]:
+def _cnn_measurements(
+    rec: Recording, model: Any, config: EvalConfig, barometer: BarometerCorrection | None = None
+) -> tuple[list[SpeedMeasurement], dict[str, int]]:
     """Speed measurements of every window the stream emitted, from the speed chain ``speed_node`` and
     ``replay`` run (:meth:`~deep_speed_ins.pipeline.speed.SpeedPipeline.predict`: the same model call,
     the same refusal of windows whose gravity is far off, the same drop of non-finite outputs), all
-    windows in one batch."""
+    windows in one batch; with ``barometer`` and the recording's pressure, the windows it shows climbing
+    corrected as ``speed_node`` corrects them (each window's vertical speed from the readings held when
+    it ends). Returns the speeds and ``{"windows_with_barometer", "speeds_barometer_corrected"}``."""
+    counts = {"windows_with_barometer": 0, "speeds_barometer_corrected": 0}
     n = rec.window_data.shape[0]
     if n == 0:
-        return []
+        return [], counts
     stream = ImuStreamConfig(rate_hz=float(model.rate_hz), window_s=float(model.window_s), hop_s=config.hop_s)
     pipeline = SpeedPipeline(stream, model, max_batch=n)
     window_ns = stream.window_ns
@@ -199,7 +205,19 @@ def _cnn_measurements(rec: Recording, model: Any, config: EvalConfig) -> list[Sp
         ImuWindow(int(t) - window_ns, int(t), rec.window_data[i])
         for i, t in enumerate(rec.window_end_ns.tolist())
     ]
-    return pipeline.predict(windows)
+    speeds = pipeline.predict(windows)
+    if barometer is None or rec.pressure is None or not speeds:
+        return speeds, counts
+    ends = np.array([m.t_end_ns for m in speeds], dtype=np.int64)
+    vz = barometer_window_speeds(rec.pressure[0], rec.pressure[1], ends, window_ns, lag_s=barometer.lag_s)
+    out = []
+    for m, v in zip(speeds, vz.tolist(), strict=True):
+        covered = math.isfinite(v)
+        counts["windows_with_barometer"] += int(covered)
+        corrected = barometer.apply(m, v if covered else None)
+        counts["speeds_barometer_corrected"] += int(corrected is not m)
+        out.append(corrected)
+    return out, counts
 
 
 def scale_speed_variances(speeds: Sequence[SpeedMeasurement], scale: float) -> list[SpeedMeasurement]:
@@ -548,8 +566,10 @@ def evaluate_recording(
     path_speeds: dict[str, Sequence[SpeedMeasurement]] | None = None,
     plot: Callable[[Recording, dict[str, Any]], None] | None = None,
     log: Log | None = None,
+    barometer: BarometerCorrection | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Every experiment on one recording with ``model``; returns its report entry and the arrays the
+    """Every experiment on one recording with ``model`` (and ``barometer``, the correction its speeds
+    get where the recording has pressure); returns its report entry and the arrays the
     pooled numbers and plots need (``speed_pred``, ``speed_true``, ``speed_var``, ``modes``,
     ``path_sq_err`` {mode: (sum of squared errors, count)}, ``path_err`` {mode: 2 Hz errors}).
 
@@ -560,7 +580,7 @@ def evaluate_recording(
     """
     window_s = float(model.window_s)
     t_start = time.perf_counter()
-    speeds = _cnn_measurements(rec, model, config)
+    speeds, barometer_counts = _cnn_measurements(rec, model, config, barometer)
     ws = rec.labelled
     k = np.searchsorted(rec.window_end_ns, ws.t_end_ns)
     if np.any(k >= rec.window_end_ns.size) or np.any(
@@ -626,6 +646,11 @@ def evaluate_recording(
         "duration_s": rec.duration_s,
         "distance_m": dr.distance_m,
         "speed": speed,
+        "barometer": {
+            "correction": barometer is not None,
+            "has_pressure": rec.pressure is not None,
+            **barometer_counts,
+        },
         "path_rmse_m": {m: paths[m].rmse_m for m in modes},
         "path_failures": {m: p.failure for m, p in paths.items() if p.failure is not None},
         "path": {

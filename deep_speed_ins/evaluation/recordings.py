@@ -64,7 +64,9 @@ class Recording:
     :class:`ImuStream`); ``window_data`` ``(m, N, 6)`` float32 and ``window_end_ns`` ``(m,)``: every
     window the stream emitted at hop ``hop_s`` (what the node would send to the model);
     ``labelled``: the screened, labelled subset as a :class:`WindowSet`; ``truth_t_ns`` ``(k,)``,
-    ``truth_position_m`` ``(k, 3)`` ENU z up; ``labels``: motion modes ``(start_s, end_s, mode)``.
+    ``truth_position_m`` ``(k, 3)`` ENU z up; ``labels``: motion modes ``(start_s, end_s, mode)``;
+    ``pressure``: the barometer's ``(t_ns (j,), pressure_pa (j,))`` when the recording has one (then
+    ``labelled`` carries ``barometer_vertical_mps``).
     """
 
     name: str
@@ -79,6 +81,7 @@ class Recording:
     truth_t_ns: I64
     truth_position_m: F64
     labels: tuple[tuple[float, float, str], ...] = ()
+    pressure: tuple[I64, F64] | None = None
 
     @property
     def duration_s(self) -> float:
@@ -123,9 +126,11 @@ def recording_from_arrays(
     merged: bool = False,
     source: str = "arrays",
     ground_truth: str = "arrays",
+    pressure: tuple[I64, F64] | None = None,
 ) -> Recording:
     """A :class:`Recording` from raw arrays: gyro ``(n,)``/``(n, 3)``, accel ``(m,)``/``(m, 3)``
-    (``merged``: the same instants), ground truth ``(k,)``/``(k, 3)`` in ENU z up, modes in seconds."""
+    (``merged``: the same instants), ground truth ``(k,)``/``(k, 3)`` in ENU z up, modes in seconds,
+    ``pressure`` ``(t_ns (j,), Pa (j,))``."""
     cfg = config or EvalConfig()
     windowing = cfg.windowing()
     labelled = windows_from_arrays(
@@ -142,6 +147,7 @@ def recording_from_arrays(
         merged=merged,
         source=source,
         ground_truth=ground_truth,
+        pressure=pressure,
     )
     t, g, a, windows, ends = _grid(windowing, gyro_t_ns, gyro_rad_s, accel_t_ns, accel_mps2, merged=merged)
     return Recording(
@@ -157,6 +163,7 @@ def recording_from_arrays(
         truth_t_ns=np.ascontiguousarray(truth_t_ns, dtype=np.int64),
         truth_position_m=np.ascontiguousarray(truth_position_m, dtype=np.float64),
         labels=tuple(labels),
+        pressure=pressure,
     )
 
 
@@ -200,10 +207,15 @@ def load_recording(
     cfg = config or EvalConfig()
     root = Path(path)
     if _is_bag(root):
-        from deep_speed_ins.bags.reader import read_imu, read_odometry  # noqa: PLC0415 (rosbags is heavy)
+        from deep_speed_ins.bags.reader import (  # noqa: PLC0415 (rosbags is heavy)
+            read_imu,
+            read_odometry,
+            read_pressure,
+        )
 
         imu = read_imu(root, imu_topic)
         odom = read_odometry(root, pose_topic)
+        pressure = read_pressure(root)
         if imu.t_ns.size < 2 or odom.t_ns.size < 2:
             raise DataError(f"{root}: needs >= 2 IMU and ground-truth messages")
         oi = np.argsort(imu.t_ns, kind="stable")
@@ -220,6 +232,7 @@ def load_recording(
             merged=True,
             source="bag",
             ground_truth=f"bag:{pose_topic}",
+            pressure=pressure,
         )
     if not (root / "iphone").is_dir():
         raise DataError(f"{root} is neither an ADVIO nor an Aalto sequence folder nor a bag")
@@ -237,6 +250,11 @@ def load_recording(
         merged=raw.merged,
         source=raw.source,
         ground_truth=raw.ground_truth,
+        pressure=(
+            None
+            if raw.pressure_t_ns is None or raw.pressure_pa is None
+            else (raw.pressure_t_ns, raw.pressure_pa)
+        ),
     )
     # Velocity labels (the training's: device orientation from the gyro-fitted ground-truth attitude),
     # so that fold models with the velocity head can be trained on these windows.

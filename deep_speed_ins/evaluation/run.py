@@ -16,15 +16,17 @@ import numpy as np
 
 from deep_speed_ins import __version__
 from deep_speed_ins.bags.messages import TOPIC_GROUND_TRUTH
-from deep_speed_ins.data.datasets import WindowingConfig, concat_window_sets
+from deep_speed_ins.data.datasets import WindowingConfig, WindowSet, concat_window_sets
+from deep_speed_ins.errors import DataError
 from deep_speed_ins.evaluation.config import EvalConfig
 from deep_speed_ins.evaluation.cross_validation import FoldModel, prepare_fold_models
 from deep_speed_ins.evaluation.experiments import evaluate_recording
 from deep_speed_ins.evaluation.recordings import Recording, discover_inputs, load_recording
 from deep_speed_ins.evaluation.report import REPORT_VERSION, jsonable, pool_results
+from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 from deep_speed_ins.units import CONSTANT_PSEUDO_SPEED_MPS
 
-__all__ = ["run_evaluation"]
+__all__ = ["fold_barometer_corrections", "run_evaluation"]
 
 Log = Callable[[str], None]
 
@@ -33,6 +35,45 @@ Log = Callable[[str], None]
 class _RunState:
     entries: list[dict[str, Any]] = field(default_factory=list)
     arrays: list[dict[str, Any]] = field(default_factory=list)
+
+
+def fold_barometer_corrections(
+    data: WindowSet, fold_models: Sequence[FoldModel], *, log: Log | None = None
+) -> dict[int, BarometerCorrection | None]:
+    """The barometer correction of each fold, fitted on the out-of-fold predictions of the other folds
+    (each window predicted by the fold model that never saw its sequence), as ``train`` fits the shipped
+    one; None for a fold without enough climbing windows, and for every fold when ``data`` has no
+    barometer or the models give no horizontal/vertical parts."""
+    from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415
+
+    out: dict[int, BarometerCorrection | None] = {fm.index: None for fm in fold_models}
+    vz = data.barometer_vertical_mps
+    if vz is None or not np.isfinite(vz).any():
+        return out
+    pred = np.full((len(data), 3), np.nan)
+    fold = np.full(len(data), -1, dtype=np.int64)
+    for fm in fold_models:
+        test = np.flatnonzero(np.isin(data.sequence, fm.test_sequences))
+        if test.size == 0:
+            continue
+        p = SpeedEstimator.load(fm.path).predict(data.windows[test])
+        if p.horizontal_mps is None or p.vertical_mps is None:
+            return out
+        pred[test] = np.stack([p.speed_mps, p.horizontal_mps, p.vertical_mps], axis=1)
+        fold[test] = fm.index
+    truth = np.stack([data.speed_mps, data.horizontal_mps, data.vertical_mps], axis=1).astype(np.float64)
+    for fm in fold_models:
+        others = (fold >= 0) & (fold != fm.index)
+        try:
+            correction = BarometerCorrection.fit(pred[others], vz[others].astype(np.float64), truth[others])
+        except DataError as why:
+            if log:
+                log(f"fold {fm.index + 1}: no barometer correction ({why})")
+            continue
+        out[fm.index] = correction
+        if log:
+            log(f"fold {fm.index + 1}: barometer correction fitted on {correction.n_fitted} climbing windows")
+    return out
 
 
 def run_evaluation(
@@ -70,8 +111,10 @@ def run_evaluation(
         "weights_sha256": shipped_meta.get("weights_sha256"),
         "training_sequences": list(shipped_meta.get("training", {}).get("data", {}).get("sequences") or []),
         "folds": [],
+        "barometer_corrections": {},
     }
     fold_of: dict[str, FoldModel] = {}
+    fold_barometer: dict[int, BarometerCorrection | None] = {}
     if cross_validate:
         from deep_speed_ins.speed.training import TrainConfig  # noqa: PLC0415
 
@@ -92,11 +135,16 @@ def run_evaluation(
         fold_models = prepare_fold_models(
             data, folds, train_config, windowing, fold_cache_dir, ground_truth=config.ground_truth, log=log
         )
+        if config.use_barometer:
+            fold_barometer = fold_barometer_corrections(data, fold_models, log=log)
         del data
         for fm in fold_models:
             for name in fm.test_sequences:
                 fold_of[name] = fm
         model_block["folds"] = [fm.as_dict() for fm in fold_models]
+        model_block["barometer_corrections"] = {
+            str(k): None if c is None else c.as_dict() for k, c in fold_barometer.items()
+        }
         model_block["train_config"] = {k: v for k, v in asdict(train_config).items() if k != "progress"}
     wanted = list(plot_sequences) if plot_sequences is not None else [p.name for p in paths[:2]]
     plotter: Callable[[Recording, dict[str, Any]], None] | None = None
@@ -116,11 +164,13 @@ def run_evaluation(
     cache: dict[Path, Any] = {}
     for p in paths:
         rec = load_recording(p, config, imu_topic=imu_topic, pose_topic=pose_topic)
+        fold_correction: BarometerCorrection | None = None
         if cross_validate:
             fm = fold_of[rec.name]
             mpath = fm.path
             trained_on = list(fm.train_sequences)
             mean_speed = fm.training_mean_speed_mps
+            fold_correction = fold_barometer.get(fm.index)
         else:
             mpath = file_path
             trained_on = model_block["training_sequences"]
@@ -128,6 +178,9 @@ def run_evaluation(
         if mpath not in cache:
             cache = {mpath: SpeedEstimator.load(mpath)}
         model = cache[mpath]
+        barometer: BarometerCorrection | None = None
+        if config.use_barometer:
+            barometer = fold_correction if cross_validate else model.barometer_correction
         if not math.isfinite(mean_speed):
             meta_mean = model.metadata.get("training", {}).get("training_mean_speed_mps")
             mean_speed = float(meta_mean) if isinstance(meta_mean, (int, float)) else math.nan
@@ -140,7 +193,7 @@ def run_evaluation(
                 float(np.mean(rec.labelled.speed_mps)) if len(rec.labelled) else CONSTANT_PSEUDO_SPEED_MPS
             )
         entry, arrays = evaluate_recording(
-            rec, model, config, mean_baseline_mps=mean_speed, plot=plotter, log=log
+            rec, model, config, mean_baseline_mps=mean_speed, plot=plotter, log=log, barometer=barometer
         )
         entry["speed"]["mean_baseline_source"] = mean_source
         entry["model_path"] = str(mpath)

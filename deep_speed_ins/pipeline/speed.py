@@ -142,8 +142,8 @@ class SpeedPipeline(BodyFrameInput):
     finite: dropped), ``velocities_out`` (speeds carrying a velocity), ``velocities_invalid`` (a
     velocity not finite or its covariance not positive definite: dropped, its speed kept),
     ``pressure_in`` / ``pressure_rejected`` (samples the barometer track took / refused: non-finite, outside
-    30-110 kPa, stamps not increasing), ``speeds_barometer_corrected``, and the stream's counters
-    prefixed ``stream_``.
+    30-110 kPa, stamps not increasing), ``pressure_time_resets`` (the track started afresh after a clock
+    jump back), ``speeds_barometer_corrected``, and the stream's counters prefixed ``stream_``.
     """
 
     def __init__(
@@ -193,6 +193,7 @@ class SpeedPipeline(BodyFrameInput):
                 "velocities_invalid",
                 "pressure_in",
                 "pressure_rejected",
+                "pressure_time_resets",
                 "speeds_barometer_corrected",
             ),
             0,
@@ -218,7 +219,12 @@ class SpeedPipeline(BodyFrameInput):
 
     def push_pressure(self, t_ns: int, pressure_pa: float) -> bool:
         """Offer one barometer sample (Pa); False, and counted, when the track refuses it. Call it from
-        the thread that pushes the IMU and takes the windows."""
+        the thread that pushes the IMU and takes the windows. A stamp further back than the stream's
+        clock-reset jump (a looped bag) starts the track afresh (``pressure_time_resets``)."""
+        newest = self._track.newest_ns
+        if newest is not None and int(t_ns) < newest - self._stream.config.backward_jump_reset_ns:
+            self._track = BarometerTrack(lag_s=self._track.lag_ns / 1e9)
+            self._counts["pressure_time_resets"] += 1
         taken = self._track.push(t_ns, pressure_pa)
         self._counts["pressure_in" if taken else "pressure_rejected"] += 1
         return taken

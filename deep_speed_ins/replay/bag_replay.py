@@ -72,11 +72,12 @@ from deep_speed_ins.bags.codec import (
     decode_gyro_batch,
     decode_imu_batch,
     decode_odometry_batch,
+    decode_pressure_batch,
     encode_odometry_batch,
     encode_speed_batch,
     encode_velocity_batch,
 )
-from deep_speed_ins.bags.messages import MSGTYPE_ODOMETRY, MSGTYPE_SPEED, typestore
+from deep_speed_ins.bags.messages import MSGTYPE_FLUID_PRESSURE, MSGTYPE_ODOMETRY, MSGTYPE_SPEED, typestore
 from deep_speed_ins.bags.stream import BagStream, RawBatch
 from deep_speed_ins.bags.writer import BagWriter, bag_files
 from deep_speed_ins.ekf.config import SpeedMode
@@ -169,9 +170,11 @@ class _Replayer:
         topics: ImuTopics,
         predictor: SpeedPredictor | None,
         given: Sequence[SpeedMeasurement] | None = None,
+        pressure_topic: str | None = None,
     ) -> None:
         self.options = options
         self.topics = topics
+        self.pressure_topic = pressure_topic
         stream = options.stream
         ekf = options.ekf_config
         rpy = options.device_to_body_rpy_rad
@@ -182,9 +185,16 @@ class _Replayer:
             publish_rate_hz=options.publish_rate_hz,
             device_to_body_rpy_rad=rpy,
         )
+        barometer = getattr(predictor, "barometer_correction", None) if pressure_topic else None
         self.speed = (
-            None if predictor is None else SpeedPipeline(stream, predictor, device_to_body_rpy_rad=rpy)
+            None
+            if predictor is None
+            else SpeedPipeline(stream, predictor, device_to_body_rpy_rad=rpy, barometer_correction=barometer)
         )
+        # The chunk's pressure messages not yet pushed: chunk positions (log order), stamps, pascals.
+        self.pressure_rows: IntArray = np.zeros(0, dtype=np.int64)
+        self.pressure_t_ns: IntArray = np.zeros(0, dtype=np.int64)
+        self.pressure_pa: FloatArray = np.zeros(0)
         self.given = None if given is None else sorted(given, key=lambda m: m.t_end_ns)
         self.given_ends = [] if self.given is None else [m.t_end_ns for m in self.given]
         self.given_next = 0
@@ -199,9 +209,10 @@ class _Replayer:
         self.undecodable: dict[str, int] = {}
         self.imu_messages = 0
 
-    def decode(self, chunk: RawBatch) -> tuple[IntArray, IntArray, FloatArray]:
+    def decode(self, chunk: RawBatch) -> tuple[IntArray, IntArray, FloatArray, IntArray]:
         """IMU messages of a chunk in log order: kind (m,), header stamp (m,), values (m, 6) (split
-        topics fill columns 0:3). Undecodable messages are dropped and counted per topic."""
+        topics fill columns 0:3), position in the chunk (m,). Undecodable messages are dropped and
+        counted per topic."""
         tp = self.topics
         groups: dict[str, IntArray] = {}
         for name in tp.names:
@@ -239,7 +250,38 @@ class _Replayer:
             n += k
         position[order[:n]] = np.arange(n)
         log_order = position[position >= 0]
-        return kinds[log_order], stamps[log_order], values[log_order]
+        return kinds[log_order], stamps[log_order], values[log_order], np.sort(order[:n])
+
+    def take_pressure(self, chunk: RawBatch) -> None:
+        """Decode the chunk's pressure messages (when the speed chain corrects with a barometer); they
+        are pushed in log order among the IMU messages (:meth:`_run_once`, :meth:`finish_chunk`)."""
+        if self.pressure_topic is None or self.speed is None:
+            return
+        rows = chunk.rows_of(self.pressure_topic)
+        if rows.shape[0] == 0:
+            return
+        decoded = decode_pressure_batch(chunk.raws(rows))
+        if decoded.undecodable:
+            topic = self.pressure_topic
+            self.undecodable[topic] = self.undecodable.get(topic, 0) + decoded.undecodable
+        self.pressure_rows = np.asarray(rows, dtype=np.int64)[decoded.rows]
+        self.pressure_t_ns = decoded.t_ns
+        self.pressure_pa = decoded.values[:, 0]
+
+    def _push_pressure_before(self, position: int) -> None:
+        """Push the chunk's pressure messages logged before chunk position ``position``."""
+        k = int(np.searchsorted(self.pressure_rows, position))
+        if k == 0 or self.speed is None:
+            return
+        for t, p in zip(self.pressure_t_ns[:k].tolist(), self.pressure_pa[:k].tolist(), strict=True):
+            self.speed.push_pressure(t, p)
+        self.pressure_rows = self.pressure_rows[k:]
+        self.pressure_t_ns = self.pressure_t_ns[k:]
+        self.pressure_pa = self.pressure_pa[k:]
+
+    def finish_chunk(self) -> None:
+        """Push the pressure logged after the chunk's last IMU message (before the next chunk's IMU)."""
+        self._push_pressure_before(2**62)
 
     def measure_truth(self, chunk: RawBatch, topic: str, truth: PathLength) -> None:
         """Add the chunk's ground-truth positions (``nav_msgs/Odometry`` on ``topic``) to ``truth``;
@@ -296,14 +338,16 @@ class _Replayer:
             p.push_gyro_batch(stamps[gyro], values[gyro, 0:3])
             p.push_accel_batch(stamps[accel], values[accel, 0:3])
 
-    def run_segment(self, kinds: IntArray, stamps: IntArray, values: FloatArray, out: _Collector) -> None:
+    def run_segment(
+        self, kinds: IntArray, stamps: IntArray, values: FloatArray, rows: IntArray, out: _Collector
+    ) -> None:
         """Push one epoch-consistent run of IMU messages, then process both chains, in slices of at most
         ``slice_ns`` of stamps (split topics: so that neither stream lags the other) or
         ``hold_slice_ns`` (one topic: so that the speeds held for the slice fit the hold queue)."""
         limit_ns = self.slice_ns if self.topics.split else self.hold_slice_ns
         m = stamps.shape[0]
         if not self.topics.split and (m == 0 or int(stamps[-1]) - int(stamps[0]) < limit_ns):
-            self._run_once(kinds, stamps, values, out)
+            self._run_once(kinds, stamps, values, rows, out)
             return
         start = 0
         while start < m:
@@ -311,7 +355,7 @@ class _Replayer:
             stop = start + 1
             while stop < m and 0 <= int(stamps[stop]) - base < limit_ns:
                 stop += 1
-            self._run_once(kinds[start:stop], stamps[start:stop], values[start:stop], out)
+            self._run_once(kinds[start:stop], stamps[start:stop], values[start:stop], rows[start:stop], out)
             start = stop
 
     def _given_until(self, newest_ns: int) -> list[SpeedMeasurement]:
@@ -322,7 +366,11 @@ class _Replayer:
         self.given_next = stop
         return taken
 
-    def _run_once(self, kinds: IntArray, stamps: IntArray, values: FloatArray, out: _Collector) -> None:
+    def _run_once(
+        self, kinds: IntArray, stamps: IntArray, values: FloatArray, rows: IntArray, out: _Collector
+    ) -> None:
+        if rows.shape[0] and self.pressure_rows.shape[0]:
+            self._push_pressure_before(int(rows[-1]))
         self._push(kinds, stamps, values)
         speeds: list[SpeedMeasurement] = []
         if self.speed is not None:
@@ -426,7 +474,8 @@ def replay_bag(
             "speed_mode velocity needs a model with the velocity head "
             "(models/velocity_cnn_default.safetensors); this one predicts speeds only"
         )
-    replayer = _Replayer(opts, topics, predictor if cnn else None, speeds)
+    pressure_topic = _pressure_topic(opts, types, unconverted, predictor if cnn else None, warnings)
+    replayer = _Replayer(opts, topics, predictor if cnn else None, speeds, pressure_topic)
     messages_in: dict[str, int] = {}
     messages_out: dict[str, int] = {}
     final_p: FloatArray | None = None
@@ -434,6 +483,7 @@ def replay_bag(
     truth = PathLength()
     interrupted = False
     reading = set(topics.names) | set(copied) | ({truth_topic} if truth_topic else set())
+    reading |= {pressure_topic} if pressure_topic else set()
     with BagStream(inp, topics=reading) as bag, BagWriter(outp, opts.storage) as writer:
         bar = _progress_bar(bag.message_count, progress)
         # The loop makes short-lived objects per message (byte views, index entries) and no reference
@@ -447,14 +497,16 @@ def replay_bag(
                 gc.collect(1)
                 for topic, count in chunk.counts().items():
                     messages_in[topic] = messages_in.get(topic, 0) + count
-                kinds, stamps, values = replayer.decode(chunk)
+                kinds, stamps, values, rows = replayer.decode(chunk)
+                replayer.take_pressure(chunk)
                 if truth_topic is not None:
                     replayer.measure_truth(chunk, truth_topic, truth)
                 out.speeds, out.odometry = [], []
                 out.speed_log_offsets, out.odometry_log_offsets = [], []
                 for a, b, log_offset in replayer.segments(stamps):
                     out.log_offset_ns = log_offset
-                    replayer.run_segment(kinds[a:b], stamps[a:b], values[a:b], out)
+                    replayer.run_segment(kinds[a:b], stamps[a:b], values[a:b], rows[a:b], out)
+                replayer.finish_chunk()
                 batches = _output_batches(opts, replayer.frame_id or "imu_link", out)
                 for topic, _, t, _ in batches:
                     messages_out[topic] = messages_out.get(topic, 0) + int(np.asarray(t).shape[0])
@@ -495,6 +547,34 @@ def replay_bag(
         truth_topic=truth_topic,
         truth=truth,
     )
+
+
+def _pressure_topic(
+    opts: ReplayOptions,
+    types: dict[str, str],
+    unconverted: dict[str, str],
+    predictor: SpeedPredictor | None,
+    warnings: list[str],
+) -> str | None:
+    """The ``sensor_msgs/FluidPressure`` topic the speed chain reads: only with ``use_barometer`` and a
+    model that carries a barometer correction; ``opts.pressure_topic`` (which must then exist and hold
+    FluidPressure) or the bag's only FluidPressure topic. A named topic the bag lacks raises BagError."""
+    named = opts.pressure_topic
+    if named is not None and named not in types:
+        raise BagError(f"pressure topic {named} is not in the bag")
+    if named is not None and types[named] != MSGTYPE_FLUID_PRESSURE:
+        raise BagError(f"pressure topic {named} holds {types[named]}, not {MSGTYPE_FLUID_PRESSURE}")
+    if not opts.use_barometer or getattr(predictor, "barometer_correction", None) is None:
+        return None
+    found = [name for name, kind in sorted(types.items()) if kind == MSGTYPE_FLUID_PRESSURE]
+    if named is None and len(found) > 1:
+        warnings.append(f"pressure not used: several FluidPressure topics ({', '.join(found)}); name one")
+        return None
+    topic = named if named is not None else (found[0] if found else None)
+    if topic is not None and topic in unconverted:
+        warnings.append(f"pressure topic {topic}: its ROS 1 messages do not convert; not used")
+        return None
+    return topic
 
 
 def _ground_truth_topic(
@@ -625,6 +705,7 @@ def _summary(
             rejected[f"speed {reason}"] = value
     rejected["speed dropped stale"] = counters["speeds_dropped_stale"]
     rejected["speed dropped overflow"] = counters["speeds_dropped_overflow"]
+    rejected["pressure refused"] = counters.get("speed_pipeline_pressure_rejected", 0)
     rejected = {k: v for k, v in rejected.items() if v}
     units = odo.stream.units.problems()
     warnings.extend(f.message for f in units)

@@ -33,7 +33,9 @@ class ReplayOptions:
     shipped default model (``speed_mode`` cnn only). ``chunk_messages``: messages read and processed at
     a time (memory is proportional to it, not to the bag). ``ground_truth_topic``: the input's
     ``nav_msgs/Odometry`` ground truth (the topic ``evaluate`` reads, ``--pose-topic``), whose path length
-    the summary reports when the bag has it; None: not looked for.
+    the summary reports when the bag has it; None: not looked for. ``use_barometer``: with a model that
+    carries a barometer correction, the speed chain takes the bag's ``sensor_msgs/FluidPressure`` on
+    ``pressure_topic`` (None: the bag's only FluidPressure topic, if it has one), as ``speed_node`` does.
     """
 
     speed_mode: str = "cnn"
@@ -56,6 +58,8 @@ class ReplayOptions:
     ground_truth_topic: str | None = TOPIC_GROUND_TRUTH
     chunk_messages: int = 4096
     num_threads: int = 1
+    use_barometer: bool = True
+    pressure_topic: str | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -79,9 +83,16 @@ class ReplayOptions:
             raise ConfigError("give either imu_topic or accel_topic and gyro_topic, not both")
         if (self.accel_topic is None) != (self.gyro_topic is None):
             raise ConfigError("split input needs both accel_topic and gyro_topic")
-        for name in ("odom_frame_id", "base_frame_id", "speed_topic", "odom_topic", "ground_truth_topic"):
+        for name in (
+            "odom_frame_id",
+            "base_frame_id",
+            "speed_topic",
+            "odom_topic",
+            "ground_truth_topic",
+            "pressure_topic",
+        ):
             value = getattr(self, name)
-            if name == "ground_truth_topic" and value is None:
+            if name in ("ground_truth_topic", "pressure_topic") and value is None:
                 continue
             if not isinstance(value, str) or not value or " " in value:
                 raise ConfigError(f"{name} must be a non-empty name without spaces, got {value!r}")
@@ -93,6 +104,8 @@ class ReplayOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{name} must be an int >= 1, got {value!r}")
+        if not isinstance(self.use_barometer, bool):
+            raise ConfigError(f"use_barometer must be true or false, got {self.use_barometer!r}")
         rpy = tuple(float(a) for a in self.device_to_body_rpy_rad)
         if len(rpy) != 3 or not all(math.isfinite(a) for a in rpy):
             raise ConfigError(f"device_to_body_rpy_rad must be three finite angles, got {rpy!r}")
@@ -145,9 +158,10 @@ def options_from_parameters(values: Mapping[str, Any], **overrides: Any) -> Repl
     """:class:`ReplayOptions` from node parameter values (names as in ``nodes/parameters.py``).
 
     Stream fields (``max_stream_lag_s`` 0 = None), filter fields, ``speed_timeout_s``,
-    ``publish_rate_hz``, ``odom_frame_id``, ``base_frame_id``, ``device_to_body_rpy_rad`` and
-    ``model_path`` are used; other node parameters (topics, queue depths, diagnostics) do not apply
-    offline and are ignored. ``overrides`` are :class:`ReplayOptions` fields and win.
+    ``publish_rate_hz``, ``odom_frame_id``, ``base_frame_id``, ``device_to_body_rpy_rad``,
+    ``use_barometer`` and ``model_path`` are used; other node parameters (topics, queue depths,
+    diagnostics) do not apply offline and are ignored. ``overrides`` are :class:`ReplayOptions` fields
+    and win.
     """
     stream_names = {f.name for f in fields(ImuStreamConfig)}
     ekf_names = {f.name for f in fields(EkfConfig)} - {*EKF_DERIVED_FIELDS, "speed_mode"}
@@ -162,7 +176,7 @@ def options_from_parameters(values: Mapping[str, Any], **overrides: Any) -> Repl
     except (TypeError, ValueError) as err:
         raise ConfigError(f"invalid parameters: {' '.join(str(err).split())}") from err
     kw: dict[str, Any] = {"stream": stream, "ekf": ekf, "speed_mode": speed_mode}
-    for name in ("speed_timeout_s", "publish_rate_hz", "odom_frame_id", "base_frame_id"):
+    for name in ("speed_timeout_s", "publish_rate_hz", "odom_frame_id", "base_frame_id", "use_barometer"):
         if name in values:
             kw[name] = values[name]
     if "device_to_body_rpy_rad" in values:

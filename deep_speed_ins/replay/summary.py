@@ -115,6 +115,11 @@ class ReplaySummary:
             f"Messages in: {ins}. Out: {outs}.",
             f"Rejected: {rejected}.",
         ]
+        if self.counters.get("speed_pipeline_pressure_in"):
+            lines.append(
+                f"Barometer: {self.counters['speed_pipeline_pressure_in']} pressure readings; "
+                f"{self.counters.get('speed_pipeline_speeds_barometer_corrected', 0)} speeds corrected."
+            )
         lines.extend(f"Warning: {w}" for w in self.warnings)
         if self.damage:
             lines.append(f"Stopped: {self.damage}")

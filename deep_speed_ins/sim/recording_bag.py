@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch
+from deep_speed_ins.bags.codec import encode_imu_batch, encode_odometry_batch, encode_pressure_batch
 from deep_speed_ins.bags.messages import (
+    MSGTYPE_FLUID_PRESSURE,
     MSGTYPE_IMU,
     MSGTYPE_ODOMETRY,
     TOPIC_GROUND_TRUTH,
     TOPIC_IMU,
+    TOPIC_PRESSURE,
     stamps_ns,
 )
 from deep_speed_ins.bags.reader import BagSummary, summarize_bag
@@ -27,13 +29,16 @@ def write_recording(
     storage: str = "mcap",
     *,
     ground_truth_every: int = 1,
+    barometer: bool = False,
 ) -> BagSummary:
     """Write a :class:`deep_speed_ins.sim.simulator.SimRecording` to a new bag and summarise it.
 
     ``/imu``: the measured samples (header stamp = ``imu_t_ns``, frame ``imu_link``, covariance diagonal
     = the white-noise variance of the noise model). ``/ground_truth/odom``: every
     ``ground_truth_every``-th truth sample, pose in ``odom`` (the ENU navigation frame), twist in the
-    device frame ``imu_link``, covariances zero.
+    device frame ``imu_link``, covariances zero. With ``barometer``, ``/pressure``
+    (``sensor_msgs/FluidPressure``, Pa, frame ``barometer``): :meth:`SimRecording.barometer`'s 1 Hz
+    readings, the variance its 0.5 Pa noise.
     """
     if not isinstance(ground_truth_every, int) or ground_truth_every < 1:
         raise BagError(f"ground_truth_every must be a positive int, got {ground_truth_every!r}")
@@ -62,11 +67,15 @@ def write_recording(
         frame_id="odom",
         child_frame_id="imu_link",
     )
-    with BagWriter(path, storage) as writer:
-        writer.write_raw(
-            [
-                (TOPIC_IMU, MSGTYPE_IMU, stamps_ns("write_recording", rec.imu_t_ns), imu),
-                (TOPIC_GROUND_TRUTH, MSGTYPE_ODOMETRY, truth_t, truth),
-            ]
+    batches = [
+        (TOPIC_IMU, MSGTYPE_IMU, stamps_ns("write_recording", rec.imu_t_ns), imu),
+        (TOPIC_GROUND_TRUTH, MSGTYPE_ODOMETRY, truth_t, truth),
+    ]
+    if barometer:
+        t_p, pa = rec.barometer()
+        batches.append(
+            (TOPIC_PRESSURE, MSGTYPE_FLUID_PRESSURE, t_p, encode_pressure_batch(t_p, pa, variance_pa2=0.25))
         )
+    with BagWriter(path, storage) as writer:
+        writer.write_raw(batches)
     return summarize_bag(path)

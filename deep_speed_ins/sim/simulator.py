@@ -430,13 +430,14 @@ class SimRecording:
         self, *, rate_hz: float = 1.0, noise_pa: float = 0.5, reference_pa: float = 101_325.0
     ) -> tuple[IntArray, FloatArray]:
         """A phone barometer's readings of this walk: ``(t_ns (j,), pressure_pa (j,))`` every
-        ``1 / rate_hz`` from the first truth instant, the standard atmosphere's pressure at the true
-        altitude (``reference_pa`` at the start) plus white noise ``noise_pa`` (0.5 Pa: 4 cm) rounded to
-        0.1 Pa, as ADVIO's iPhone stores it; the noise is drawn from the recording's seed."""
+        ``1 / rate_hz`` from 3 ms after the first truth instant (off the IMU's grid, as a separate
+        sensor's clock is), the standard atmosphere's pressure at the true altitude (``reference_pa`` at
+        the start) plus white noise ``noise_pa`` (0.5 Pa: 4 cm) rounded to 0.1 Pa, as ADVIO's iPhone
+        stores it; the noise is drawn from the recording's seed."""
         if not (math.isfinite(rate_hz) and rate_hz > 0.0 and math.isfinite(noise_pa) and noise_pa >= 0.0):
             raise ConfigError(f"barometer: rate_hz > 0 and noise_pa >= 0 needed, got {rate_hz}, {noise_pa}")
         step = round(NS_PER_S / rate_hz)
-        t = np.arange(int(self.truth_t_ns[0]), int(self.truth_t_ns[-1]) + 1, step, dtype=np.int64)
+        t = np.arange(int(self.truth_t_ns[0]) + 3_000_000, int(self.truth_t_ns[-1]) + 1, step, dtype=np.int64)
         z = np.interp(t.astype(np.float64), self.truth_t_ns.astype(np.float64), self.position_m[:, 2])
         rng = np.random.default_rng([self.seed, 0xBA0])
         pressure = reference_pa * (1.0 - (z - z[0]) / 44_330.0) ** 5.255 + noise_pa * rng.standard_normal(
