@@ -520,17 +520,23 @@ def _discussion(report: dict[str, Any]) -> list[str]:
                 else "the gate is not what limits the CNN path."
             )
         )
-    hard = [by_mode[m]["coverage_1sigma"] for m in ("stairs", "escalator", "elevator") if m in by_mode]
+    # Modes whose 1-sigma coverage is below 60 %: the speeds applied there are overconfident.
+    over = {
+        m: by_mode[m]["coverage_1sigma"]
+        for m in ("stairs", "escalator", "elevator", "standing", "walking")
+        if m in by_mode and by_mode[m]["coverage_1sigma"] < 0.60
+    }
+    named = ", ".join(f"{m} {_f(100 * c, '.0f')} %" for m, c in over.items())
     out += [
         "  Likely causes (not isolated here), for the filter's owner: the CNN variances are calibrated",
-        f"  on average ({_f(100 * pooled['coverage_1sigma'], '.0f')} % within 1 sigma) but overconfident"
+        f"  on average ({_f(100 * pooled['coverage_1sigma'], '.0f')} % within 1 sigma)"
         + (
-            f" on stairs, escalators and the elevator ({_f(100 * min(hard), '.0f')}-"
-            f"{_f(100 * max(hard), '.0f')} % within 1 sigma)"
-            if hard
-            else ""
+            f" but overconfident where the coverage is below 60 % ({named} within 1 sigma), so wrong"
+            " speeds are applied with weight there"
+            if over
+            else ", in every mode within 60 % or more"
         )
-        + ", so wrong speeds are applied with weight; and ZUPTs fire while standing on an escalator.",
+        + "; and ZUPTs fire while standing on an escalator.",
     ]
     dr = pooled.get("dead_reckoning_final_error_pct_median")
     seqs = report["sequences"]
