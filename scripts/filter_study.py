@@ -38,6 +38,7 @@ def main() -> int:
     ap.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     ap.add_argument("--ekf", default="{}", help="EkfConfig overrides as a JSON object")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--no-barometer", action="store_true", help="cnn speeds without the simulated barometer")
     ap.add_argument("--json", type=Path, required=True)
     ap.add_argument("--markdown", type=Path, default=None)
     args = ap.parse_args()
@@ -48,6 +49,7 @@ def main() -> int:
         speeds=tuple(args.speeds),
         duration_s=args.duration_s,
         ekf=ekf,
+        barometer=not args.no_barometer,
         workers=args.workers,
     )
     start = time.perf_counter()
@@ -60,6 +62,7 @@ def main() -> int:
             "speeds": list(cfg.speeds),
             "duration_s": cfg.duration_s,
             "exact_sigma_mps": cfg.exact_sigma_mps,
+            "barometer": cfg.barometer,
             "ekf_overrides": json.loads(args.ekf),
         },
         "summary": summary,

@@ -555,3 +555,32 @@ def test_replay_reads_the_bags_pressure_as_speed_node_does(tmp_path: Path) -> No
     rec = load_recording(bag)
     assert rec.pressure is not None
     assert rec.pressure[0].tolist() == t_p.tolist()
+
+
+def test_the_consistency_study_gives_its_cnn_speeds_the_simulated_barometer(tmp_path: Path) -> None:
+    """The simulator study runs the chain a phone with a barometer runs: the model's correction on the
+    windows the simulated barometer shows climbing, nothing when there is no pressure."""
+    from deep_speed_ins.evaluation.consistency import _cnn_speeds
+    from deep_speed_ins.evaluation.experiments import barometer_corrected
+    from deep_speed_ins.evaluation.recordings import recording_from_arrays
+    from deep_speed_ins.sim.simulator import simulate
+
+    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    model = str(_model_with_correction(tmp_path / "m.safetensors", corr))
+    sim = simulate("stairs", 30.0, seed=6)
+    grid = recording_from_arrays(
+        "s",
+        sim.imu_t_ns,
+        sim.gyro_rad_s,
+        sim.imu_t_ns,
+        sim.accel_mps2,
+        truth_t_ns=sim.truth_t_ns,
+        truth_position_m=sim.position_m,
+        merged=True,
+    )
+    plain = _cnn_speeds(grid.window_data, grid.window_end_ns, model)
+    with_baro = _cnn_speeds(grid.window_data, grid.window_end_ns, model, pressure=sim.barometer())
+    want, counts = barometer_corrected(plain, sim.barometer(), corr, 2 * S)
+    assert with_baro == want
+    assert counts["speeds_barometer_corrected"] > 10
+    assert sum(a != b for a, b in zip(plain, with_baro, strict=True)) == counts["speeds_barometer_corrected"]

@@ -85,7 +85,9 @@ class StudyConfig:
 
     ``ekf``: the filter configuration (defaults: the node's); ``exact_sigma_mps``: the standard deviation
     given with the exact speeds; ``model_path``: the model of the ``cnn`` and ``cnn_velocity`` sources
-    (None: the shipped ones); ``workers``: processes (None: ``min(2, cpu_count)``).
+    (None: the shipped ones); ``barometer``: the ``cnn`` speeds get the simulated phone barometer
+    (:meth:`SimRecording.barometer`) through the model's barometer correction, as ``speed_node`` on a
+    phone with one; ``workers``: processes (None: ``min(2, cpu_count)``).
     """
 
     scenarios: tuple[str, ...] = SCENARIOS
@@ -96,6 +98,7 @@ class StudyConfig:
     diverged_velocity_error_mps: float = 1.5
     ekf: EkfConfig = field(default_factory=EkfConfig)
     model_path: str | None = None
+    barometer: bool = True
     workers: int | None = None
 
     def __post_init__(self) -> None:
@@ -183,10 +186,16 @@ _MODELS: dict[str, Any] = {}
 
 
 def _cnn_speeds(
-    window_data: NDArray[np.float32], ends: I64, model_path: str | None, velocity: bool = False
+    window_data: NDArray[np.float32],
+    ends: I64,
+    model_path: str | None,
+    velocity: bool = False,
+    pressure: tuple[I64, F64] | None = None,
 ) -> list[SpeedMeasurement]:
     """The model's speeds (``velocity``: the shipped velocity model's, each carrying its window velocity)
-    on the windows the stream emitted."""
+    on the windows the stream emitted; with ``pressure`` and a model that carries a barometer
+    correction, corrected as ``speed_node`` corrects them."""
+    from deep_speed_ins.evaluation.experiments import barometer_corrected  # noqa: PLC0415
     from deep_speed_ins.pipeline.speed import speed_measurements_from_prediction  # noqa: PLC0415
     from deep_speed_ins.speed.inference import SpeedEstimator  # noqa: PLC0415 (the model only for this source)
     from deep_speed_ins.speed.model_file import (  # noqa: PLC0415
@@ -194,15 +203,20 @@ def _cnn_speeds(
         default_velocity_model_path,
     )
 
-    key = "velocity" if velocity else "speed"
-    if key not in _MODELS:  # one model per worker process, loaded on first use
+    key = f"{'velocity' if velocity else 'speed'}:{model_path or ''}"
+    if key not in _MODELS:  # one model per worker process and file, loaded on first use
         default = default_velocity_model_path() if velocity else default_model_path()
         _MODELS[key] = SpeedEstimator.load(model_path or default)
     model = _MODELS[key]
     if window_data.shape[0] == 0:
         return []
     pred = model.predict(window_data)
-    return speed_measurements_from_prediction(ends.tolist(), round(model.window_s * NS_PER_S), pred)
+    window_ns = round(model.window_s * NS_PER_S)
+    speeds = speed_measurements_from_prediction(ends.tolist(), window_ns, pred)
+    correction = model.barometer_correction
+    if pressure is None or correction is None:
+        return speeds
+    return barometer_corrected(speeds, pressure, correction, window_ns)[0]
 
 
 def _nees(e: F64, P: F64) -> F64:
@@ -258,7 +272,8 @@ def run_one(scenario: str, seed: int, speeds: str, config: StudyConfig) -> RunRe
     else:
         keep = grid.window_end_ns > t_init
         velocity = speeds == "cnn_velocity"
-        made = _cnn_speeds(grid.window_data[keep], ends, config.model_path, velocity)
+        pressure = rec.barometer() if config.barometer else None
+        made = _cnn_speeds(grid.window_data[keep], ends, config.model_path, velocity, pressure)
         meas = [m.velocity if velocity and m.velocity is not None else m for m in made]
     for m in meas:
         j = int(np.searchsorted(t, m.t_end_ns, side="right"))

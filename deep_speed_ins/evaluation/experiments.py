@@ -206,10 +206,25 @@ def _cnn_measurements(
         for i, t in enumerate(rec.window_end_ns.tolist())
     ]
     speeds = pipeline.predict(windows)
-    if barometer is None or rec.pressure is None or not speeds:
+    if barometer is None or rec.pressure is None:
         return speeds, counts
+    return barometer_corrected(speeds, rec.pressure, barometer, window_ns)
+
+
+def barometer_corrected(
+    speeds: Sequence[SpeedMeasurement],
+    pressure: tuple[NDArray[np.int64], NDArray[np.float64]],
+    barometer: BarometerCorrection,
+    window_ns: int,
+) -> tuple[list[SpeedMeasurement], dict[str, int]]:
+    """``speeds`` corrected with a whole recording's ``pressure`` ``(t_ns (j,), Pa (j,))`` as
+    ``speed_node`` corrects them (each window's vertical speed from the readings held when it ends);
+    returns them and ``{"windows_with_barometer", "speeds_barometer_corrected"}``."""
+    counts = {"windows_with_barometer": 0, "speeds_barometer_corrected": 0}
+    if not speeds:
+        return [], counts
     ends = np.array([m.t_end_ns for m in speeds], dtype=np.int64)
-    vz = barometer_window_speeds(rec.pressure[0], rec.pressure[1], ends, window_ns, lag_s=barometer.lag_s)
+    vz = barometer_window_speeds(pressure[0], pressure[1], ends, window_ns, lag_s=barometer.lag_s)
     out = []
     for m, v in zip(speeds, vz.tolist(), strict=True):
         covered = math.isfinite(v)
