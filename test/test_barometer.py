@@ -21,6 +21,27 @@ from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 
 S = 1_000_000_000
 P0 = 101_325.0
+MINUS_0_2 = BarometerCorrection(
+    (-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S
+)
+"""A correction that takes 0.2 m/s off the horizontal speed of every window climbing 0.1 m/s or more."""
+
+
+def _grid(sim: Any, pressure: tuple[np.ndarray, np.ndarray] | None = None) -> Any:
+    """A simulated recording as the evaluation's :class:`Recording` (default ``EvalConfig``)."""
+    from deep_speed_ins.evaluation.recordings import recording_from_arrays
+
+    return recording_from_arrays(
+        "sim",
+        sim.imu_t_ns,
+        sim.gyro_rad_s,
+        sim.imu_t_ns,
+        sim.accel_mps2,
+        truth_t_ns=sim.truth_t_ns,
+        truth_position_m=sim.position_m,
+        merged=True,
+        pressure=pressure,
+    )
 
 
 def _pressure_at(h_m: np.ndarray) -> np.ndarray:
@@ -323,7 +344,7 @@ def test_the_speed_chain_corrects_the_windows_the_barometer_shows_climbing() -> 
 
     rec = simulate("stairs", 40.0, seed=1)
     # A correction that takes 0.2 m/s off the horizontal speed of every climbing window.
-    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    corr = MINUS_0_2
     plain = SpeedPipeline(ImuStreamConfig(), OraclePredictor(rec))
     chain = SpeedPipeline(ImuStreamConfig(), OraclePredictor(rec), barometer_correction=corr)
     t_b = np.arange(rec.truth_t_ns[0], rec.truth_t_ns[0] + 30 * S, S)  # the barometer stops after 30 s
@@ -391,27 +412,15 @@ def test_the_evaluation_corrects_the_speeds_as_the_live_chain_does() -> None:
 
     from deep_speed_ins.evaluation.config import EvalConfig
     from deep_speed_ins.evaluation.experiments import _cnn_measurements
-    from deep_speed_ins.evaluation.recordings import recording_from_arrays
     from deep_speed_ins.imu.config import ImuStreamConfig
     from deep_speed_ins.pipeline.speed import SpeedPipeline
     from deep_speed_ins.sim.simulator import simulate
 
     sim = simulate("stairs", 40.0, seed=3)
     t_p, pa = sim.barometer()
-    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    corr = MINUS_0_2
     cfg = EvalConfig()
-    rec = recording_from_arrays(
-        "sim",
-        sim.imu_t_ns,
-        sim.gyro_rad_s,
-        sim.imu_t_ns,
-        sim.accel_mps2,
-        truth_t_ns=sim.truth_t_ns,
-        truth_position_m=sim.position_m,
-        config=cfg,
-        merged=True,
-        pressure=(t_p, pa),
-    )
+    rec = _grid(sim, (t_p, pa))
     assert rec.labelled.barometer_vertical_mps is not None
     offline, counts = _cnn_measurements(rec, OraclePredictor(sim), cfg, corr)
     plain, _ = _cnn_measurements(rec, OraclePredictor(sim), cfg, None)
@@ -516,7 +525,7 @@ def test_replay_reads_the_bags_pressure_as_speed_node_does(tmp_path: Path) -> No
     from deep_speed_ins.sim.simulator import simulate
     from deep_speed_ins.speed.inference import SpeedEstimator
 
-    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    corr = MINUS_0_2
     model = _model_with_correction(tmp_path / "m.safetensors", corr)
     sim = simulate("stairs", 30.0, seed=5)
     bag = tmp_path / "walk"
@@ -562,22 +571,12 @@ def test_the_consistency_study_gives_its_cnn_speeds_the_simulated_barometer(tmp_
     windows the simulated barometer shows climbing, nothing when there is no pressure."""
     from deep_speed_ins.evaluation.consistency import _cnn_speeds
     from deep_speed_ins.evaluation.experiments import barometer_corrected
-    from deep_speed_ins.evaluation.recordings import recording_from_arrays
     from deep_speed_ins.sim.simulator import simulate
 
-    corr = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5, DEFAULT_LAG_S)
+    corr = MINUS_0_2
     model = str(_model_with_correction(tmp_path / "m.safetensors", corr))
     sim = simulate("stairs", 30.0, seed=6)
-    grid = recording_from_arrays(
-        "s",
-        sim.imu_t_ns,
-        sim.gyro_rad_s,
-        sim.imu_t_ns,
-        sim.accel_mps2,
-        truth_t_ns=sim.truth_t_ns,
-        truth_position_m=sim.position_m,
-        merged=True,
-    )
+    grid = _grid(sim)
     plain = _cnn_speeds(grid.window_data, grid.window_end_ns, model)
     with_baro = _cnn_speeds(grid.window_data, grid.window_end_ns, model, pressure=sim.barometer())
     want, counts = barometer_corrected(plain, sim.barometer(), corr, 2 * S)

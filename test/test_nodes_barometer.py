@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from geometry_msgs.msg import TwistWithCovarianceStamped
 from sensor_msgs.msg import FluidPressure, Imu
+from test_barometer import MINUS_0_2, _model_with_correction
 from test_nodes_harness import (
     NodeProcess,
     RosTester,
@@ -38,33 +38,16 @@ from deep_speed_ins.imu.config import ImuStreamConfig
 from deep_speed_ins.nodes.conversions import ns_to_stamp, speed_msg_to_measurement
 from deep_speed_ins.pipeline.speed import SpeedPipeline
 from deep_speed_ins.sim.simulator import simulate
-from deep_speed_ins.speed.architecture import DefaultSpeedNetConfig
-from deep_speed_ins.speed.barometer_correction import BarometerCorrection
 from deep_speed_ins.speed.inference import SpeedEstimator
-from deep_speed_ins.speed.model_file import save_model
-from deep_speed_ins.speed.network import DefaultSpeedNet
 
 SPEED_NODE = "deep_speed_ins.nodes.speed_node"
 HOP_NS = 500_000_000
 P0 = 101_325.0
-# Takes 0.2 m/s off the horizontal speed of every window climbing at 0.1 m/s or more.
-CORRECTION = BarometerCorrection((-0.2, 1.0, 0, 0, 0, 0, 0, 0), 0.1, 0.01, 0.01, 0.001, 100, 0.5)
+CORRECTION = MINUS_0_2
 
 
 def _model(path: Path) -> Path:
-    torch.manual_seed(0)
-    cfg = DefaultSpeedNetConfig(window_samples=200, width=8, depth=2, hidden=8)
-    save_model(
-        path,
-        DefaultSpeedNet(cfg),
-        architecture="default",
-        hyperparameters=cfg.hyperparameters(),
-        window_s=2.0,
-        rate_hz=100.0,
-        storage_dtype="float32",
-        extra_metadata={"barometer_correction": CORRECTION.as_dict()},
-    )
-    return path
+    return _model_with_correction(path, CORRECTION)
 
 
 @pytest.mark.dds
